@@ -1,0 +1,403 @@
+"""DeepMind Control Suite tasks for PRISM-WM: stock tasks, the 11 custom MT30 tasks, and what the experiments need.
+
+Implements (DESIGN.md, "Environments"):
+- `make_env(task, seed)`: a DMC task by TD-MPC2's name ("walker-run", "cup-catch") with action repeat, flat float32
+  observations and `done` at the 1000-env-step time limit (truncation).
+- The 11 custom MT30 tasks (walker/cheetah/hopper backwards, cheetah run-front/run-back/jump, a three-link reacher
+  generated from the stock model with dm_control's mjcf, cup-spin, pendulum-spin), written here as dm_control Task
+  subclasses with their own rewards in [0, 1] per control step.
+- Boolean foot/ground (or effector/object) contact vectors per domain, for the gate-contact mutual information.
+- An external push on the root body through `xfrc_applied`, and physics shifts (friction, mass, solref/solimp)
+  for the zero-shot transfer test.
+
+Run: python -c "import envs; e = envs.make_env('walker-run', 0); print(e.reset().shape)"
+"""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering (Mesa's software EGL works without a GPU); user's value wins
+
+import difflib
+
+import mujoco
+import numpy as np
+from dm_control import mjcf, suite
+from dm_control.rl import control
+from dm_control.suite import ball_in_cup, cheetah, hopper, pendulum, reacher, walker
+from dm_control.utils import rewards
+
+EPISODE_ENV_STEPS = 1000  # every DMC task here: time limit / control timestep
+_INF = float("inf")
+
+# ---------------------------------------------------------------------------------------------------------------------
+# Task tables (constants)
+# ---------------------------------------------------------------------------------------------------------------------
+
+
+def _task_name(domain: str, task: str) -> str:
+    """dm_control (domain, task) -> TD-MPC2 name: ball_in_cup -> cup, point_mass -> pointmass, other '_' -> '-'."""
+    domain = {"ball_in_cup": "cup", "point_mass": "pointmass"}.get(domain, domain)
+    return f"{domain}-{task}".replace("_", "-")
+
+
+# TD-MPC2's DMC set also uses dog and quadruped, which dm_control files under EXTRA rather than BENCHMARKING.
+_STOCK_EXTRA = (
+    ("dog", "stand"),
+    ("dog", "walk"),
+    ("dog", "trot"),
+    ("dog", "run"),
+    ("quadruped", "walk"),
+    ("quadruped", "run"),
+)
+_STOCK: dict[str, tuple[str, str]] = {_task_name(d, t): (d, t) for d, t in suite.BENCHMARKING + _STOCK_EXTRA}
+
+# custom task -> (dm_control domain, stock parent task); _load_custom builds them.
+_CUSTOM: dict[str, tuple[str, str]] = {
+    "walker-walk-backwards": ("walker", "walk"),
+    "walker-run-backwards": ("walker", "run"),
+    "cheetah-run-backwards": ("cheetah", "run"),
+    "cheetah-run-front": ("cheetah", "run"),
+    "cheetah-run-back": ("cheetah", "run"),
+    "cheetah-jump": ("cheetah", "run"),
+    "hopper-hop-backwards": ("hopper", "hop"),
+    "reacher-three-easy": ("reacher", "easy"),
+    "reacher-three-hard": ("reacher", "hard"),
+    "cup-spin": ("ball_in_cup", "catch"),
+    "pendulum-spin": ("pendulum", "swingup"),
+}
+
+TASKS: list[str] = list(_STOCK) + list(_CUSTOM)
+MT30: list[str] = [
+    *("walker-stand", "walker-walk", "walker-run", "cheetah-run", "reacher-easy", "reacher-hard", "acrobot-swingup"),
+    *("pendulum-swingup", "cartpole-balance", "cartpole-balance-sparse", "cartpole-swingup", "cartpole-swingup-sparse"),
+    *("cup-catch", "finger-spin", "finger-turn-easy", "finger-turn-hard", "fish-swim", "hopper-stand", "hopper-hop"),
+    *_CUSTOM,
+]
+TASK_SETS: dict[str, list[str]] = {
+    "mt30": MT30,
+    "walker": ["walker-stand", "walker-walk", "walker-run"],
+    "cheetah": ["cheetah-run", "cheetah-run-backwards", "cheetah-jump"],
+    "cartpole": ["cartpole-balance", "cartpole-swingup"],
+}
+
+# domain -> {entry name: (geoms on one side, geoms on the other)}; an entry is True while any pair of them touches.
+_CONTACTS: dict[str, dict[str, tuple[tuple[str, ...], tuple[str, ...]]]] = {
+    "walker": {"left_foot": (("left_foot",), ("floor",)), "right_foot": (("right_foot",), ("floor",))},
+    "cheetah": {name: ((name,), ("ground",)) for name in ("bfoot", "ffoot", "bshin", "fshin")},
+    "hopper": {"foot": (("foot",), ("floor",))},
+    "humanoid": {
+        "left_foot": (("left_left_foot", "right_left_foot"), ("floor",)),
+        "right_foot": (("left_right_foot", "right_right_foot"), ("floor",)),
+    },
+    "quadruped": {
+        f"{leg}": ((f"foot_{leg}", f"toe_{leg}"), ("floor",))
+        for leg in ("front_left", "front_right", "back_left", "back_right")
+    },
+    "dog": {
+        "hind_left": (("foot_L_collision", "toe_L0_collision", "toe_L1_collision", "toe_L2_collision"), ("floor",)),
+        "hind_right": (("foot_R_collision", "toe_R0_collision", "toe_R1_collision", "toe_R2_collision"), ("floor",)),
+        "front_left": (("hand_L_collision", "finger_L0_collision", "finger_L1_collision", "finger_L2_collision"), ("floor",)),
+        "front_right": (("hand_R_collision", "finger_R0_collision", "finger_R1_collision", "finger_R2_collision"), ("floor",)),
+    },
+    "finger": {"fingertip_spinner": (("fingertip", "distal"), ("cap1", "cap2"))},
+    "ball_in_cup": {"ball_cup": (("ball",), tuple(f"cup_part_{i}" for i in range(5)))},
+    "manipulator": {
+        "fingers_ball": (("finger1", "finger2", "fingertip1", "fingertip2"), ("ball",)),
+        "thumb_ball": (("thumb1", "thumb2", "thumbtip1", "thumbtip2"), ("ball",)),
+    },
+}
+
+
+def check_task(task: str) -> None:
+    """Raise a one-line ValueError for a task name that is not in TASKS, with the closest names."""
+    if task in _STOCK or task in _CUSTOM:
+        return
+    close = difflib.get_close_matches(task, TASKS, n=3)
+    hint = f"; did you mean: {', '.join(close)}?" if close else ""
+    raise ValueError(f'unknown task "{task}"{hint} (see envs.TASKS)')
+
+
+def pad(x: np.ndarray, dim: int) -> np.ndarray:
+    """Zero-pad the last axis of x to dim (multi-task observations/actions share one size, as in TD-MPC2)."""
+    assert x.shape[-1] <= dim, f"cannot pad size {x.shape[-1]} to {dim}"
+    return np.concatenate([x, np.zeros((*x.shape[:-1], dim - x.shape[-1]), x.dtype)], axis=-1)
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# Custom tasks: stock physics, our rewards
+# ---------------------------------------------------------------------------------------------------------------------
+
+
+def _backwards(speed: float, target: float, margin: float, value_at_margin: float) -> float:
+    """tolerance of a horizontal speed that is rewarded at <= -target (moving backwards), 0 when moving forwards."""
+    return rewards.tolerance(speed, bounds=(-_INF, -target), margin=margin, value_at_margin=value_at_margin, sigmoid="linear")
+
+
+class WalkerBackwards(walker.PlanarWalker):
+    """Walker moving backwards: stock stand reward x (5 move + 1) / 6, move = linear tolerance of velocity <= -speed."""
+
+    def get_reward(self, physics):
+        standing = rewards.tolerance(
+            physics.torso_height(), bounds=(walker._STAND_HEIGHT, _INF), margin=walker._STAND_HEIGHT / 2
+        )
+        upright = (1 + physics.torso_upright()) / 2
+        stand_reward = (3 * standing + upright) / 4
+        move = _backwards(physics.horizontal_velocity(), self._move_speed, self._move_speed / 2, value_at_margin=0.5)
+        return stand_reward * (5 * move + 1) / 6
+
+
+class CheetahRunBackwards(cheetah.Cheetah):
+    """Cheetah running backwards: linear tolerance of speed <= -10 m/s (0 at standstill), mirror of cheetah-run."""
+
+    def get_reward(self, physics):
+        return _backwards(physics.speed(), cheetah._RUN_SPEED, cheetah._RUN_SPEED, value_at_margin=0)
+
+
+class CheetahRunOneFoot(cheetah.Cheetah):
+    """Cheetah running on one foot: linear tolerance of speed >= 5 m/s x gaussian tolerance of lifted foot >= 0.25 m above the other."""
+
+    def __init__(self, lifted: str, support: str, random=None):
+        self._lifted, self._support = lifted, support  # run-front lifts "bfoot" over "ffoot"; run-back the reverse
+        super().__init__(random=random)
+
+    def get_reward(self, physics):
+        run = rewards.tolerance(physics.speed(), bounds=(5, _INF), margin=5, value_at_margin=0, sigmoid="linear")
+        # Relative height, so a jump with both feet up does not count; at rest the feet are within 0.05 m of each other,
+        # where the gaussian margin leaves about 0.1 credit.
+        lift = physics.named.data.xpos[self._lifted, "z"] - physics.named.data.xpos[self._support, "z"]
+        return run * rewards.tolerance(lift, bounds=(0.25, _INF), margin=0.2)
+
+
+class CheetahJump(cheetah.Cheetah):
+    """Cheetah jumping: linear tolerance of torso height >= 1 m (0 at its 0.6 m rest) x torso level (zz >= cos 30 deg)."""
+
+    def get_reward(self, physics):
+        height = rewards.tolerance(
+            physics.named.data.xpos["torso", "z"], bounds=(1.0, _INF), margin=0.4, value_at_margin=0, sigmoid="linear"
+        )
+        # Level torso, so rearing up on the back legs (torso vertical) does not count as a jump.
+        cos30 = np.cos(np.deg2rad(30))
+        level = rewards.tolerance(
+            physics.named.data.xmat["torso", "zz"], bounds=(cos30, 1), margin=cos30, value_at_margin=0, sigmoid="linear"
+        )
+        return height * level
+
+
+class HopperHopBackwards(hopper.Hopper):
+    """Hopper hopping backwards: stock standing term x linear tolerance of speed <= -2 m/s."""
+
+    def get_reward(self, physics):
+        standing = rewards.tolerance(physics.height(), (hopper._STAND_HEIGHT, 2))
+        return standing * _backwards(physics.speed(), hopper._HOP_SPEED, hopper._HOP_SPEED / 2, value_at_margin=0.5)
+
+
+class ReacherThree(reacher.Reacher):
+    """Three-link reacher: stock reacher reward, tolerance of finger-target distance within target + finger radii."""
+
+
+class CupSpin(ball_in_cup.BallInCup):
+    """Ball swung around the cup: linear tolerance of |ball angular speed about the string anchor| >= 8 rad/s x distance >= 0.2 m."""
+
+    def get_reward(self, physics):
+        r = physics.named.data.xpos["ball", ["x", "z"]] - physics.named.data.site_xpos["cup", ["x", "z"]]  # (2,)
+        # (2,) relative velocity; the slide joints are world-aligned, so qvel is the bodies' x/z velocity.
+        v = physics.named.data.qvel[["ball_x", "ball_z"]] - physics.named.data.qvel[["cup_x", "cup_z"]]
+        distance = np.linalg.norm(r)
+        omega = (r[0] * v[1] - r[1] * v[0]) / (distance**2 + 1e-6)  # planar angular velocity of the ball about the anchor
+        # 8 rad/s: a free pendulum swing of the ball averages well below it; a taut loop on the 0.3 m string needs 6-13 rad/s.
+        spin = rewards.tolerance(abs(omega), bounds=(8, _INF), margin=8, value_at_margin=0, sigmoid="linear")
+        return spin * rewards.tolerance(distance, bounds=(0.2, _INF), margin=0.1)  # ball in or near the cup does not count
+
+
+class PendulumSpin(pendulum.SwingUp):
+    """Pendulum spinning: linear tolerance of |angular velocity| >= 5 rad/s, 0 when still (upright or not)."""
+
+    def get_reward(self, physics):
+        return rewards.tolerance(
+            abs(physics.angular_velocity()[0]), bounds=(5, _INF), margin=5, value_at_margin=0, sigmoid="linear"
+        )
+
+
+def _three_link_reacher() -> reacher.Physics:
+    """The stock two-link reacher rebuilt with three 0.08 m links (same 0.24 m reach), a third hinge and motor."""
+    xml, assets = reacher.get_model_and_assets()
+    model = mjcf.from_xml_string(xml, assets=assets)
+    model.model = "three-link planar reacher"
+    link = 0.08
+    model.find("geom", "arm").fromto = [0, 0, 0, link, 0, 0]
+    hand = model.find("body", "hand")
+    hand.pos = [link, 0, 0]
+    model.find("geom", "hand").fromto = [0, 0, 0, link, 0, 0]
+    model.find("body", "finger").remove()
+    digit = hand.add("body", name="digit", pos=[link, 0, 0])
+    digit.add("geom", name="digit", type="capsule", fromto=[0, 0, 0, link * 5 / 6, 0, 0], size=[0.01], material="self")
+    digit.add("joint", name="knuckle", limited=True, range=[-160, 160])  # degrees, like the stock wrist
+    finger = digit.add("body", name="finger", pos=[link, 0, 0])  # the fingertip moves to the new end of the chain
+    finger.add("camera", name="hand", pos=[0, 0, 0.2], mode="track")
+    finger.add("geom", name="finger", type="sphere", size=[0.01], material="effector")
+    model.actuator.add("motor", name="knuckle", joint="knuckle")
+    return reacher.Physics.from_xml_string(model.to_xml_string(), model.get_assets())
+
+
+def _environment(domain, physics, task, control_timestep: float | None = None) -> control.Environment:
+    """Wrap a custom task like the stock suite does: the domain's time limit and control timestep."""
+    return control.Environment(physics, task, time_limit=domain._DEFAULT_TIME_LIMIT, control_timestep=control_timestep)
+
+
+def _load_custom(task: str, seed: int) -> control.Environment:
+    def stock(domain):
+        return domain.Physics.from_xml_string(*domain.get_model_and_assets())
+
+    if task.startswith("walker-"):
+        speed = walker._WALK_SPEED if task == "walker-walk-backwards" else walker._RUN_SPEED
+        return _environment(walker, stock(walker), WalkerBackwards(speed, random=seed), walker._CONTROL_TIMESTEP)
+    if task.startswith("cheetah-"):
+        tasks = {
+            "cheetah-run-backwards": CheetahRunBackwards,
+            "cheetah-run-front": lambda random: CheetahRunOneFoot("bfoot", "ffoot", random=random),
+            "cheetah-run-back": lambda random: CheetahRunOneFoot("ffoot", "bfoot", random=random),
+            "cheetah-jump": CheetahJump,
+        }
+        return _environment(cheetah, stock(cheetah), tasks[task](random=seed))
+    if task == "hopper-hop-backwards":
+        return _environment(hopper, stock(hopper), HopperHopBackwards(hopping=True, random=seed), hopper._CONTROL_TIMESTEP)
+    if task.startswith("reacher-three-"):
+        size = reacher._BIG_TARGET if task == "reacher-three-easy" else reacher._SMALL_TARGET
+        return _environment(reacher, _three_link_reacher(), ReacherThree(size, random=seed))
+    if task == "cup-spin":
+        return _environment(ball_in_cup, stock(ball_in_cup), CupSpin(random=seed), ball_in_cup._CONTROL_TIMESTEP)
+    assert task == "pendulum-spin", task
+    return _environment(pendulum, stock(pendulum), PendulumSpin(random=seed))
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# The environment wrapper
+# ---------------------------------------------------------------------------------------------------------------------
+
+
+def _shift_physics(physics, friction_scale: float, mass_scale: float, solref, solimp) -> None:
+    """Zero-shot transfer shifts, applied to the model once after loading (they survive resets)."""
+    model = physics.model
+    model.geom_friction[:] *= friction_scale
+    if mass_scale != 1.0:
+        model.body_mass[:] *= mass_scale
+        model.body_inertia[:] *= mass_scale
+        mujoco.mj_setConst(model.ptr, physics.data.ptr)  # recompute subtree masses (used by the COM velocity sensors)
+    if solref is not None:
+        if len(solref) != 2:
+            raise ValueError(f"solref needs 2 values (timeconst, dampratio), got {tuple(solref)}")
+        model.geom_solref[:] = solref
+    if solimp is not None:
+        if len(solimp) not in (3, 5):
+            raise ValueError(f"solimp needs 3 or 5 values (dmin, dmax, width[, midpoint, power]), got {tuple(solimp)}")
+        model.geom_solimp[:, : len(solimp)] = solimp
+
+
+class DMCEnv:
+    """One DMC task: action repeat, flat float32 observations, done at the time limit, contacts and pushes."""
+
+    def __init__(self, task: str, env: control.Environment, domain: str, action_repeat: int):
+        self.task = task
+        self.action_repeat = action_repeat
+        self.episode_length = EPISODE_ENV_STEPS // action_repeat
+        self._env = env
+        spec = env.action_spec()
+        self._action_low, self._action_high = spec.minimum.astype(np.float32), spec.maximum.astype(np.float32)
+        self.action_dim = int(spec.shape[0])
+        self.obs_dim = int(sum(np.prod(s.shape, dtype=int) for s in env.observation_spec().values()))
+        model = env.physics.model
+        geom_ids = {model.id2name(i, "geom"): i for i in range(model.ngeom)}
+        pairs = _CONTACTS.get(domain, {})
+        self.contact_names: list[str] = list(pairs)
+        self._contact_geoms = [([geom_ids[g] for g in a], [geom_ids[g] for g in b]) for a, b in pairs.values()]
+        names = [model.id2name(i, "body") for i in range(model.nbody)]
+        self._root_body = "torso" if "torso" in names else names[1]  # the domain's root body (first child of world)
+        self._t = 0
+
+    @property
+    def physics(self):
+        return self._env.physics
+
+    @staticmethod
+    def _flat(time_step) -> np.ndarray:
+        return np.concatenate([np.asarray(v, dtype=np.float32).ravel() for v in time_step.observation.values()])
+
+    def reset(self) -> np.ndarray:
+        """Start an episode (clears any push: MuJoCo's reset zeroes xfrc_applied). Returns (obs_dim,) float32."""
+        self._t = 0
+        return self._flat(self._env.reset())
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, dict]:
+        """Repeat a clipped action in [-1, 1] action_repeat times; reward is the sum, done at the time limit."""
+        action = np.asarray(action, dtype=np.float32)
+        assert action.shape == (self.action_dim,), f"{self.task}: action shape {action.shape}, expected ({self.action_dim},)"
+        assert self._t < self.episode_length, f"{self.task}: episode is over, call reset()"
+        action = np.clip(action, -1.0, 1.0)
+        action = self._action_low + (action + 1) / 2 * (self._action_high - self._action_low)  # identity on DMC's [-1, 1]
+        reward = 0.0
+        for _ in range(self.action_repeat):
+            time_step = self._env.step(action)
+            reward += time_step.reward or 0.0
+            if time_step.last():
+                break
+        self._t += 1
+        done = self._t >= self.episode_length or time_step.last()
+        if done:
+            self._t = self.episode_length
+        return self._flat(time_step), float(reward), bool(done), {}
+
+    def get_rng_state(self) -> dict:
+        """The task's random state (it draws each episode's initial state): plain data, for checkpoints."""
+        _, keys, pos, has_gauss, cached = self._env.task.random.get_state()
+        return {"keys": keys.tolist(), "pos": int(pos), "has_gauss": int(has_gauss), "cached": float(cached)}
+
+    def set_rng_state(self, state: dict) -> None:
+        keys = np.array(state["keys"], dtype=np.uint32)
+        self._env.task.random.set_state(("MT19937", keys, state["pos"], state["has_gauss"], state["cached"]))
+
+    def contacts(self) -> np.ndarray:
+        """(len(contact_names),) bool: which of the domain's geom-group pairs touch now."""
+        data = self.physics.data
+        geom = data.contact.geom[: data.ncon]  # (ncon, 2) geom ids of each active contact
+        return np.array(
+            [
+                np.any(np.isin(geom[:, 0], a) & np.isin(geom[:, 1], b) | np.isin(geom[:, 0], b) & np.isin(geom[:, 1], a))
+                for a, b in self._contact_geoms
+            ],
+            dtype=bool,
+        )
+
+    def push(self, force: np.ndarray, body: str | None = None) -> None:
+        """Apply a world-frame force (N) to a body (default: the root body) until push(zeros) or reset()."""
+        force = np.asarray(force, dtype=np.float64)
+        assert force.shape == (3,), f"force shape {force.shape}, expected (3,)"
+        self.physics.named.data.xfrc_applied[body or self._root_body, :3] = force
+
+    def render(self, width: int = 320, height: int = 240, camera_id: int = 0) -> np.ndarray:
+        """(height, width, 3) uint8 frame."""
+        return self.physics.render(height=height, width=width, camera_id=camera_id)
+
+
+def make_env(
+    task: str,
+    seed: int,
+    action_repeat: int = 2,
+    friction_scale: float = 1.0,
+    mass_scale: float = 1.0,
+    solref: tuple[float, float] | None = None,
+    solimp: tuple[float, ...] | None = None,
+) -> DMCEnv:
+    """Build a task by name (see TASKS), seeded through dm_control's task random state, optionally with shifted physics."""
+    check_task(task)
+    if action_repeat < 1:
+        raise ValueError(f"action_repeat must be >= 1, got {action_repeat}")
+    if friction_scale <= 0 or mass_scale <= 0:
+        raise ValueError(f"friction_scale and mass_scale must be > 0, got {friction_scale}, {mass_scale}")
+    if task in _CUSTOM:
+        domain = _CUSTOM[task][0]
+        env = _load_custom(task, seed)
+    else:
+        domain, name = _STOCK[task]
+        env = suite.load(domain, name, task_kwargs={"random": seed})
+    _shift_physics(env.physics, friction_scale, mass_scale, solref, solimp)
+    return DMCEnv(task, env, domain, action_repeat)

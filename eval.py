@@ -1,0 +1,757 @@
+"""Evaluation of PRISM-WM checkpoints and the paper's analyses that this machine can produce.
+
+    python eval.py returns --checkpoint runs/cartpole-swingup__prism-k4__s1/checkpoint.pt --episodes 10 --video ep.mp4
+    python eval.py curves --runs runs/a runs/b --out results/curves.png
+    python eval.py fidelity --checkpoints runs/a/checkpoint.pt runs/b/checkpoint.pt  # Fig. 8 / 10: open-loop fidelity vs H
+    python eval.py gating --checkpoints runs/a/checkpoint.pt --force 60 0 0           # Fig. 9, §III-C: push, gate-contact MI
+    python eval.py tsne --checkpoints runs/mt30__prism-k4__s1/checkpoint.pt          # Fig. 3: gate weights by task
+    python eval.py transfer --checkpoints runs/a/checkpoint.pt runs/b/checkpoint.pt  # Table I stand-in: shifted physics
+    python eval.py speed --sizes 5 --dynamics mlp prism --num-experts 2 4 6          # Table II: latency, throughput, memory
+
+The analyses take several checkpoints (prism, moe and mlp runs compared in one figure) and write a PNG and the numbers
+behind it (CSV or JSON) into --out (default: analysis/ next to the first checkpoint). `evaluate()` is the one evaluation
+loop; train.py calls it too, so training and offline numbers cannot drift apart.
+"""
+
+import concurrent.futures
+import csv
+import dataclasses
+import json
+import multiprocessing
+import resource
+import statistics
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+import tyro
+
+import envs
+import prism
+import tdmpc
+
+PUBLISHED = Path(__file__).resolve().parent.parent / "shared" / "reference" / "published"
+
+
+def evaluate(agent: tdmpc.TDMPC2, env: envs.DMCEnv, episodes: int, task: int | None = None, video_path: Path | None = None,
+             record: list | None = None, push: tuple[int, int, np.ndarray] | None = None) -> list[float]:
+    """Returns of `episodes` episodes with the planner in eval mode (no exploration noise); optionally an MP4 of the first.
+
+    record: a list that receives one dict per episode: obs (L+1, O), action (L, A), reward (L,) and contacts (L, C) (the
+    contacts at obs_t). push: (first agent step, agent steps, world-frame force (3,) in N) on the root body, every episode."""
+    returns = []
+    for i in range(episodes):
+        obs, done, t, ret, frames = env.reset(), False, 0, 0.0, []
+        trajectory = {"obs": [obs], "action": [], "reward": [], "contacts": []}
+        while not done:
+            if video_path is not None and i == 0:
+                frames.append(env.render())
+            if push is not None and t in (push[0], push[0] + push[1]):
+                env.push(push[2] if t == push[0] else np.zeros(3))
+            if record is not None:
+                trajectory["contacts"].append(env.contacts())
+            action = agent.act(obs, t0=t == 0, eval_mode=True, task=task)
+            obs, reward, done, _ = env.step(action)
+            ret, t = ret + reward, t + 1
+            for key, value in zip(("obs", "action", "reward"), (obs, action, reward)):
+                trajectory[key].append(value)
+        returns.append(ret)
+        if record is not None:
+            record.append({k: np.array(v, dtype=bool if k == "contacts" else np.float32) for k, v in trajectory.items()})
+        if frames:
+            write_video(frames, Path(video_path))
+    return returns
+
+
+def write_video(frames: list[np.ndarray], path: Path, fps: int = 30) -> None:
+    import imageio  # needed only for videos
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    imageio.mimsave(path, frames, fps=fps, macro_block_size=1)
+
+
+class PaddedEnv:
+    """One task of a multi-task agent: observations zero-padded to the agent's size, actions cut to the task's (TD-MPC2)."""
+
+    def __init__(self, env: envs.DMCEnv, obs_dim: int, action_dim: int):
+        self.env, self.obs_dim, self.action_dim = env, obs_dim, action_dim
+
+    def __getattr__(self, name):  # contacts, push, render, episode_length, ... of the task's own env
+        return getattr(self.env, name)
+
+    def reset(self):
+        return envs.pad(self.env.reset(), self.obs_dim)
+
+    def step(self, action):
+        obs, reward, done, info = self.env.step(action[: self.env.action_dim])
+        return envs.pad(obs, self.obs_dim), reward, done, info
+
+
+def config_tasks(config: dict) -> list[str]:
+    return config.get("tasks") or [config["task"]]
+
+
+def make_eval_envs(config: dict, seed: int = 0, **physics) -> list:
+    """Every task of a checkpoint's config with an evaluation seed (config seed + 20000 + seed: held out from training's
+    seed and seed + 10000), optionally with shifted physics; in multi-task checkpoints padded to the largest sizes."""
+    made = [envs.make_env(task, config["seed"] + 20_000 + seed, **physics) for task in config_tasks(config)]
+    if len(made) == 1:
+        return made
+    return [PaddedEnv(e, max(e.obs_dim for e in made), max(e.action_dim for e in made)) for e in made]
+
+
+def load_agent(checkpoint: Path, device: str = "cpu", seed: int = 0) -> tuple[tdmpc.TDMPC2, dict, list]:
+    """Rebuild the agent a checkpoint was trained with (from the config stored inside it) and load its weights; also
+    returns the evaluation envs of its tasks (make_eval_envs: one for a single-task checkpoint)."""
+    state = tdmpc.load_checkpoint(checkpoint)
+    config = state["config"]
+    fields = {f.name for f in dataclasses.fields(tdmpc.AgentConfig)}
+    cfg = tdmpc.AgentConfig(**{k: v for k, v in config["agent"].items() if k in fields})
+    task_envs = make_eval_envs(config, seed)
+    obs_dim, action_dim = task_envs[0].obs_dim, task_envs[0].action_dim
+    masks = None  # multi-task: the task's own action dimensions
+    if len(task_envs) > 1:
+        masks = [[1.0] * e.env.action_dim + [0.0] * (action_dim - e.env.action_dim) for e in task_envs]
+    agent = tdmpc.TDMPC2(cfg, obs_dim, action_dim, num_tasks=len(task_envs), action_masks=masks,
+                         episode_lengths=[e.episode_length for e in task_envs], device=device)
+    agent.load_state_dict(state["agent"])
+    return agent, config, task_envs
+
+
+def label(config: dict) -> str:
+    """Dynamics family and K from a stored config, e.g. 'prism K=4 (size 5, s1)'."""
+    a = config["agent"]
+    family = a["dynamics"] + (f" K={a['num_experts']}" if a["dynamics"] != "mlp" else "")
+    width = f", mlp_dim {a['mlp_dim']}" if a.get("mlp_dim") else ""
+    return f"{family} (size {a['model_size']}{width}, s{config['seed']})"
+
+
+# -------------------------------------------------------------------- helpers of the analyses
+@dataclass
+class Analysis:
+    checkpoints: list[Path]
+    """checkpoint.pt files written by train.py (prism, moe and mlp runs are compared in one figure)"""
+    out: Path | None = None
+    """output folder (default: analysis/ next to the first checkpoint)"""
+    seed: int = 0
+    """evaluation seed offset (environment and planner noise)"""
+    device: str = "auto"
+    """torch device (auto: CUDA if present)"""
+
+
+def load_all(cmd: Analysis) -> tuple[Path, list[tuple[Path, str, tdmpc.TDMPC2, dict, list]]]:
+    """The output folder, and (path, unique label, agent, config, evaluation envs) per checkpoint."""
+    device, loaded, labels = auto_device(cmd.device), [], []
+    for path in cmd.checkpoints:
+        agent, config, task_envs = load_agent(path, device, cmd.seed)
+        labels.append(label(config) if label(config) not in labels else f"{label(config)} #{len(labels) + 1}")
+        loaded.append((Path(path), labels[-1], agent, config, task_envs))
+    out = Path(cmd.out or Path(cmd.checkpoints[0]).parent / "analysis")
+    out.mkdir(parents=True, exist_ok=True)
+    return out, loaded
+
+
+def task_index(config: dict, index: int = 0) -> int | None:
+    return index if len(config_tasks(config)) > 1 else None
+
+
+def require_positive(**values) -> None:
+    for name, value in values.items():
+        if not value > 0:
+            raise UsageError(f"--{name.replace('_', '-')} must be positive (got {value})")
+
+
+def bootstrap_ci(x: np.ndarray, resamples: int = 1000, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean of x (N, H) over its N rows and a 95% percentile-bootstrap CI (resampling rows): three (H,) arrays."""
+    counts = np.random.default_rng(seed).multinomial(len(x), np.full(len(x), 1 / len(x)), size=resamples)  # (B, N)
+    means = counts @ x / len(x)  # (B, H), one mean per resample
+    return x.mean(0), np.percentile(means, 2.5, axis=0), np.percentile(means, 97.5, axis=0)
+
+
+@torch.no_grad()
+def gate_weights(agent: tdmpc.TDMPC2, obs: np.ndarray, action: np.ndarray, task: int | None = None) -> np.ndarray:
+    """Gate weights w (L, K) of the dynamics MoE block at the executed (z_t = encode(obs_t), a_t) of one episode."""
+    m, dev = agent.model, agent.device
+    task_t = None if task is None else torch.full((len(action),), task, device=dev)
+    z = m.encode(torch.as_tensor(obs[:-1], device=dev), task_t)  # (L, latent)
+    return m.next(z, torch.as_tensor(action, device=dev), task_t, diagnostics=True)[1]["w"].cpu().numpy()
+
+
+def mutual_information(x: np.ndarray, y: np.ndarray) -> float:
+    """Plug-in mutual information I(x; y) in bits of two discrete label arrays (L,)."""
+    _, x = np.unique(x, return_inverse=True)
+    _, y = np.unique(y, return_inverse=True)
+    joint = np.zeros((x.max() + 1, y.max() + 1))
+    np.add.at(joint, (x, y), 1.0)
+    joint /= joint.sum()
+    independent, nz = joint.sum(1, keepdims=True) * joint.sum(0, keepdims=True), joint > 0
+    return float(max((joint[nz] * np.log2(joint[nz] / independent[nz])).sum(), 0.0))
+
+
+def mi_test(x: np.ndarray, y: np.ndarray, permutations: int, seed: int) -> dict:
+    """MI with a shuffled-label baseline (y permuted): its mean and 95th percentile, and the permutation p-value."""
+    rng = np.random.default_rng(seed)
+    mi, shuffled = mutual_information(x, y), np.array([mutual_information(x, rng.permutation(y)) for _ in range(permutations)])
+    return {"mi_bits": mi, "shuffled_mean": float(shuffled.mean()), "shuffled_p95": float(np.percentile(shuffled, 95)),
+            "p_value": float((1 + (shuffled >= mi).sum()) / (1 + permutations))}
+
+
+def recovery_steps(x: np.ndarray, push_at: int, push_end: int, window: int, tolerance: float, settle: int) -> int | None:
+    """Agent steps after the push ends until x stays for `settle` steps within mean +- tolerance * std of the `window`
+    steps before the push (None: never)."""
+    ref = x[max(0, push_at - window): push_at]
+    inside = np.abs(x - ref.mean()) <= tolerance * ref.std() + 1e-6
+    return next((t - push_end for t in range(push_end, len(x) - settle + 1) if inside[t: t + settle].all()), None)
+
+
+def embed_2d(x: np.ndarray, seed: int = 0) -> tuple[np.ndarray, str]:
+    """2-D embedding (N, 2) of the rows of x, and its name: sklearn's t-SNE if installed, else PCA by numpy SVD."""
+    try:
+        from sklearn.manifold import TSNE  # optional, not in requirements.txt
+    except ImportError:
+        centred = x - x.mean(0)
+        points = centred @ np.linalg.svd(centred, full_matrices=False)[2][:2].T  # (N, <=2)
+        return np.pad(points, ((0, 0), (0, 2 - points.shape[1]))), "PCA (numpy; sklearn is not installed)"
+    return TSNE(2, perplexity=min(30.0, (len(x) - 1) / 3), init="pca", random_state=seed).fit_transform(x), "t-SNE (sklearn)"
+
+
+def write_csv(path: Path, rows: list[dict]) -> None:
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for row in rows for k in row)))
+        writer.writeheader()
+        writer.writerows({k: f"{v:.6g}" if isinstance(v, float) else v for k, v in row.items()} for row in rows)
+
+
+def print_table(rows: list[dict], columns: list[str]) -> None:
+    cells = [columns] + [[f"{r[c]:.4g}" if isinstance(r.get(c), float) else str(r.get(c, "")) for c in columns] for r in rows]
+    widths = [max(len(row[i]) for row in cells) for i in range(len(columns))]
+    print("\n".join("  ".join(v.ljust(w) for v, w in zip(row, widths)) for row in cells))
+
+
+def pyplot():
+    import matplotlib  # needed only for figures
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def save_figure(fig, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=150)
+    pyplot().close(fig)
+
+
+# -------------------------------------------------------------------- commands
+@dataclass
+class Returns:
+    """Evaluate a checkpoint: mean, std and per-episode returns, optionally an MP4 of the first episode."""
+
+    checkpoint: Path
+    """checkpoint.pt written by train.py"""
+    episodes: int = 10
+    """evaluation episodes"""
+    video: Path | None = None
+    """write an MP4 of the first episode here"""
+    seed: int = 0
+    """evaluation seed offset (environment and planner noise)"""
+    device: str = "auto"
+    """torch device (auto: CUDA if present)"""
+    out: Path | None = None
+    """write the numbers as JSON here (default: returns.json next to the checkpoint)"""
+
+
+def run_returns(cmd: Returns) -> None:
+    require_positive(episodes=cmd.episodes)
+    torch.manual_seed(cmd.seed)
+    agent, config, task_envs = load_agent(cmd.checkpoint, auto_device(cmd.device), cmd.seed)
+    returns = evaluate(agent, task_envs[0], cmd.episodes, task=task_index(config), video_path=cmd.video)
+    result = {"task": config_tasks(config)[0], "dynamics": config["agent"]["dynamics"], "checkpoint": str(cmd.checkpoint),
+              "episodes": cmd.episodes, "mean": float(np.mean(returns)), "std": float(np.std(returns)), "returns": returns}
+    out = cmd.out or Path(cmd.checkpoint).with_name("returns.json")
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"{result['task']} ({config['agent']['dynamics']}): {result['mean']:.1f} +- {result['std']:.1f} over {cmd.episodes} "
+          f"episodes -> {out}" + (f", video {cmd.video}" if cmd.video else ""))
+
+
+@dataclass
+class Curves:
+    """Plot learning curves (eval.csv) of one or more runs, with the published curves of the task overlaid."""
+
+    runs: list[Path]
+    """run directories (each with eval.csv and config.json)"""
+    out: Path = Path("results/curves.png")
+    """output PNG"""
+    max_step: int | None = None
+    """x-axis limit in env steps (default: the longest run)"""
+    published: Path = PUBLISHED
+    """folder of published curves (tdmpc2/, tdmpc/, sac/, dreamerv3/ with {task}.csv)"""
+
+
+def read_curve(path: Path) -> dict[int, list[float]]:
+    """step -> rewards (one per seed) from a step,reward,seed CSV."""
+    curve: dict[int, list[float]] = {}
+    for line in path.read_text().splitlines()[1:]:
+        step, reward = line.split(",")[:2]
+        curve.setdefault(int(float(step)), []).append(float(reward))
+    return dict(sorted(curve.items()))
+
+
+def run_curves(cmd: Curves) -> None:
+    fig, ax = pyplot().subplots(figsize=(6, 4))
+    tasks, longest = set(), 0
+    for run in cmd.runs:
+        if not (Path(run) / "eval.csv").is_file():
+            raise UsageError(f"{run} has no eval.csv: give run directories written by train.py")
+        config = json.loads((Path(run) / "config.json").read_text())
+        curve = read_curve(Path(run) / "eval.csv")
+        tasks.add(config["task"])
+        longest = max(longest, max(curve))
+        ax.plot(list(curve), [np.mean(v) for v in curve.values()], marker="o", ms=3, label=label(config))
+    max_step = cmd.max_step or longest
+    for task in sorted(tasks):
+        for algo in ("tdmpc2", "tdmpc", "sac", "dreamerv3"):
+            path = cmd.published / algo / f"{task}.csv"
+            if path.is_file():
+                curve = {s: v for s, v in read_curve(path).items() if s <= max(max_step, 100_000)}
+                mean = np.array([np.mean(v) for v in curve.values()])
+                std = np.array([np.std(v) for v in curve.values()])
+                seeds = len(next(iter(curve.values())))
+                line, = ax.plot(list(curve), mean, ls="--", lw=1, label=f"{algo} (published, {seeds} seeds)")
+                ax.fill_between(list(curve), mean - std, mean + std, color=line.get_color(), alpha=0.1)
+    ax.set(xlabel="environment steps", ylabel="episode return", title=", ".join(sorted(tasks)), xlim=(0, max_step * 1.02))
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.text(0.01, 0.01, "published: TD-MPC2 repository results (nicklashansen/tdmpc2)", fontsize=6, color="gray")
+    save_figure(fig, cmd.out)
+    print(f"wrote {cmd.out}")
+
+
+@dataclass
+class Fidelity(Analysis):
+    """Paper Fig. 8 / 10: open-loop latent and reward fidelity vs horizon H, from every step of held-out episodes."""
+
+    episodes: int = 3
+    """held-out episodes collected by the agent (planner in eval mode, evaluation seed; not the training buffer)"""
+    max_horizon: int = 30
+    """longest open-loop horizon H (agent steps)"""
+
+
+@torch.no_grad()
+def open_loop_fidelity(agent: tdmpc.TDMPC2, trajectory: dict, max_horizon: int, task: int | None) -> dict[str, np.ndarray]:
+    """From z = encode(obs_t) at every start t, roll the world model open-loop with the recorded actions; at each H,
+    compare z_hat_H with encode(obs_{t+H}) and r_hat (at z_hat_{H-1}, a_{t+H-1}) with the env reward r_{t+H-1}.
+    Returns (starts, H) arrays: cosine similarity, latent MSE, reward fidelity exp(-|r_hat - r|)."""
+    m, dev = agent.model, agent.device
+    obs, action, reward = (torch.as_tensor(trajectory[k], device=dev) for k in ("obs", "action", "reward"))
+    starts = torch.arange(len(action) - max_horizon + 1, device=dev)  # (N,)
+    task_obs, task_t = (None, None) if task is None else (torch.full((n,), task, device=dev) for n in (len(obs), len(starts)))
+    z_true = m.encode(obs, task_obs)  # (L+1, latent)
+    z, out = z_true[starts], {"cosine": [], "mse": [], "reward_fidelity": []}
+    for h in range(max_horizon):
+        a, target = action[starts + h], z_true[starts + h + 1]  # (N, A), (N, latent)
+        r_hat = tdmpc.two_hot_inv(m.reward_logits(z, a, task_t), *m.bins).squeeze(-1)  # (N,)
+        z = m.next(z, a, task_t)  # z_hat_{h+1}
+        out["cosine"].append(F.cosine_similarity(z, target, dim=-1))
+        out["mse"].append((z - target).pow(2).mean(-1))
+        out["reward_fidelity"].append(torch.exp(-(r_hat - reward[starts + h]).abs()))
+    return {k: torch.stack(v, 1).cpu().numpy() for k, v in out.items()}
+
+
+def run_fidelity(cmd: Fidelity) -> None:
+    require_positive(episodes=cmd.episodes, max_horizon=cmd.max_horizon)
+    out, loaded = load_all(cmd)
+    fig, axes = pyplot().subplots(1, 2, figsize=(10, 4))
+    rows, horizons = [], np.arange(1, cmd.max_horizon + 1)
+    for path, name, agent, config, task_envs in loaded:
+        if cmd.max_horizon >= task_envs[0].episode_length:
+            length = task_envs[0].episode_length
+            raise UsageError(f"--max-horizon {cmd.max_horizon} must be shorter than an episode ({length} agent steps)")
+        torch.manual_seed(cmd.seed)
+        trajectories = []
+        evaluate(agent, task_envs[0], cmd.episodes, task=task_index(config), record=trajectories)
+        parts = [open_loop_fidelity(agent, tr, cmd.max_horizon, task_index(config)) for tr in trajectories]
+        stats = {k: bootstrap_ci(np.concatenate([p[k] for p in parts])) for k in parts[0]}  # k -> (mean, lo, hi), each (H,)
+        for h in range(cmd.max_horizon):
+            row = {"model": name, "checkpoint": str(path), "H": h + 1, "starts": sum(len(p["mse"]) for p in parts)}
+            rows.append(row | {f"{k}{s}": float(v[h]) for k, vs in stats.items() for s, v in zip(("", "_lo", "_hi"), vs)})
+        for ax, k in zip(axes, ("cosine", "reward_fidelity")):
+            line, = ax.plot(horizons, stats[k][0], label=name)
+            ax.fill_between(horizons, stats[k][1], stats[k][2], color=line.get_color(), alpha=0.2)
+    for ax, ylabel in zip(axes, ("latent cosine similarity", "reward fidelity exp(-|r_hat - r|)")):
+        ax.set(xlabel="open-loop horizon H (agent steps)", ylabel=ylabel)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    note = f"mean and 95% bootstrap CI over the start points of {cmd.episodes} held-out episodes"
+    fig.text(0.01, 0.01, note, fontsize=6, color="gray")
+    save_figure(fig, out / "fidelity.png")
+    write_csv(out / "fidelity.csv", rows)
+    shown = [r for r in rows if r["H"] in {1, 5, 10, 20, 30, cmd.max_horizon}]
+    print_table(shown, ["model", "H", "cosine", "cosine_lo", "cosine_hi", "mse", "reward_fidelity", "reward_fidelity_lo"])
+    print(f"wrote {out / 'fidelity.png'}, {out / 'fidelity.csv'}")
+
+
+@dataclass
+class Gating(Analysis):
+    """Paper Fig. 9 and §III-C: gate weights and entropy under a push, recovery times, gate-contact mutual information."""
+
+    push_at: int = 200
+    """agent step at which the push starts"""
+    push_steps: int = 10
+    """agent steps the push lasts"""
+    force: tuple[float, float, float] = (60.0, 0.0, 0.0)
+    """world-frame force (N) on the root body; walker, cheetah and hopper are planar (x-z), so x is their only horizontal
+    ("lateral") axis: +x pushes forwards, -x backwards"""
+    window: int = 50
+    """agent steps before the push (and after it) over which the pre-push mean and band (and the 'after' mean) are taken"""
+    tolerance: float = 2.0
+    """recovery band half-width, in standard deviations of the pre-push window"""
+    settle: int = 10
+    """consecutive agent steps inside the band that count as recovered"""
+    bins: int = 4
+    """quantile bins of expert 1's gate weight for its MI with the contacts"""
+    permutations: int = 200
+    """shuffled-contact permutations of the MI baseline"""
+
+
+def run_gating(cmd: Gating) -> None:
+    require_positive(push_steps=cmd.push_steps, window=cmd.window, tolerance=cmd.tolerance, settle=cmd.settle, bins=cmd.bins,
+                     permutations=cmd.permutations)
+    if cmd.push_at < 2:
+        raise UsageError(f"--push-at must be at least 2 (got {cmd.push_at}): the band needs steps before the push")
+    out, loaded = load_all(cmd)
+    for path, name, *_ in (entry for entry in loaded if entry[3]["agent"]["dynamics"] == "mlp"):
+        print(f"{name} ({path}): mlp dynamics have no gate; skipped")
+    if not (loaded := [entry for entry in loaded if entry[3]["agent"]["dynamics"] != "mlp"]):
+        raise UsageError("only mlp checkpoints given: the gate exists only in prism and moe dynamics")
+    fig, axes = pyplot().subplots(3, len(loaded), figsize=(5 * len(loaded), 7), squeeze=False, sharex=True)
+    results, end = [], cmd.push_at + cmd.push_steps
+    for col, (path, name, agent, config, task_envs) in enumerate(loaded):
+        env, task, runs = task_envs[0], task_index(config), {}
+        if end + cmd.settle > env.episode_length:
+            raise UsageError(f"--push-at + --push-steps + --settle must fit in an episode ({env.episode_length} agent steps)")
+        for kind, push in (("unpushed", None), ("pushed", (cmd.push_at, cmd.push_steps, np.array(cmd.force)))):
+            torch.manual_seed(cmd.seed)  # same env seed and planner noise: the two episodes agree until the push
+            record = []
+            ret = evaluate(agent, make_eval_envs(config, cmd.seed)[0], 1, task=task, record=record, push=push)[0]
+            w = gate_weights(agent, record[0]["obs"], record[0]["action"], task)  # (L, K)
+            runs[kind] = {"return": ret, "w": w, "entropy": -(w * np.log(w + 1e-12)).sum(1), **record[0]}
+        p, u = runs["pushed"], runs["unpushed"]
+        dt = env._env.control_timestep() * env.action_repeat  # seconds per agent step (DMCEnv has no public accessor)
+        r = {"model": name, "checkpoint": str(path), "task": config_tasks(config)[0], "force_N": list(cmd.force),
+             "push_at": cmd.push_at, "push_steps": cmd.push_steps, "seconds_per_step": dt, "return_unpushed": u["return"],
+             "return_pushed": p["return"], "return_lost": u["return"] - p["return"]}
+        windows = {"before": slice(max(0, cmd.push_at - cmd.window), cmd.push_at), "during": slice(cmd.push_at, end),
+                   "after": slice(end, end + cmd.window)}
+        r |= {f"entropy_{k}": float(p["entropy"][window].mean()) for k, window in windows.items()}
+        for k in ("entropy", "reward"):
+            steps = recovery_steps(p[k], cmd.push_at, end, cmd.window, cmd.tolerance, cmd.settle)
+            r[f"{k}_recovery_steps"], r[f"{k}_recovery_s"] = steps, None if steps is None else steps * dt
+        contacts, r["contact_names"] = u["contacts"], env.contact_names  # MI on the unpushed episode: the undisturbed gait
+        if contacts.shape[1]:
+            pattern = (contacts * (1 << np.arange(contacts.shape[1]))).sum(1)  # (L,) contact vector as one integer
+            w1_bins = np.digitize(u["w"][:, 0], np.quantile(u["w"][:, 0], np.linspace(0, 1, cmd.bins + 1)[1:-1]))
+            r["mi_argmax"] = mi_test(u["w"].argmax(1), pattern, cmd.permutations, cmd.seed)
+            r["mi_w1_bins"] = mi_test(w1_bins, pattern, cmd.permutations, cmd.seed)
+        per_step = {kind: {k: run[k] for k in ("reward", "entropy", "w", "contacts")} for kind, run in runs.items()}
+        results.append(r | {"per_step": per_step})
+        ax_w, ax_h, ax_c = axes[:, col]
+        ax_w.stackplot(np.arange(len(p["w"])), p["w"].T, labels=[f"w{k + 1}" for k in range(p["w"].shape[1])])
+        ax_w.set(ylabel="gate weights w (pushed)", title=name, ylim=(0, 1))
+        ax_h.plot(p["entropy"], label="pushed")
+        ax_h.plot(u["entropy"], ls="--", lw=0.8, label="unpushed")
+        ax_h.set(ylabel="gate entropy H(w) (nats)")
+        names = env.contact_names
+        ax_c.imshow(p["contacts"].T, aspect="auto", cmap="Greys", extent=(0, len(p["w"]), len(names), 0))
+        ax_c.set(yticks=np.arange(len(names)) + 0.5, yticklabels=names, xlabel="agent step", ylabel="contacts (pushed)")
+        for ax in (ax_w, ax_h):
+            ax.legend(fontsize=6, loc="upper right")
+        for ax in (ax_w, ax_h, ax_c):
+            ax.axvspan(cmd.push_at, end, color="red", alpha=0.2)
+    fig.text(0.01, 0.005, f"shaded: push of {tuple(cmd.force)} N on the root body", fontsize=6, color="gray")
+    save_figure(fig, out / "gating.png")
+    (out / "gating.json").write_text(json.dumps(results, indent=1, default=lambda x: x.tolist()) + "\n")
+    for r in results:
+        r.update({f"{k}_{s}": r[k][s] for k in ("mi_argmax", "mi_w1_bins") if k in r for s in ("mi_bits", "shuffled_p95")})
+    print_table(results, ["model", "entropy_before", "entropy_during", "entropy_after", "return_lost", "entropy_recovery_s",
+                          "reward_recovery_s", "mi_argmax_mi_bits", "mi_argmax_shuffled_p95", "mi_w1_bins_mi_bits",
+                          "mi_w1_bins_shuffled_p95"])
+    print(f"wrote {out / 'gating.png'}, {out / 'gating.json'} (entropy in nats, MI in bits, recovery from the push end)")
+
+
+@dataclass
+class Tsne(Analysis):
+    """Paper Fig. 3: 2-D embedding of the dynamics gate weights of a multi-task checkpoint, coloured by task."""
+
+    episodes: int = 1
+    """episodes per task"""
+    points_per_task: int = 200
+    """gate-weight samples per task (evenly spaced steps) in the embedding"""
+
+
+def run_tsne(cmd: Tsne) -> None:
+    require_positive(episodes=cmd.episodes, points_per_task=cmd.points_per_task)
+    out, loaded = load_all(cmd)
+    for path, _, _, config, task_envs in loaded:
+        if len(task_envs) < 2 or config["agent"]["dynamics"] == "mlp":
+            raise UsageError(f"{path} is a single-task or mlp checkpoint: tsne needs the gates of a multi-task prism/moe run")
+    fig, axes = pyplot().subplots(1, len(loaded), figsize=(6 * len(loaded), 5), squeeze=False)
+    rows = []
+    for ax, (path, name, agent, config, task_envs) in zip(axes[0], loaded):
+        weights, tasks = [], config_tasks(config)
+        for i, env in enumerate(task_envs):
+            torch.manual_seed(cmd.seed)
+            record = []
+            evaluate(agent, env, cmd.episodes, task=i, record=record)
+            w = np.concatenate([gate_weights(agent, tr["obs"], tr["action"], i) for tr in record])  # (steps, K)
+            weights.append(w[np.linspace(0, len(w) - 1, min(cmd.points_per_task, len(w))).astype(int)])
+        points, method = embed_2d(np.concatenate(weights), cmd.seed)
+        index = np.repeat(np.arange(len(tasks)), [len(w) for w in weights])
+        colours = pyplot().get_cmap("tab20" if len(tasks) > 10 else "tab10")
+        for i, task in enumerate(tasks):
+            ax.scatter(*points[index == i].T, s=4, color=colours(i % colours.N), label=task)
+        ax.set(title=f"{name}\n{method}", xticks=[], yticks=[])
+        ax.legend(fontsize=5, markerscale=2, ncol=2)
+        rows += [{"model": name, "checkpoint": str(path), "task": tasks[i], "x": float(x), "y": float(y), "method": method}
+                 for i, (x, y) in zip(index, points)]
+    save_figure(fig, out / "tsne.png")
+    write_csv(out / "tsne.csv", rows)
+    print(f"embedding: {rows[0]['method']}; {len(rows)} points -> {out / 'tsne.png'}, {out / 'tsne.csv'}")
+
+
+@dataclass
+class Transfer(Analysis):
+    """Zero-shot transfer to shifted physics (stands in for the paper's Table I): source and target returns, drop, success."""
+
+    episodes: int = 5
+    """episodes per condition"""
+    friction_scale: list[float] = field(default_factory=lambda: [0.5, 2.0])
+    """friction multipliers, one target each"""
+    mass_scale: list[float] = field(default_factory=lambda: [1.2])
+    """mass (and inertia) multipliers, one target each"""
+    solref: tuple[float, float] | None = (0.05, 1.0)
+    """contact solref (timeconst dampratio) of one more target; DMC's is 0.02 1, a larger timeconst is softer"""
+    solimp: tuple[float, ...] | None = None
+    """contact solimp (dmin dmax width [midpoint power]) of one more target"""
+    success_frac: float = 0.8
+    """an episode succeeds if its return >= success_frac x the source mean return"""
+
+
+def run_transfer(cmd: Transfer) -> None:
+    require_positive(episodes=cmd.episodes, success_frac=cmd.success_frac, friction_scale=min(cmd.friction_scale, default=1),
+                     mass_scale=min(cmd.mass_scale, default=1))
+    if cmd.solimp is not None and len(cmd.solimp) not in (3, 5):
+        raise UsageError(f"--solimp needs 3 or 5 values (dmin dmax width [midpoint power]), got {len(cmd.solimp)}")
+    shifts = ([("source", {})] + [(f"friction x{f:g}", {"friction_scale": f}) for f in cmd.friction_scale]
+              + [(f"mass x{m:g}", {"mass_scale": m}) for m in cmd.mass_scale]
+              + [(f"{k} {' '.join(map(str, v))}", {k: v}) for k, v in (("solref", cmd.solref), ("solimp", cmd.solimp)) if v])
+    out, loaded = load_all(cmd)
+    rows = []
+    for path, name, agent, config, _ in loaded:
+        returns = {}
+        for shift, physics in shifts:
+            torch.manual_seed(cmd.seed)
+            env = make_eval_envs(config, cmd.seed, **physics)[0]
+            returns[shift] = np.array(evaluate(agent, env, cmd.episodes, task=task_index(config)))
+        source = returns["source"]
+        for shift, target in returns.items():
+            rows.append({"model": name, "checkpoint": str(path), "shift": shift, "episodes": cmd.episodes,
+                         "source_mean": float(source.mean()), "source_std": float(source.std()),
+                         "target_mean": float(target.mean()), "target_std": float(target.std()),
+                         "drop_pct": float(100 * (1 - target.mean() / source.mean())) if source.mean() else None,
+                         "success_pct": float(100 * (target >= cmd.success_frac * source.mean()).mean())})
+    fig, ax = pyplot().subplots(figsize=(max(6, 1.2 * len(shifts) * len(loaded)), 4))
+    width = 0.8 / len(loaded)
+    for j, (_, name, *_) in enumerate(loaded):
+        mine = [r for r in rows if r["model"] == name]
+        x = np.arange(len(shifts)) + (j - (len(loaded) - 1) / 2) * width
+        ax.bar(x, [r["target_mean"] for r in mine], width, yerr=[r["target_std"] for r in mine], label=name)
+        for xi, r in zip(x, mine):
+            ax.text(xi, r["target_mean"], f"{r['success_pct']:.0f}%", ha="center", va="bottom", fontsize=6)
+    ax.set(xticks=np.arange(len(shifts)), ylabel="episode return", title="zero-shot transfer (numbers: success rate)")
+    ax.set_xticklabels([s for s, _ in shifts], fontsize=7)
+    ax.legend(fontsize=7)
+    rule = f"success: episode return >= {cmd.success_frac:g} x the source mean return; {cmd.episodes} episodes per condition"
+    fig.text(0.01, 0.01, rule, fontsize=6, color="gray")
+    save_figure(fig, out / "transfer.png")
+    write_csv(out / "transfer.csv", rows)
+    print_table(rows, ["model", "shift", "source_mean", "target_mean", "target_std", "drop_pct", "success_pct"])
+    print(f"{rule} -> {out / 'transfer.png'}, {out / 'transfer.csv'}")
+
+
+@dataclass
+class Speed:
+    """Paper Table II and per-step costs: act() (plan) latency, plans/s, batched world-model steps/s, update and env-step
+    time and peak memory per model size and variant. Each variant runs in a fresh process, so its memory is its own."""
+
+    out: Path = Path("results/speed.csv")
+    """output CSV"""
+    sizes: list[int] = field(default_factory=lambda: [1, 5])
+    """model sizes"""
+    dynamics: list[str] = field(default_factory=lambda: ["mlp", "prism"])
+    """families (prism and moe once per --num-experts); a size's mlp is the baseline of rel_speed"""
+    num_experts: list[int] = field(default_factory=lambda: [2, 4, 6])
+    """K of the prism/moe variants"""
+    match_k: int = 4
+    """also time an mlp whose mlp_dim gives dynamics + reward the parameter count of PRISM K=match_k's (0: none); as
+    with train.py --mlp-dim, the policy and Q ensemble widen with it"""
+    mlp_dim: int | None = None
+    """override the preset's mlp width (experts get mlp_dim // 2, as in training)"""
+    num_samples: int = 512
+    """MPPI samples per plan, also the batch of the timed world-model rollout"""
+    iterations: int = 6
+    """MPPI iterations per plan"""
+    task: str = "walker-run"
+    """task whose observation and action sizes are used (and whose env is stepped)"""
+    repeats: int = 50
+    """timed calls of each kind (after warm-up)"""
+    threads: int = 0
+    """torch threads (0: default)"""
+    device: str = "auto"
+    """torch device"""
+    compile: bool = False
+    """torch.compile the rollout and update, as train.py --compile"""
+
+
+def median_seconds(fn, repeats: int, device: str, warmup: int = 0) -> float:
+    """Median wall time of fn() over `repeats` calls after `warmup` untimed ones (CUDA synchronised around each)."""
+    sync, times = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None), []
+    for i in range(warmup + repeats):
+        sync()
+        start = time.perf_counter()
+        fn()
+        sync()
+        times += [time.perf_counter() - start] if i >= warmup else []
+    return statistics.median(times)
+
+
+def speed_config(cmd: Speed, size: int, family: str, num_experts: int, mlp_dim: int | None) -> tdmpc.AgentConfig:
+    n = cmd.num_samples
+    return tdmpc.AgentConfig(dynamics=family, num_experts=num_experts, model_size=size, mlp_dim=mlp_dim, num_samples=n,
+                             iterations=cmd.iterations, num_pi_trajs=min(24, n // 4), num_elites=min(64, n // 4))
+
+
+def matched_mlp_dim(cfg: tdmpc.AgentConfig, obs_dim: int, action_dim: int) -> int:
+    """The mlp_dim at which mlp dynamics + reward have the parameter count nearest that of cfg's (PRISM) two nets."""
+    def count(config):
+        model = tdmpc.WorldModel(config, obs_dim, action_dim)
+        return prism.count_parameters(model.dynamics) + prism.count_parameters(model.reward)
+
+    target, mlp = count(cfg), lambda width: count(dataclasses.replace(cfg, dynamics="mlp", mlp_dim=width))
+    lo, hi = 1, 2
+    while mlp(hi) < target:  # the count grows with the width: double, then bisect
+        lo, hi = hi, 2 * hi
+    while hi - lo > 1:
+        lo, hi = (lo, (lo + hi) // 2) if mlp((lo + hi) // 2) >= target else ((lo + hi) // 2, hi)
+    return min((lo, hi), key=lambda width: abs(mlp(width) - target))
+
+
+def speed_row(cmd: Speed, size: int, name: str, family: str, num_experts: int, mlp_dim: int | None) -> dict:
+    """Time one variant (run in a fresh process): act(), a (num_samples x horizon) world-model rollout, update, env step."""
+    if cmd.threads:
+        torch.set_num_threads(cmd.threads)
+    device, env, rng = auto_device(cmd.device), envs.make_env(cmd.task, 0), np.random.default_rng(0)
+    cfg = speed_config(cmd, size, family, num_experts, mlp_dim)
+    buffer = tdmpc.ReplayBuffer(5000, env.obs_dim, env.action_dim, cfg.horizon, env.episode_length)
+    for _ in range(4):  # random episodes to sample updates from
+        actions, obs, rewards = rng.uniform(-1, 1, (env.episode_length, env.action_dim)).astype(np.float32), [env.reset()], []
+        for a in actions:
+            o, r, _, _ = env.step(a)
+            obs.append(o)
+            rewards.append(r)
+        buffer.add(np.stack(obs), actions, np.array(rewards, np.float32))
+    torch.manual_seed(0)
+    small = dataclasses.replace(cfg, model_size=1, mlp_dim=16, expert_dim=None, num_samples=8, num_pi_trajs=2, num_elites=2)
+    tdmpc.TDMPC2(small, env.obs_dim, env.action_dim, device=device).act(env.reset(), t0=True)  # torch's one-time set-up
+    rss0, cuda = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, device.startswith("cuda")  # ru_maxrss: KiB on Linux
+    if cuda:
+        torch.cuda.reset_peak_memory_stats()
+    agent = tdmpc.TDMPC2(cfg, env.obs_dim, env.action_dim, device=device)
+    m, obs = agent.model, env.reset()
+    if cmd.compile:
+        agent.value, agent.update = torch.compile(agent.value), torch.compile(agent.update)
+    z = m.encode(torch.as_tensor(obs, device=device)).expand(cfg.num_samples, -1)  # (N, latent)
+    actions = torch.rand(cfg.horizon, cfg.num_samples, env.action_dim, device=device) * 2 - 1  # (H, N, A)
+
+    @torch.no_grad()
+    def rollout():  # one world-model step = dynamics and reward at (z, a), as in the planner's value()
+        zt = z
+        for a in actions:
+            m.reward_logits(zt, a)
+            zt = m.next(zt, a)
+
+    plan_s = median_seconds(lambda: agent.act(obs, t0=False), cmd.repeats, device, warmup=5)  # warm-up: also compilation
+    rollout_s = median_seconds(rollout, cmd.repeats, device, warmup=5)
+    peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0
+    row = {"model_size": size, "model": name, "mlp_dim": cfg.mlp_dim or tdmpc.MODEL_SIZES[size][1],
+           "params": prism.count_parameters(m) - prism.count_parameters(m.target_qs),
+           "dyn_reward_params": prism.count_parameters(m.dynamics) + prism.count_parameters(m.reward),
+           "plan_s": plan_s, "plan_ms": plan_s * 1e3, "plans_per_s": 1 / plan_s,
+           "wm_steps_per_s": cfg.num_samples * cfg.horizon / rollout_s,
+           "param_mb": sum(t.numel() * t.element_size() for t in m.state_dict().values()) / 2**20,
+           "peak_mem_mb": torch.cuda.max_memory_allocated() / 2**20 if cuda else peak_kib / 1024}
+    row["update_s"] = median_seconds(lambda: agent.update(*buffer.sample(cfg.batch_size, device)[:3]), cmd.repeats, device, 5)
+    row["env_s"] = median_seconds(lambda: env.step(rng.uniform(-1, 1, env.action_dim)), cmd.repeats, device)
+    row["agent_step_s"] = plan_s + row["update_s"] + row["env_s"]
+    return row | {"device": device, "threads": torch.get_num_threads(), "compile": cmd.compile}
+
+
+def run_speed(cmd: Speed) -> None:
+    require_positive(repeats=cmd.repeats, num_samples=cmd.num_samples, iterations=cmd.iterations,
+                     num_experts=min(cmd.num_experts, default=1))
+    auto_device(cmd.device)
+    env, variants = envs.make_env(cmd.task, 0), []
+    for size in cmd.sizes:
+        for family in cmd.dynamics:
+            ks = [4] if family == "mlp" else cmd.num_experts
+            variants += [(size, family + (f" K={k}" if family != "mlp" else ""), family, k, cmd.mlp_dim) for k in ks]
+        if cmd.match_k:
+            width = matched_mlp_dim(speed_config(cmd, size, "prism", cmd.match_k, cmd.mlp_dim), env.obs_dim, env.action_dim)
+            variants.append((size, f"mlp matched to prism K={cmd.match_k}", "mlp", 4, width))
+    rows = []
+    spawn = multiprocessing.get_context("spawn")  # a fresh process per variant: its own peak memory, no shared caches
+    with concurrent.futures.ProcessPoolExecutor(1, mp_context=spawn, max_tasks_per_child=1) as pool:
+        for row in pool.map(speed_row, *zip(*[(cmd, *v) for v in variants])):
+            rows.append(row)
+            print(", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()), flush=True)
+    baseline = {r["model_size"]: r["plan_s"] for r in rows[::-1] if r["model"] == "mlp"}
+    for r in rows:
+        r["rel_speed"] = baseline[r["model_size"]] / r["plan_s"] if r["model_size"] in baseline else None
+    cmd.out.parent.mkdir(parents=True, exist_ok=True)
+    write_csv(cmd.out, rows)
+    print_table(rows, ["model_size", "model", "mlp_dim", "dyn_reward_params", "plan_ms", "plans_per_s", "wm_steps_per_s",
+                       "param_mb", "peak_mem_mb", "rel_speed"])
+    memory = "peak CUDA memory allocated" if rows[0]["device"].startswith("cuda") else "growth of the process's peak RSS"
+    print(f"peak_mem_mb: {memory} while building the agent and planning (param_mb: its weights and buffers); "
+          f"rel_speed: mlp plan time / this one -> {cmd.out}")
+
+
+class UsageError(Exception):
+    """A mistake on the command line: one line, exit code 2."""
+
+
+def auto_device(device: str) -> str:
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise UsageError(f"--device {device} asked for CUDA, which this machine lacks: use --device cpu")
+    return device
+
+
+COMMANDS = {"returns": (Returns, run_returns), "curves": (Curves, run_curves), "fidelity": (Fidelity, run_fidelity),
+            "gating": (Gating, run_gating), "tsne": (Tsne, run_tsne), "transfer": (Transfer, run_transfer),
+            "speed": (Speed, run_speed)}
+
+if __name__ == "__main__":
+    cmd = tyro.extras.subcommand_cli_from_dict({name: cls for name, (cls, _) in COMMANDS.items()})
+    try:
+        COMMANDS[{cls: name for name, (cls, _) in COMMANDS.items()}[type(cmd)]][1](cmd)
+    except (UsageError, tdmpc.CheckpointError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)

@@ -1,0 +1,225 @@
+"""PRISM: the gated orthogonal mixture of experts of the Prismatic World Model (paper §III-B, Algorithm 1).
+
+Implements, for a batch of inputs x = [z, a] (or [z, a, e_task]) and gate context c = x:
+
+    u_k = E_k(x)                                   K expert MLPs, run as one batched matmul per layer
+    v~_k = u_k - sum_{i<k} <v_i, u_k> v_i          Eq. 5: stabilised classical Gram-Schmidt over the K axis
+    v_k = v~_k / (||v~_k||_2 + eps)
+    w = softmax(G(c) / tau_t)                      gate, temperature tau_t on a schedule (a saved buffer)
+    m = sum_k w_k v_k                              the mixture, in R^h
+    y = W m + b                                    shared output head
+
+`Dynamics` wraps a head into TD-MPC2's latent transition: z' = SimNorm(log z + y), the residual of
+eq:prism_dynamics (z_{t+1} = z_t + sum_k w_k v_k) taken in log space so that the prediction stays on the
+simplices of SimNorm (see the README, "Implementation details"). Three families share one interface:
+`prism` (orthogonal MoE), `moe` (the same without Gram-Schmidt) and `mlp` (TD-MPC2's monolithic net).
+Only torch is needed: copy this file into another project as it is.
+
+    python -c "import torch, prism; b = prism.MoE(10, 3, num_experts=4, expert_dim=16); print(b(torch.randn(5, 10)).shape)"
+"""
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+FAMILIES = ("prism", "moe", "mlp")
+
+
+def mish(x: torch.Tensor) -> torch.Tensor:
+    """Mish, x * tanh(softplus(x)), in the closed form x * n / (n + 2) with n = e^x (e^x + 2): the same function to
+    float32 rounding, about 2.6x faster than torch's own kernel on a 2-core AVX2 CPU (Mish is a large share of a plan)."""
+    e = torch.exp(x.clamp(max=20.0))  # beyond 20, n / (n + 2) == 1 in float32
+    n = e * (e + 2)
+    return x * n / (n + 2)
+
+
+class Mish(nn.Module):
+    def forward(self, x):
+        return mish(x)
+
+
+class SimNorm(nn.Module):
+    """Simplicial normalisation (TD-MPC2): a softmax over consecutive groups of `simplex_dim` features."""
+
+    def __init__(self, simplex_dim: int = 8):
+        super().__init__()
+        self.simplex_dim = simplex_dim
+
+    def forward(self, x):
+        shape = x.shape
+        x = x.view(*shape[:-1], shape[-1] // self.simplex_dim, self.simplex_dim)  # (..., groups, simplex_dim)
+        return F.softmax(x, dim=-1).view(shape)
+
+
+class NormedLinear(nn.Sequential):
+    """Linear -> (Dropout) -> LayerNorm -> activation (Mish unless given), TD-MPC2's hidden layer."""
+
+    def __init__(self, in_dim: int, out_dim: int, act: nn.Module | None = None, dropout: float = 0.0):
+        layers = [nn.Linear(in_dim, out_dim)] + ([nn.Dropout(dropout)] if dropout else [])
+        super().__init__(*layers, nn.LayerNorm(out_dim), act if act is not None else Mish())
+
+
+def mlp(
+    in_dim: int, hidden_dims: list[int], out_dim: int, act: nn.Module | None = None, dropout: float = 0.0
+) -> nn.Sequential:
+    """TD-MPC2's MLP: NormedLinear hidden layers (dropout on the first only), then a Linear, or a NormedLinear with `act`."""
+    dims = [in_dim] + hidden_dims
+    layers = [NormedLinear(dims[i], dims[i + 1], dropout=dropout * (i == 0)) for i in range(len(dims) - 1)]
+    layers.append(NormedLinear(dims[-1], out_dim, act=act) if act is not None else nn.Linear(dims[-1], out_dim))
+    return nn.Sequential(*layers)
+
+
+class StackedLinear(nn.Module):
+    """K independent Linear layers (optionally -> LayerNorm -> Mish) held as one (K, in, out) weight.
+
+    forward(x) takes x of shape (N, in), shared by all K, or (K, N, in), and returns (K, N, out) from a
+    single batched matmul. `idx` selects a subset of the K members, `detach` uses the weights without
+    gradient (TD-MPC2's policy loss reads the Q ensemble this way). Used for the experts and the Q ensemble.
+    """
+
+    def __init__(self, num: int, in_dim: int, out_dim: int, normed: bool = True, dropout: float = 0.0):
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(num, in_dim, out_dim))
+        self.bias = nn.Parameter(torch.zeros(num, 1, out_dim))
+        nn.init.trunc_normal_(self.weight, std=0.02)
+        self.normed, self.dropout = normed, dropout
+        if normed:  # one LayerNorm affine per member
+            self.ln_weight = nn.Parameter(torch.ones(num, 1, out_dim))
+            self.ln_bias = nn.Parameter(torch.zeros(num, 1, out_dim))
+
+    def forward(self, x, idx: torch.Tensor | None = None, detach: bool = False):
+        params = [self.weight, self.bias] + ([self.ln_weight, self.ln_bias] if self.normed else [])
+        if idx is not None:
+            params = [p[idx] for p in params]
+        if detach:
+            params = [p.detach() for p in params]
+        weight, bias = params[0], params[1]
+        if x.dim() == 2:
+            x = x.expand(weight.shape[0], *x.shape)  # (K, N, in), a view
+        y = torch.baddbmm(bias, x, weight)  # (K, N, out)
+        if self.dropout and self.training:
+            y = F.dropout(y, self.dropout)
+        if self.normed:
+            y = mish(F.layer_norm(y, y.shape[-1:]) * params[2] + params[3])
+        return y
+
+
+def gram_schmidt(u: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
+    """Eq. 5: stabilised classical Gram-Schmidt of u (..., K, h) over the K axis; returns v (..., K, h).
+
+    v~_k = u_k - sum_{i<k} <v_i, u_k> v_i,  v_k = v~_k / (||v~_k||_2 + eps). Differentiable, and finite for zero
+    or collinear inputs: ||v_k|| = ||v~_k|| / (||v~_k|| + eps) <= 1, so a degenerate expert gives a short vector (zero for
+    u_k = 0) instead of a division by zero. Loops over K only.
+    """
+    vs = []
+    for k in range(u.shape[-2]):
+        u_k = u[..., k, :]  # (..., h)
+        if vs:
+            v_prev = torch.stack(vs, dim=-2)  # (..., k, h)
+            coeffs = torch.einsum("...ih,...h->...i", v_prev, u_k)  # <v_i, u_k>, (..., k)
+            u_k = u_k - torch.einsum("...i,...ih->...h", coeffs, v_prev)
+        vs.append(u_k / (torch.linalg.vector_norm(u_k, dim=-1, keepdim=True) + eps))
+    return torch.stack(vs, dim=-2)
+
+
+class MoE(nn.Module):
+    """The PRISM block: K experts, optional Gram-Schmidt, a softmax gate with temperature, a shared head.
+
+    forward(x) maps (..., in_dim) -> (..., out_dim); forward(x, diagnostics=True) also returns a dict of detached
+    per-call statistics (gate weights, gate entropy, orthogonality error, per-expert load). Nothing is kept
+    between calls except the temperature buffer `tau`, which the learner sets from its schedule.
+    """
+
+    def __init__(
+        self, in_dim: int, out_dim: int, num_experts: int, expert_dim: int, orthogonal: bool = True, eps: float = 1e-6
+    ):
+        super().__init__()
+        if not 1 <= num_experts <= expert_dim:
+            raise ValueError(
+                f"num_experts={num_experts} must be in [1, expert_dim={expert_dim}]: K orthonormal vectors need K <= h"
+            )
+        self.num_experts, self.orthogonal, self.eps = num_experts, orthogonal, eps
+        self.expert1 = StackedLinear(num_experts, in_dim, expert_dim)  # Linear -> LayerNorm -> Mish, per expert
+        self.expert2 = StackedLinear(num_experts, expert_dim, expert_dim)
+        self.gate = nn.Linear(in_dim, num_experts)
+        self.head = nn.Linear(expert_dim, out_dim)
+        self.register_buffer("tau", torch.ones(()))
+
+    def forward(self, x: torch.Tensor, diagnostics: bool = False):
+        lead = x.shape[:-1]
+        x = x.reshape(-1, x.shape[-1])  # (N, in)
+        u = self.expert2(self.expert1(x)).transpose(0, 1)  # (N, K, h)
+        v = gram_schmidt(u, self.eps) if self.orthogonal else u  # (N, K, h)
+        w = F.softmax(self.gate(x) / self.tau, dim=-1)  # (N, K)
+        m = torch.einsum("nk,nkh->nh", w, v)  # (N, h)
+        y = self.head(m).view(*lead, -1)
+        return (y, moe_diagnostics(w, v)) if diagnostics else y
+
+
+@torch.no_grad()
+def moe_diagnostics(w: torch.Tensor, v: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Gate weights w (N, K), mean gate entropy H(w) in nats, mean ||V V^T - I||_F, per-expert load (mean w, (K,))."""
+    eye = torch.eye(v.shape[-2], device=v.device)
+    gram = v @ v.transpose(-1, -2)  # (N, K, K)
+    return {
+        "w": w,
+        "entropy": -(w * torch.log(w + 1e-12)).sum(-1).mean(),
+        "ortho_error": torch.linalg.matrix_norm(gram - eye).mean(),
+        "load": w.mean(0),
+    }
+
+
+def make_head(
+    family: str, in_dim: int, out_dim: int, mlp_dim: int, num_experts: int, expert_dim: int, eps: float
+) -> nn.Module:
+    """The dynamics or reward network of one family: `mlp` is TD-MPC2's 2-hidden-layer MLP of width mlp_dim."""
+    if family == "mlp":
+        return mlp(in_dim, [mlp_dim, mlp_dim], out_dim)
+    if family in ("prism", "moe"):
+        return MoE(in_dim, out_dim, num_experts, expert_dim, orthogonal=family == "prism", eps=eps)
+    raise ValueError(f"unknown dynamics family {family!r}; choose one of {', '.join(FAMILIES)}")
+
+
+class Dynamics(nn.Module):
+    """Latent transition z' = f(z, x). MoE families: SimNorm(log z + head(x)) (eq:prism_dynamics, residual in log
+    space: a zero update returns z exactly). mlp: SimNorm(head(x)), TD-MPC2's own dynamics."""
+
+    def __init__(self, head: nn.Module, simplex_dim: int = 8):
+        super().__init__()
+        self.head, self.simnorm = head, SimNorm(simplex_dim)
+        self.residual = isinstance(head, MoE)
+        if not self.residual:  # TD-MPC2 ends its dynamics with LayerNorm before SimNorm
+            last = self.head[-1]
+            self.head[-1] = NormedLinear(last.in_features, last.out_features, act=nn.Identity())
+
+    def forward(self, z: torch.Tensor, x: torch.Tensor, diagnostics: bool = False):
+        delta, info = self.head(x, diagnostics=True) if diagnostics and self.residual else (self.head(x), {})
+        if self.residual:
+            delta = delta + torch.log(z.clamp_min(1e-6))
+        z_next = self.simnorm(delta)
+        return (z_next, info) if diagnostics else z_next
+
+
+def tau_schedule(update: int, tau_start: float, tau_end: float, decay_updates: int) -> float:
+    """Gate temperature after `update` gradient steps: linear from tau_start to tau_end over decay_updates, then flat."""
+    frac = min(max(update, 0) / max(decay_updates, 1), 1.0)
+    return tau_start + frac * (tau_end - tau_start)
+
+
+def count_parameters(module: nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def init_weights(module: nn.Module) -> None:
+    """TD-MPC2's init: trunc-normal(std 0.02) Linear weights, zero biases (StackedLinear inits itself the same way)."""
+    if isinstance(module, nn.Linear):
+        nn.init.trunc_normal_(module.weight, std=0.02)
+        if module.bias is not None:
+            nn.init.zeros_(module.bias)
+
+
+def zero_last_layer(module: nn.Module) -> None:
+    """Zero the output layer (TD-MPC2 does this for reward and Q, so both start at a prediction of 0)."""
+    last = module.head if isinstance(module, MoE) else module[-1]
+    nn.init.zeros_(last.weight)
+    nn.init.zeros_(last.bias)

@@ -1,0 +1,533 @@
+"""TD-MPC2 (Hansen et al., 2024) with a PRISM world model: networks, losses, update, MPPI planner, replay buffer.
+
+The algorithm is TD-MPC2's with its official defaults (see DESIGN.md); only the dynamics and reward networks
+change, to one of the families of prism.py (paper §IV: "replacing only monolithic dynamics and reward models").
+Multi-task support follows TD-MPC2: a learned task embedding fed to every component and per-task action masks.
+
+    python -c "import numpy, tdmpc; a = tdmpc.TDMPC2(tdmpc.AgentConfig(model_size=1), 5, 1); print(a.act(numpy.zeros(5), t0=True))"
+"""
+
+import copy
+import os
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+import prism
+
+# model size -> (encoder width, mlp width, latent dim, number of Qs), TD-MPC2's presets
+MODEL_SIZES = {1: (256, 384, 128, 2), 5: (256, 512, 512, 5), 19: (1024, 1024, 768, 5), 48: (1792, 1792, 768, 5)}
+
+
+@dataclass
+class AgentConfig:
+    """TD-MPC2 + PRISM hyperparameters (defaults: official TD-MPC2, PRISM K=4)."""
+
+    dynamics: str = "prism"
+    """world-model family for dynamics and reward: prism (orthogonal MoE), moe (no Gram-Schmidt), mlp (TD-MPC2)"""
+    num_experts: int = 4
+    """K, the number of experts (prism and moe only)"""
+    expert_dim: int | None = None
+    """expert width h (default mlp_dim // 2, which keeps PRISM K=4 near the MLP's parameter count)"""
+    gs_eps: float = 1e-6
+    """eps of the stabilised Gram-Schmidt, Eq. 5"""
+    tau_start: float = 1.0
+    """gate temperature at the first update"""
+    tau_end: float = 0.5
+    """gate temperature after --tau-decay-updates updates (linear schedule)"""
+    tau_decay_updates: int = 100_000
+    """number of gradient updates over which the gate temperature anneals"""
+    model_size: int = 5
+    """TD-MPC2 model-size preset: 1, 5, 19 or 48 (million parameters, roughly)"""
+    mlp_dim: int | None = None
+    """override the preset's mlp width (e.g. a capacity-matched mlp baseline)"""
+    enc_dim: int | None = None
+    """override the preset's encoder width"""
+    latent_dim: int | None = None
+    """override the preset's latent size (a multiple of --simnorm-dim)"""
+    horizon: int = 3
+    """planning and training horizon H"""
+    batch_size: int = 256
+    """update batch size (sub-trajectories of horizon+1 observations)"""
+    lr: float = 3e-4
+    """learning rate (the encoder uses 0.3x)"""
+    num_samples: int = 512
+    """MPPI samples per iteration"""
+    num_elites: int = 64
+    """MPPI elites"""
+    num_pi_trajs: int = 24
+    """MPPI trajectories proposed by the policy prior"""
+    iterations: int = 6
+    """MPPI iterations (+2 when the action dimension is 20 or more)"""
+    temperature: float = 0.5
+    """MPPI temperature"""
+    min_std: float = 0.05
+    """MPPI minimum std"""
+    max_std: float = 2.0
+    """MPPI maximum (initial) std"""
+    rho: float = 0.5
+    """temporal weight of the losses over the horizon"""
+    consistency_coef: float = 20.0
+    reward_coef: float = 0.1
+    value_coef: float = 0.1
+    entropy_coef: float = 1e-4
+    grad_clip: float = 20.0
+    polyak: float = 0.01
+    """target-Q Polyak coefficient"""
+    num_bins: int = 101
+    """two-hot bins for reward and value regression (symlog space)"""
+    vmin: float = -10.0
+    vmax: float = 10.0
+    simnorm_dim: int = 8
+    task_dim: int = 96
+    """task embedding size in multi-task training (64 for mt30 at sizes 5-48)"""
+    dropout: float = 0.01
+    """dropout on the first Q layer"""
+
+
+def symlog(x):
+    return torch.sign(x) * torch.log1p(torch.abs(x))
+
+
+def symexp(x):
+    return torch.sign(x) * (torch.exp(torch.abs(x)) - 1)
+
+
+def two_hot(x: torch.Tensor, vmin: float, vmax: float, num_bins: int) -> torch.Tensor:
+    """Scalars x (..., 1) -> soft two-hot targets (..., num_bins) over symlog space in [vmin, vmax]."""
+    bin_size = (vmax - vmin) / (num_bins - 1)
+    pos = (symlog(x).clamp(vmin, vmax) - vmin) / bin_size  # (..., 1), in [0, num_bins - 1]
+    lower = pos.floor().clamp(max=num_bins - 2)
+    offset = pos - lower
+    target = torch.zeros(*x.shape[:-1], num_bins, device=x.device, dtype=x.dtype)
+    target.scatter_(-1, lower.long(), 1 - offset)
+    return target.scatter_add_(-1, lower.long() + 1, offset)
+
+
+def two_hot_inv(logits: torch.Tensor, vmin: float, vmax: float, num_bins: int) -> torch.Tensor:
+    """Logits (..., num_bins) -> expected scalar (..., 1), the inverse of two_hot on its support."""
+    bins = torch.linspace(vmin, vmax, num_bins, device=logits.device, dtype=logits.dtype)
+    return symexp((F.softmax(logits, dim=-1) * bins).sum(-1, keepdim=True))
+
+
+def soft_ce(logits, target, vmin, vmax, num_bins):
+    """Cross-entropy between predicted logits (..., num_bins) and the two-hot encoding of target (..., 1)."""
+    return -(two_hot(target, vmin, vmax, num_bins) * F.log_softmax(logits, dim=-1)).sum(-1, keepdim=True)
+
+
+class RunningScale(nn.Module):
+    """Running 5-95 percentile range of Q (floor 1, Polyak tau 0.01), which normalises the policy loss."""
+
+    def __init__(self, tau: float = 0.01):
+        super().__init__()
+        self.tau = tau
+        self.register_buffer("value", torch.ones(()))
+
+    @torch.no_grad()
+    def update(self, q):
+        lo, hi = torch.quantile(q.detach().float().flatten(), torch.tensor([0.05, 0.95], device=q.device))
+        self.value.lerp_(hi - lo, self.tau).clamp_(min=1.0)
+
+
+class WorldModel(nn.Module):
+    """Encoder, dynamics, reward (one prism.py family), tanh-Gaussian policy prior, Q ensemble and target Qs."""
+
+    def __init__(self, cfg: AgentConfig, obs_dim: int, action_dim: int, num_tasks: int = 1, action_masks=None):
+        super().__init__()
+        enc_dim, mlp_dim, latent_dim, num_q = MODEL_SIZES[cfg.model_size]
+        enc_dim, mlp_dim, latent_dim = cfg.enc_dim or enc_dim, cfg.mlp_dim or mlp_dim, cfg.latent_dim or latent_dim
+        expert_dim = cfg.expert_dim or mlp_dim // 2
+        self.latent_dim, self.action_dim, self.num_q = latent_dim, action_dim, num_q
+        self.multitask = num_tasks > 1
+        task_dim = cfg.task_dim if self.multitask else 0
+        if self.multitask:
+            self.task_emb = nn.Embedding(num_tasks, task_dim, max_norm=1.0)
+        masks = (
+            torch.ones(num_tasks, action_dim) if action_masks is None else torch.as_tensor(action_masks, dtype=torch.float32)
+        )
+        self.register_buffer("action_masks", masks)  # (num_tasks, action_dim)
+        self.bins = (cfg.vmin, cfg.vmax, cfg.num_bins)
+        self.log_std_min, self.log_std_max = -10.0, 2.0
+
+        self.encoder = prism.mlp(obs_dim + task_dim, [enc_dim], latent_dim, act=prism.SimNorm(cfg.simnorm_dim))
+        xa_dim = latent_dim + action_dim + task_dim
+        head = prism.make_head(cfg.dynamics, xa_dim, latent_dim, mlp_dim, cfg.num_experts, expert_dim, cfg.gs_eps)
+        self.dynamics = prism.Dynamics(head, cfg.simnorm_dim)
+        self.reward = prism.make_head(cfg.dynamics, xa_dim, cfg.num_bins, mlp_dim, cfg.num_experts, expert_dim, cfg.gs_eps)
+        self.pi = prism.mlp(latent_dim + task_dim, [mlp_dim, mlp_dim], 2 * action_dim)
+        self.qs = nn.ModuleList(  # the Q ensemble as stacked weights: num_q members in each layer
+            [
+                prism.StackedLinear(num_q, xa_dim, mlp_dim, dropout=cfg.dropout),
+                prism.StackedLinear(num_q, mlp_dim, mlp_dim),
+                prism.StackedLinear(num_q, mlp_dim, cfg.num_bins, normed=False),
+            ]
+        )
+        self.apply(prism.init_weights)
+        prism.zero_last_layer(self.reward)
+        nn.init.zeros_(self.qs[-1].weight)
+        self.target_qs = copy.deepcopy(self.qs).requires_grad_(False)
+
+    def moe_blocks(self) -> list[prism.MoE]:
+        return [m for m in (self.dynamics.head, self.reward) if isinstance(m, prism.MoE)]
+
+    def with_task(self, x, task):
+        """Append the task embedding e_task (multi-task only); task is a (N,) long tensor broadcast over x's leading dims."""
+        if not self.multitask:
+            return x
+        e = self.task_emb(task)  # (N, task_dim)
+        return torch.cat([x, e.expand(*x.shape[:-1], e.shape[-1])], dim=-1)
+
+    def encode(self, obs, task=None):
+        return self.encoder(self.with_task(obs, task))
+
+    def next(self, z, a, task=None, diagnostics=False):
+        return self.dynamics(z, self.with_task(torch.cat([z, a], -1), task), diagnostics=diagnostics)
+
+    def reward_logits(self, z, a, task=None):
+        return self.reward(self.with_task(torch.cat([z, a], -1), task))
+
+    def policy(self, z, task=None):
+        """Tanh-Gaussian prior: returns (action, mean action, entropy estimate -log pi(a|z)), masked per task."""
+        mean, log_std = self.pi(self.with_task(z, task)).chunk(2, dim=-1)
+        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (torch.tanh(log_std) + 1)
+        eps = torch.randn_like(mean)
+        if self.multitask:
+            mask = self.action_masks[task].expand_as(mean)
+            mean, log_std, eps = mean * mask, log_std * mask, eps * mask
+        else:
+            mask = torch.ones_like(mean)
+        action = mean + eps * log_std.exp()
+        log_prob = ((-0.5 * eps.pow(2) - log_std - 0.5 * np.log(2 * np.pi)) * mask).sum(-1, keepdim=True)
+        mean, action = torch.tanh(mean), torch.tanh(action)
+        log_prob = log_prob - (torch.log(F.relu(1 - action.pow(2)) + 1e-6) * mask).sum(-1, keepdim=True)
+        return action, mean, -log_prob
+
+    def q(self, z, a, task=None, kind="all", target=False, detach=False):
+        """Q ensemble. kind='all': logits (num_q, ..., num_bins); 'min' / 'avg': of 2 random members, as a scalar (..., 1)."""
+        x = self.with_task(torch.cat([z, a], -1), task)
+        lead = x.shape[:-1]
+        x = x.reshape(-1, x.shape[-1])
+        idx = None if kind == "all" else torch.randperm(self.num_q, device=x.device)[:2]
+        for layer in self.target_qs if target else self.qs:
+            x = layer(x, idx=idx, detach=detach)
+        logits = x.view(x.shape[0], *lead, -1)  # (members, ..., num_bins)
+        if kind == "all":
+            return logits
+        q1, q2 = two_hot_inv(logits, *self.bins).unbind(0)
+        return torch.min(q1, q2) if kind == "min" else (q1 + q2) / 2
+
+
+class TDMPC2:
+    """TD-MPC2 agent: act() plans with MPPI in latent space, update() trains the world model and the policy prior."""
+
+    def __init__(
+        self,
+        cfg: AgentConfig,
+        obs_dim: int,
+        action_dim: int,
+        num_tasks: int = 1,
+        action_masks=None,
+        episode_lengths=(500,),
+        device: str = "cpu",
+    ):
+        self.cfg, self.device = cfg, torch.device(device)
+        self.model = (
+            WorldModel(cfg, obs_dim, action_dim, num_tasks, action_masks).to(self.device).eval()
+        )  # train() only in update
+        self.action_dim = action_dim
+        self.iterations = cfg.iterations + 2 * (action_dim >= 20)
+        m = self.model
+        self.optim = torch.optim.Adam(
+            [
+                {"params": m.encoder.parameters(), "lr": cfg.lr * 0.3},
+                {"params": [p for n, p in m.named_parameters() if not n.startswith(("encoder.", "pi.", "target_qs."))]},
+            ],
+            lr=cfg.lr,
+        )
+        self.pi_optim = torch.optim.Adam(m.pi.parameters(), lr=cfg.lr, eps=1e-5)
+        self.scale = RunningScale().to(self.device)
+        # discount from episode length L (agent steps): clip((L/5 - 1) / (L/5), 0.95, 0.995), one per task
+        lengths = torch.as_tensor(episode_lengths, dtype=torch.float32)
+        self.discounts = ((lengths / 5 - 1) / (lengths / 5)).clamp(0.95, 0.995).to(self.device)  # (num_tasks,)
+        self.num_updates = 0
+        self.prev_mean = torch.zeros(cfg.horizon, action_dim, device=self.device)
+        self.set_tau()
+
+    def set_tau(self) -> float:
+        tau = prism.tau_schedule(self.num_updates, self.cfg.tau_start, self.cfg.tau_end, self.cfg.tau_decay_updates)
+        for block in self.model.moe_blocks():
+            block.tau.fill_(tau)
+        return tau
+
+    # ---------------------------------------------------------------- planning
+    @torch.no_grad()
+    def act(self, obs: np.ndarray, t0: bool, eval_mode: bool = False, task: int | None = None) -> np.ndarray:
+        """Plan from one observation; t0 marks the first step of an episode (no warm start)."""
+        obs = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
+        task_t = None if task is None else torch.tensor([task], device=self.device)
+        return self.plan(obs, task_t, t0, eval_mode).cpu().numpy()
+
+    def value(self, z, actions, task):
+        """Estimated return of action sequences (H, N, A) from latents z (N, L): sum gamma^t r_t + gamma^H Q(z_H, pi(z_H))."""
+        discount = self.discounts[0 if task is None else task]
+        ret, gamma = 0.0, 1.0
+        for t in range(self.cfg.horizon):
+            r = two_hot_inv(self.model.reward_logits(z, actions[t], task), *self.model.bins)
+            z = self.model.next(z, actions[t], task)
+            ret, gamma = ret + gamma * r, gamma * discount
+        action, _, _ = self.model.policy(z, task)
+        return ret + gamma * self.model.q(z, action, task, kind="avg")  # (N, 1)
+
+    @torch.no_grad()
+    def plan(self, obs, task, t0: bool, eval_mode: bool):
+        """MPPI (TD-MPC2's): policy-prior trajectories plus Gaussian samples, refined around the elites."""
+        cfg, H, A = self.cfg, self.cfg.horizon, self.action_dim
+        mask = torch.ones(A, device=self.device) if task is None else self.model.action_masks[task[0]]
+        z0 = self.model.encode(obs, task)  # (1, L)
+        # trajectories from the policy prior, fixed over the iterations
+        z = z0.expand(cfg.num_pi_trajs, -1)
+        pi_actions = torch.empty(H, cfg.num_pi_trajs, A, device=self.device)
+        for t in range(H):
+            pi_actions[t] = self.model.policy(z, task)[0]
+            if t < H - 1:
+                z = self.model.next(z, pi_actions[t], task)
+        z = z0.expand(cfg.num_samples, -1)
+        mean = torch.zeros(H, A, device=self.device)
+        std = torch.full((H, A), cfg.max_std, device=self.device)
+        if not t0:
+            mean[:-1] = self.prev_mean[1:]  # warm start: shift last step's plan
+        actions = torch.empty(H, cfg.num_samples, A, device=self.device)
+        actions[:, : cfg.num_pi_trajs] = pi_actions
+        for _ in range(self.iterations):
+            noise = torch.randn(H, cfg.num_samples - cfg.num_pi_trajs, A, device=self.device)
+            actions[:, cfg.num_pi_trajs :] = (mean.unsqueeze(1) + std.unsqueeze(1) * noise).clamp(-1, 1) * mask
+            value = self.value(z, actions, task).nan_to_num(0).squeeze(1)  # (N,)
+            elite_value, elite_idx = torch.topk(value, cfg.num_elites)
+            elite_actions = actions[:, elite_idx]  # (H, E, A)
+            score = torch.softmax(cfg.temperature * elite_value, dim=0)  # (E,) = exp(T (v - max)) / sum
+            mean = torch.einsum("e,hea->ha", score, elite_actions)
+            std = torch.einsum("e,hea->ha", score, (elite_actions - mean.unsqueeze(1)) ** 2).sqrt()
+            std = std.clamp(cfg.min_std, cfg.max_std) * mask
+            mean = mean * mask
+        choice = torch.multinomial(score, 1)  # one elite, with probability = its score (TD-MPC2's Gumbel draw)
+        action = elite_actions[0, choice[0]]
+        if not eval_mode:
+            action = action + std[0] * torch.randn(A, device=self.device)
+        self.prev_mean.copy_(mean)
+        return action.clamp(-1, 1) * mask
+
+    # ---------------------------------------------------------------- learning
+    def td_target(self, next_z, reward, task):
+        """r + gamma * min of 2 random target Qs at (z', a' ~ pi(z')), shapes (H, B, 1)."""
+        action, _, _ = self.model.policy(next_z, task)
+        discount = self.discounts[0] if task is None else self.discounts[task].unsqueeze(-1)
+        return reward + discount * self.model.q(next_z, action, task, kind="min", target=True)
+
+    def update(self, obs, action, reward, task=None) -> dict[str, torch.Tensor]:
+        """One gradient step on (obs (H+1, B, O), action (H, B, A), reward (H, B, 1), task (B,) or None).
+
+        Returns detached scalar tensors (no host sync here; the caller decides when to read them)."""
+        cfg, m, H = self.cfg, self.model, self.cfg.horizon
+        tau = m.moe_blocks()[0].tau.clone() if m.moe_blocks() else torch.ones(())  # schedule(num_updates), set below
+        with torch.no_grad():
+            next_z = m.encode(obs[1:], task)  # (H, B, L), consistency targets from the online encoder
+            td_target = self.td_target(next_z, reward, task)
+        m.train()
+        rho = cfg.rho ** torch.arange(H, device=self.device, dtype=torch.float32)  # (H,)
+        z = m.encode(obs[0], task)
+        zs, consistency, infos = [z], 0.0, []
+        for t in range(H):
+            z, info = m.next(z, action[t], task, diagnostics=True)
+            consistency = consistency + rho[t] * F.mse_loss(z, next_z[t])
+            zs.append(z)
+            infos.append(info)
+        zs = torch.stack(zs)  # (H+1, B, L)
+        reward_loss = soft_ce(m.reward_logits(zs[:-1], action, task), reward, *m.bins).mean(dim=(1, 2))  # (H,)
+        q_logits = m.q(zs[:-1], action, task)  # (num_q, H, B, bins)
+        value_loss = soft_ce(q_logits, td_target.unsqueeze(0).expand(m.num_q, -1, -1, -1), *m.bins).mean(dim=(0, 2, 3))
+        consistency = consistency / H
+        reward_loss, value_loss = (rho * reward_loss).mean(), (rho * value_loss).mean()
+        loss = cfg.consistency_coef * consistency + cfg.reward_coef * reward_loss + cfg.value_coef * value_loss
+        self.optim.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = nn.utils.clip_grad_norm_([p for g in self.optim.param_groups for p in g["params"]], cfg.grad_clip)
+        self.optim.step()
+
+        pi_loss, pi_entropy = self.update_pi(zs.detach(), task)
+        with torch.no_grad():
+            for p_target, p in zip(m.target_qs.parameters(), m.qs.parameters()):
+                p_target.lerp_(p, cfg.polyak)
+        m.eval()
+        self.num_updates += 1
+        self.set_tau()  # planning between updates, and a resumed run, see the same temperature
+        out = {
+            "consistency_loss": consistency.detach(),
+            "reward_loss": reward_loss.detach(),
+            "value_loss": value_loss.detach(),
+            "pi_loss": pi_loss,
+            "pi_entropy": pi_entropy,
+            "grad_norm": grad_norm.detach(),
+            "q_scale": self.scale.value.clone(),
+            "tau": tau,
+        }
+        if infos and infos[0]:
+            out["gate_entropy"] = torch.stack([i["entropy"] for i in infos]).mean()
+            out["ortho_error"] = torch.stack([i["ortho_error"] for i in infos]).mean()
+            out["expert_load_max"] = torch.stack([i["load"] for i in infos]).mean(0).max()
+        return out
+
+    def update_pi(self, zs, task):
+        """Policy prior: maximise rho-weighted Q/scale + entropy; Q parameters are detached, the Q gradient wrt a is not."""
+        action, _, entropy = self.model.policy(zs, task)  # (H+1, B, A), (H+1, B, 1)
+        q = self.model.q(zs, action, task, kind="avg", detach=True)  # (H+1, B, 1)
+        self.scale.update(q[0])
+        rho = self.cfg.rho ** torch.arange(len(q), device=self.device, dtype=torch.float32)
+        loss = (-(self.cfg.entropy_coef * entropy + q / self.scale.value).mean(dim=(1, 2)) * rho).mean()
+        self.pi_optim.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(self.model.pi.parameters(), self.cfg.grad_clip)
+        self.pi_optim.step()
+        return loss.detach(), entropy.detach().mean()
+
+    # ---------------------------------------------------------------- checkpoints
+    def state_dict(self) -> dict:
+        return {
+            "model": self.model.state_dict(),
+            "optim": self.optim.state_dict(),
+            "pi_optim": self.pi_optim.state_dict(),
+            "scale": self.scale.state_dict(),
+            "num_updates": self.num_updates,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.model.load_state_dict(state["model"])
+        self.optim.load_state_dict(state["optim"])
+        self.pi_optim.load_state_dict(state["pi_optim"])
+        self.scale.load_state_dict(state["scale"])
+        self.num_updates = int(state["num_updates"])
+        self.set_tau()
+
+
+class ReplayBuffer:
+    """Preallocated episode storage; samples sub-trajectories of horizon+1 observations within one episode.
+
+    Episodes are added whole (obs (L+1, O), action (L, A), reward (L,)) into contiguous rows; row i holds obs_i and
+    the action taken / reward received from it. Memory is fixed by `capacity` (agent steps) at construction.
+    """
+
+    def __init__(self, capacity: int, obs_dim: int, action_dim: int, horizon: int, max_episode_length: int, seed: int = 0):
+        rows = capacity + capacity // max(max_episode_length, 1) + 1  # one extra obs row per episode
+        self.obs = np.zeros((rows, obs_dim), np.float32)
+        self.action = np.zeros((rows, action_dim), np.float32)
+        self.reward = np.zeros(rows, np.float32)
+        self.task = np.zeros(rows, np.int64)
+        self.starts = np.zeros(rows, np.int64)  # valid slice starts
+        self.horizon, self.num_rows, self.num_starts, self.num_steps, self.num_episodes = horizon, 0, 0, 0, 0
+        self.rng = np.random.default_rng(seed)
+
+    @property
+    def nbytes(self) -> int:
+        return sum(a.nbytes for a in (self.obs, self.action, self.reward, self.task, self.starts))
+
+    def add(self, obs: np.ndarray, action: np.ndarray, reward: np.ndarray, task: int = 0) -> None:
+        length = len(action)
+        if self.num_rows + length + 1 > len(self.obs):
+            raise RuntimeError(f"replay buffer full ({self.num_steps} steps): raise --buffer-size")
+        r = slice(self.num_rows, self.num_rows + length + 1)
+        self.obs[r], self.task[r] = obs, task
+        self.action[self.num_rows : self.num_rows + length], self.reward[self.num_rows : self.num_rows + length] = (
+            action,
+            reward,
+        )
+        new_starts = np.arange(self.num_rows, self.num_rows + length + 1 - self.horizon)
+        self.starts[self.num_starts : self.num_starts + len(new_starts)] = new_starts
+        self.num_rows += length + 1
+        self.num_starts += len(new_starts)
+        self.num_steps += length
+        self.num_episodes += 1
+
+    def sample(self, batch_size: int, device) -> tuple[torch.Tensor, ...]:
+        """Returns obs (H+1, B, O), action (H, B, A), reward (H, B, 1), task (B,) as tensors on device."""
+        start = self.starts[self.rng.integers(0, self.num_starts, batch_size)]
+        rows = start[None, :] + np.arange(self.horizon + 1)[:, None]  # (H+1, B)
+        obs, action, reward = self.obs[rows], self.action[rows[:-1]], self.reward[rows[:-1], None]
+        return tuple(torch.from_numpy(x).to(device, non_blocking=True) for x in (obs, action, reward, self.task[start]))
+
+    def state_dict(self) -> dict:
+        n = self.num_rows
+        return {
+            "obs": torch.from_numpy(self.obs[:n].copy()),
+            "action": torch.from_numpy(self.action[:n].copy()),
+            "reward": torch.from_numpy(self.reward[:n].copy()),
+            "task": torch.from_numpy(self.task[:n].copy()),
+            "starts": torch.from_numpy(self.starts[: self.num_starts].copy()),
+            "counts": [self.num_rows, self.num_starts, self.num_steps, self.num_episodes],
+            "rng": self.rng.bit_generator.state,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        n, s = state["counts"][0], state["counts"][1]
+        if n > len(self.obs):
+            raise ValueError(
+                f"checkpoint buffer holds {n} rows but this run's buffer has room for {len(self.obs)}: raise --buffer-size"
+            )
+        self.obs[:n], self.action[:n], self.reward[:n] = state["obs"].numpy(), state["action"].numpy(), state["reward"].numpy()
+        self.task[:n], self.starts[:s] = state["task"].numpy(), state["starts"].numpy()
+        self.num_rows, self.num_starts, self.num_steps, self.num_episodes = state["counts"]
+        self.rng.bit_generator.state = state["rng"]
+
+
+# -------------------------------------------------------------------- checkpoints
+CHECKPOINT_VERSION = 1
+
+
+class CheckpointError(Exception):
+    """A checkpoint that cannot be used: missing, corrupted, from another version or another configuration."""
+
+
+def save_checkpoint(state: dict, path: Path) -> None:
+    """Atomic save: write a temporary file, fsync, rename over the old one. A kill at any moment leaves a valid file."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        torch.save({"version": CHECKPOINT_VERSION, **state}, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)  # make the rename itself durable
+    finally:
+        os.close(dir_fd)
+
+
+def load_checkpoint(path: Path, config: dict | None = None, keys=("agent",)) -> dict:
+    """Load with weights_only=True (tensors and plain data only: a checkpoint cannot run code). If `config` is given,
+    the checkpoint's own config must agree with it on every field of AgentConfig and on the task."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncated zip, not a torch file, unpickling refused: all mean "not a usable checkpoint"
+        raise CheckpointError(
+            f"{path} is not a readable checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:120]})"
+        ) from None
+    if not isinstance(state, dict) or "version" not in state or any(k not in state for k in keys):
+        raise CheckpointError(f"{path} is not a PRISM-WM checkpoint (written by train.py)")
+    if state["version"] != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{path} has checkpoint version {state['version']}, this code reads {CHECKPOINT_VERSION}")
+    if config is not None:
+        saved = state.get("config", {})
+        for name in ["task"] + [f.name for f in dataclasses.fields(AgentConfig)]:
+            a, b = saved.get("agent", {}).get(name, saved.get(name)), config.get("agent", {}).get(name, config.get(name))
+            if a != b:
+                raise CheckpointError(
+                    f"{path} was trained with {name}={a!r}, not {b!r}: use the run's own config or a new run"
+                )
+    return state

@@ -1,0 +1,669 @@
+"""Unit tests against independent references, CLI errors, checkpoints, and tiny end-to-end runs."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+import envs
+import prism
+import tdmpc
+
+ROOT = Path(__file__).resolve().parent
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+# a model small enough that a 2-episode run takes seconds on one core
+TINY = [
+    "--model-size",
+    "1",
+    "--mlp-dim",
+    "32",
+    "--expert-dim",
+    "16",
+    "--enc-dim",
+    "32",
+    "--latent-dim",
+    "16",
+    "--num-samples",
+    "16",
+    "--iterations",
+    "1",
+    "--num-elites",
+    "4",
+    "--num-pi-trajs",
+    "2",
+    "--batch-size",
+    "16",
+    "--threads",
+    "1",
+    "--eval-episodes",
+    "1",
+]
+
+
+def run(script, *args, check=True, timeout=300):
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / script), *map(str, args)],
+        capture_output=True,
+        text=True,
+        env=ENV,
+        timeout=timeout,
+        cwd=ROOT,
+    )
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{script} {args} failed ({proc.returncode}):\n{proc.stdout[-2000:]}\n{proc.stderr[-3000:]}")
+    return proc
+
+
+def tiny_agent(dynamics="prism", obs_dim=5, action_dim=2, **kw):
+    small = dict(
+        model_size=1,
+        mlp_dim=32,
+        expert_dim=16,
+        enc_dim=32,
+        latent_dim=16,
+        num_samples=32,
+        num_elites=4,
+        num_pi_trajs=4,
+        iterations=2,
+        batch_size=8,
+    )
+    cfg = tdmpc.AgentConfig(dynamics=dynamics, **{**small, **kw})
+    return tdmpc.TDMPC2(cfg, obs_dim, action_dim)
+
+
+def filled_buffer(obs_dim=5, action_dim=2, horizon=3, episodes=3, length=20, seed=0):
+    rng = np.random.default_rng(seed)
+    buffer = tdmpc.ReplayBuffer(episodes * length, obs_dim, action_dim, horizon, length, seed=seed)
+    for e in range(episodes):
+        obs = rng.normal(size=(length + 1, obs_dim)).astype(np.float32)
+        obs[:, 0] = e  # episode id in the first feature, to check slices
+        obs[:, 1] = np.arange(length + 1)
+        buffer.add(obs, rng.uniform(-1, 1, (length, action_dim)).astype(np.float32), rng.random(length).astype(np.float32))
+    return buffer
+
+
+# -------------------------------------------------------------------- prism.py
+@pytest.mark.parametrize("K,h", [(1, 5), (3, 8), (4, 4), (6, 32)])
+def test_gram_schmidt_matches_qr_up_to_sign(K, h):
+    u = torch.randn(7, K, h, dtype=torch.float64)
+    v = prism.gram_schmidt(u, eps=0.0)
+    q, r = torch.linalg.qr(u.transpose(-1, -2))  # columns of q: orthonormal basis in the same order
+    q = q.transpose(-1, -2) * torch.sign(torch.diagonal(r, dim1=-2, dim2=-1)).unsqueeze(-1)
+    torch.testing.assert_close(v, q, rtol=1e-8, atol=1e-8)
+    torch.testing.assert_close(v @ v.transpose(-1, -2), torch.eye(K, dtype=torch.float64).expand(7, K, K), rtol=0, atol=1e-10)
+
+
+def test_gram_schmidt_is_finite_for_degenerate_inputs():
+    u = torch.zeros(2, 3, 4, requires_grad=True)
+    collinear = torch.randn(1, 4).expand(3, 4).clone().requires_grad_(True)
+    for x in (u, collinear):
+        v = prism.gram_schmidt(x, eps=1e-6)
+        assert torch.isfinite(v).all()
+        v.sum().backward()
+        assert torch.isfinite(x.grad).all()
+    v = prism.gram_schmidt(collinear.detach(), eps=1e-6)
+    assert torch.allclose(v[0].norm(), torch.tensor(1.0), atol=1e-5) and (v.norm(dim=-1) <= 1 + 1e-5).all()
+    assert prism.gram_schmidt(torch.zeros(3, 4)).abs().max() == 0  # zero experts give zero vectors, not NaN
+
+
+def test_batched_experts_match_a_loop():
+    torch.manual_seed(0)
+    K, d_in, h, d_out = 4, 10, 12, 7
+    block = prism.MoE(d_in, d_out, K, h)
+    with torch.no_grad():  # non-trivial LayerNorm affines and gate so the check covers them
+        for p in block.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+        block.tau.fill_(0.7)
+    x = torch.randn(9, d_in)
+    us = []
+    for k in range(K):  # the reference: each expert as plain nn layers, one at a time
+        lin1, lin2 = torch.nn.Linear(d_in, h), torch.nn.Linear(h, h)
+        ln1, ln2 = torch.nn.LayerNorm(h), torch.nn.LayerNorm(h)
+        with torch.no_grad():
+            lin1.weight.copy_(block.expert1.weight[k].T), lin1.bias.copy_(block.expert1.bias[k, 0])
+            lin2.weight.copy_(block.expert2.weight[k].T), lin2.bias.copy_(block.expert2.bias[k, 0])
+            ln1.weight.copy_(block.expert1.ln_weight[k, 0]), ln1.bias.copy_(block.expert1.ln_bias[k, 0])
+            ln2.weight.copy_(block.expert2.ln_weight[k, 0]), ln2.bias.copy_(block.expert2.ln_bias[k, 0])
+        us.append(F.mish(ln2(lin2(F.mish(ln1(lin1(x)))))))
+    u = torch.stack(us, 1)  # (N, K, h)
+    v = torch.stack([torch.zeros(0)] * 0 + [u[:, 0] / (u[:, 0].norm(dim=-1, keepdim=True) + 1e-6)], 1)
+    for k in range(1, K):  # plain Eq. 5, one vector at a time
+        r = u[:, k] - ((v * u[:, k : k + 1]).sum(-1, keepdim=True) * v).sum(1)
+        v = torch.cat([v, (r / (r.norm(dim=-1, keepdim=True) + 1e-6)).unsqueeze(1)], 1)
+    w = torch.softmax(block.gate(x) / 0.7, -1)
+    expected = block.head((w.unsqueeze(-1) * v).sum(1))
+    y, info = block(x, diagnostics=True)
+    torch.testing.assert_close(y, expected, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(info["w"], w)
+    assert info["ortho_error"] < 1e-4 and abs(float(info["load"].sum()) - 1) < 1e-5
+    assert 0 <= info["entropy"] <= np.log(K) + 1e-6
+    vanilla = prism.MoE(d_in, d_out, K, h, orthogonal=False)
+    vanilla.load_state_dict(block.state_dict())
+    torch.testing.assert_close(vanilla(x), block.head((w.unsqueeze(-1) * u).sum(1)), rtol=1e-4, atol=1e-5)
+
+
+def test_mish_matches_torch():
+    x = torch.linspace(-30, 30, 10001, dtype=torch.float64, requires_grad=True)
+    torch.testing.assert_close(prism.mish(x), F.mish(x), rtol=1e-6, atol=1e-7)
+    (g1,) = torch.autograd.grad(prism.mish(x).sum(), x)
+    (g2,) = torch.autograd.grad(F.mish(x).sum(), x)
+    torch.testing.assert_close(g1, g2, rtol=1e-5, atol=1e-6)
+
+
+def test_moe_rejects_more_experts_than_width():
+    with pytest.raises(ValueError, match="K <= h"):
+        prism.MoE(8, 4, num_experts=9, expert_dim=8)
+
+
+def test_dynamics_residual_is_identity_for_a_zero_update():
+    head = prism.MoE(16 + 2, 16, 4, 8)
+    torch.nn.init.zeros_(head.head.weight), torch.nn.init.zeros_(head.head.bias)
+    dyn = prism.Dynamics(head, simplex_dim=8)
+    z = prism.SimNorm(8)(torch.randn(5, 16) * 3)
+    torch.testing.assert_close(dyn(z, torch.randn(5, 18)), z, rtol=1e-5, atol=1e-6)
+    mlp_dyn = prism.Dynamics(prism.make_head("mlp", 18, 16, 32, 4, 8, 1e-6))
+    out = mlp_dyn(z, torch.randn(5, 18))
+    torch.testing.assert_close(out.view(5, 2, 8).sum(-1), torch.ones(5, 2))
+
+
+def test_tau_schedule():
+    assert prism.tau_schedule(0, 1.0, 0.5, 100) == 1.0
+    assert prism.tau_schedule(50, 1.0, 0.5, 100) == 0.75
+    assert prism.tau_schedule(10**6, 1.0, 0.5, 100) == 0.5
+
+
+# -------------------------------------------------------------------- tdmpc.py
+def test_two_hot_round_trip():
+    x = torch.cat([torch.linspace(-2000, 2000, 1001), torch.tensor([0.0, 1e-3, -7.5])]).unsqueeze(-1)
+    target = tdmpc.two_hot(x, -10, 10, 101)
+    assert torch.allclose(target.sum(-1), torch.ones(len(x))) and (target >= 0).all() and ((target > 0).sum(-1) <= 2).all()
+    torch.testing.assert_close(tdmpc.two_hot_inv(torch.log(target), -10, 10, 101), x, rtol=1e-4, atol=1e-4)
+    big = tdmpc.two_hot(torch.tensor([[1e9]]), -10, 10, 101)
+    assert big[0, -1] == 1  # clipped to the top bin
+
+
+def test_soft_ce_is_minimised_by_the_target():
+    x = torch.tensor([[3.3]])
+    target = tdmpc.two_hot(x, -10, 10, 101)
+    good = tdmpc.soft_ce(torch.log(target + 1e-9), x, -10, 10, 101)
+    bad = tdmpc.soft_ce(torch.zeros(1, 101), x, -10, 10, 101)
+    assert good < bad
+
+
+def test_q_ensemble_members_are_independent_mlps():
+    agent = tiny_agent()
+    m = agent.model
+    with torch.no_grad():
+        for p in m.qs.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    z, a = torch.randn(6, 16), torch.randn(6, 2)
+    logits = m.q(z, a)  # (num_q, 6, bins)
+    for i in range(m.num_q):
+        x = torch.cat([z, a], -1)
+        for layer in m.qs:
+            x = F.linear(x, layer.weight[i].T, layer.bias[i, 0])
+            if layer.normed:
+                x = F.mish(F.layer_norm(x, x.shape[-1:], layer.ln_weight[i, 0], layer.ln_bias[i, 0]))
+        torch.testing.assert_close(logits[i], x, rtol=1e-4, atol=1e-5)
+
+
+def test_policy_receives_q_gradient_and_q_does_not_move():
+    torch.manual_seed(0)
+    agent = tiny_agent()
+    with torch.no_grad():
+        for p in agent.model.qs.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    zs = prism.SimNorm(8)(torch.randn(4, 8, 16))
+    q_before = [p.clone() for p in agent.model.qs.parameters()]
+    action, _, _ = agent.model.policy(zs)
+    q = agent.model.q(zs, action, kind="avg", detach=True)
+    grads = torch.autograd.grad(q.sum(), list(agent.model.pi.parameters()))
+    assert sum(g.abs().sum() for g in grads) > 0  # the Q gradient reaches the policy
+    agent.update_pi(zs, None)
+    assert all(torch.equal(a, b) for a, b in zip(q_before, agent.model.qs.parameters()))
+    assert all(p.grad is None for p in agent.model.qs.parameters())
+
+
+@pytest.mark.parametrize("dynamics", prism.FAMILIES)
+def test_update_and_plan(dynamics):
+    torch.manual_seed(0)
+    agent, buffer = tiny_agent(dynamics), filled_buffer()
+    enc_before = agent.model.encoder[0][0].weight.clone()
+    for _ in range(3):
+        out = agent.update(*buffer.sample(8, "cpu")[:3])
+    assert all(torch.isfinite(v).all() for v in out.values())
+    assert ("gate_entropy" in out) == (dynamics != "mlp")
+    assert not torch.equal(enc_before, agent.model.encoder[0][0].weight)
+    a = agent.act(np.zeros(5, np.float32), t0=True)
+    assert a.shape == (2,) and np.all(np.abs(a) <= 1)
+    a2 = agent.act(np.zeros(5, np.float32), t0=False, eval_mode=True)
+    assert np.all(np.abs(a2) <= 1)
+
+
+def test_planner_prefers_rewarded_actions():
+    """With a world model whose reward is +a[0], MPPI must pick a[0] near +1."""
+    torch.manual_seed(0)
+    agent = tiny_agent("mlp", num_pi_trajs=0)
+    agent.model.reward_logits = lambda z, a, task=None: torch.log(tdmpc.two_hot(a[..., :1], -10, 10, 101) + 1e-9)
+    agent.model.q = lambda z, a, task=None, kind="avg", **kw: torch.zeros(*z.shape[:-1], 1)
+    actions = np.stack([agent.act(np.zeros(5, np.float32), t0=True, eval_mode=True) for _ in range(5)])
+    assert actions[:, 0].mean() > 0.8
+
+
+def test_replay_buffer_slices_stay_within_episodes():
+    buffer = filled_buffer(horizon=3, episodes=4, length=10)
+    obs, action, reward, task = buffer.sample(500, "cpu")
+    assert obs.shape == (4, 500, 5) and action.shape == (3, 500, 2) and reward.shape == (3, 500, 1)
+    assert (obs[:, :, 0] == obs[:1, :, 0]).all()  # same episode id along each slice
+    assert (obs[1:, :, 1] - obs[:-1, :, 1] == 1).all()  # consecutive steps
+    assert buffer.num_starts == 4 * (10 + 1 - 3) and buffer.num_steps == 40
+    copy = tdmpc.ReplayBuffer(40, 5, 2, 3, 10)
+    copy.load_state_dict(buffer.state_dict())
+    for a, b in zip(copy.sample(64, "cpu"), buffer.sample(64, "cpu")):
+        assert torch.equal(a, b)
+
+
+def test_checkpoint_round_trip(tmp_path):
+    torch.manual_seed(0)
+    agent, buffer = tiny_agent(), filled_buffer()
+    for _ in range(2):
+        agent.update(*buffer.sample(8, "cpu")[:3])
+    path = tmp_path / "checkpoint.pt"
+    tdmpc.save_checkpoint({"config": {"task": "x", "agent": {}}, "agent": agent.state_dict()}, path)
+    state = torch.load(path, weights_only=True)  # plain tensors and data only
+    other = tiny_agent()
+    other.load_state_dict(state["agent"])
+    z = prism.SimNorm(8)(torch.randn(3, 16))
+    a = torch.rand(3, 2)
+    torch.testing.assert_close(other.model.next(z, a), agent.model.next(z, a))
+    assert other.num_updates == 2 and other.optim.state_dict()["state"].keys() == agent.optim.state_dict()["state"].keys()
+    for bad in (b"not a checkpoint", path.read_bytes()[:1000]):
+        (tmp_path / "bad.pt").write_bytes(bad)
+        with pytest.raises(tdmpc.CheckpointError, match="not a readable checkpoint"):
+            tdmpc.load_checkpoint(tmp_path / "bad.pt")
+    torch.save({"weights": torch.zeros(1)}, tmp_path / "other.pt")
+    with pytest.raises(tdmpc.CheckpointError, match="not a PRISM-WM checkpoint"):
+        tdmpc.load_checkpoint(tmp_path / "other.pt")
+
+
+# -------------------------------------------------------------------- train.py / eval.py as a user runs them
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["--task", "walker-rn"], "did you mean: walker-run"),
+        (["--num-experts", "0"], "--num-experts 0 must be between 1"),
+        (["--num-experts", "300", "--model-size", "1"], "expert width 192"),
+        (["--horizon", "0"], "--horizon must be positive"),
+        (["--gs-eps", "0"], "--gs-eps must be positive"),
+        (["--dynamics", "transformer"], "--dynamics"),
+        (["--resume", "/nonexistent/run"], "no config.json and checkpoint.pt"),
+        (["--run-dir", "/proc/forbidden"], "cannot write to run directory"),
+    ],
+)
+def test_train_cli_errors(args, message):
+    proc = run("train.py", *args, check=False)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert message in proc.stderr and (len(lines) == 1 or "usage" in proc.stderr.lower()), proc.stderr
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """A 2-episode PRISM run (1 random episode, then learning), shared by the tests below."""
+    run_dir = tmp_path_factory.mktemp("run") / "cartpole"
+    run(
+        "train.py",
+        "--task",
+        "cartpole-swingup",
+        "--steps",
+        2000,
+        "--seed-steps",
+        1000,
+        "--eval-freq",
+        1000,
+        "--checkpoint-freq",
+        1000,
+        "--run-dir",
+        run_dir,
+        *TINY,
+    )
+    return run_dir
+
+
+def test_train_outputs(tiny_run):
+    config = json.loads((tiny_run / "config.json").read_text())
+    assert config["task"] == "cartpole-swingup" and config["agent"]["num_experts"] == 4
+    evals = (tiny_run / "eval.csv").read_text().splitlines()
+    assert evals[0] == "step,reward,seed" and [ln.split(",")[0] for ln in evals[1:]] == ["0", "1000", "2000"]
+    rows = (tiny_run / "train.csv").read_text().splitlines()
+    header = rows[0].split(",")
+    last = dict(zip(header, rows[-1].split(",")))
+    assert last["step"] == "2000" and float(last["gate_entropy"]) > 0 and 0 < float(last["tau"]) <= 1
+    state = torch.load(tiny_run / "checkpoint.pt", weights_only=True)
+    assert state["step"] == 1000 and state["buffer"]["counts"][2] == 1000
+
+
+def test_resume_refuses_another_config(tiny_run):
+    proc = run("train.py", "--resume", tiny_run, "--dynamics", "mlp", check=False)
+    assert proc.returncode == 2 and "--dynamics prism" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_resume_continues_the_run(tiny_run, tmp_path):
+    import shutil
+
+    run_dir = tmp_path / "cont"
+    shutil.copytree(tiny_run, run_dir)
+    proc = run("train.py", "--resume", run_dir, "--steps", 3000)
+    assert "resumed at env step 2000" in proc.stdout
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    assert state["step"] == 1500 and state["buffer"]["counts"][2] == 1500 and state["agent"]["num_updates"] == 1500
+    steps = [ln.split(",")[0] for ln in (run_dir / "eval.csv").read_text().splitlines()[1:]]
+    assert steps == ["0", "1000", "2000", "3000"]
+
+
+def test_kill_and_resume_matches_uninterrupted(tmp_path):
+    """kill -9 in the middle of episode 3, resume: same buffer and step count as an uninterrupted run, same curve."""
+    common = [
+        "--task",
+        "cartpole-swingup",
+        "--steps",
+        3000,
+        "--seed-steps",
+        1000,
+        "--eval-freq",
+        1000,
+        "--checkpoint-freq",
+        1000,
+        "--log-freq",
+        1000,
+        *TINY,
+    ]
+    run("train.py", *common, "--run-dir", tmp_path / "full")
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "train.py"), *map(str, common), "--run-dir", str(killed)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=ENV,
+        cwd=ROOT,
+    )
+    for line in proc.stdout:  # kill once episode 2 has been checkpointed and episode 3 is under way
+        if "train step     2000" in line:
+            time.sleep(1.0)
+            proc.send_signal(signal.SIGKILL)
+            break
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    run("train.py", "--resume", killed)
+    full = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=True)
+    resumed = torch.load(killed / "checkpoint.pt", weights_only=True)
+    assert resumed["step"] == full["step"] == 1500
+    assert resumed["buffer"]["counts"] == full["buffer"]["counts"]
+    assert torch.equal(resumed["buffer"]["obs"], full["buffer"]["obs"])  # identical data: RNG states came back too
+    assert (killed / "eval.csv").read_text() == (tmp_path / "full" / "eval.csv").read_text()
+
+
+def test_eval_returns_and_video(tiny_run, tmp_path):
+    out = tmp_path / "returns.json"
+    run(
+        "eval.py",
+        "returns",
+        "--checkpoint",
+        tiny_run / "checkpoint.pt",
+        "--episodes",
+        1,
+        "--video",
+        tmp_path / "ep.mp4",
+        "--out",
+        out,
+    )
+    result = json.loads(out.read_text())
+    assert result["episodes"] == 1 and len(result["returns"]) == 1 and 0 <= result["mean"] <= 1000
+    assert (tmp_path / "ep.mp4").stat().st_size > 1000
+
+
+def test_eval_errors(tmp_path):
+    proc = run("eval.py", "returns", "--checkpoint", tmp_path / "missing.pt", check=False)
+    assert proc.returncode == 2 and "no such checkpoint" in proc.stderr
+    (tmp_path / "junk.pt").write_text("junk")
+    proc = run("eval.py", "returns", "--checkpoint", tmp_path / "junk.pt", check=False)
+    assert proc.returncode == 2 and "not a readable checkpoint" in proc.stderr
+
+
+def test_curves_plot(tiny_run, tmp_path):
+    run("eval.py", "curves", "--runs", tiny_run, "--out", tmp_path / "c.png")
+    assert (tmp_path / "c.png").stat().st_size > 5000
+
+
+# -------------------------------------------------------------------- envs.py
+def _reward_at(env, qpos=None, qvel=None, **named_qpos):
+    """The task's reward for a state set by hand (the whole qpos/qvel, then named joints)."""
+    physics = env.physics
+    with physics.reset_context():
+        if qpos is not None:
+            physics.data.qpos[:] = qpos
+        physics.data.qvel[:] = 0 if qvel is None else qvel
+        for joint, value in named_qpos.items():
+            physics.named.data.qpos[joint] = value
+    return env._env.task.get_reward(physics)
+
+
+def _qvel(env, **named):
+    qvel = np.zeros(env.physics.model.nv)
+    for joint, value in named.items():
+        qvel[env.physics.model.name2id(joint, "joint")] = value  # all joints here have one dof, in joint order
+    return qvel
+
+
+def test_task_tables():
+    assert len(envs.MT30) == 30 and set(envs.MT30) <= set(envs.TASKS)
+    assert len(set(envs.TASKS)) == len(envs.TASKS)
+    assert {"cup-catch", "finger-turn-easy", "reacher-hard", "pointmass-easy", "walker-run"} <= set(envs.TASKS)
+    for tasks in envs.TASK_SETS.values():
+        assert set(tasks) <= set(envs.TASKS)
+
+
+@pytest.mark.parametrize("task", envs.TASKS)
+def test_every_task_builds_and_steps(task):
+    env = envs.make_env(task, seed=0)
+    obs = env.reset()
+    assert obs.shape == (env.obs_dim,) and obs.dtype == np.float32 and np.isfinite(obs).all()
+    assert env.episode_length == 500 and env.action_repeat == 2
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        obs, reward, done, info = env.step(rng.uniform(-1, 1, env.action_dim).astype(np.float32))
+        assert obs.shape == (env.obs_dim,) and obs.dtype == np.float32 and np.isfinite(obs).all()
+        assert isinstance(reward, float) and 0.0 <= reward <= env.action_repeat
+        assert done is False and info == {}
+    contacts = env.contacts()
+    assert contacts.dtype == bool and contacts.shape == (len(env.contact_names),)
+
+
+def test_seeding_is_reproducible():
+    first, second, other = (envs.make_env("walker-walk-backwards", seed).reset() for seed in (3, 3, 4))
+    np.testing.assert_array_equal(first, second)
+    assert not np.array_equal(first, other)
+
+
+def test_done_at_time_limit():
+    env = envs.make_env("cartpole-balance", seed=0, action_repeat=4)
+    env.reset()
+    dones = [env.step(np.zeros(1, np.float32))[2] for _ in range(env.episode_length)]
+    assert env.episode_length == 250 and dones[-1] and not any(dones[:-1])
+    assert env._env._step_count == 1000  # the DMC time limit ended on the same env step
+
+
+def test_action_checks():
+    env = envs.make_env("walker-walk", seed=0)
+    env.reset()
+    with pytest.raises(AssertionError):
+        env.step(np.zeros(5, np.float32))
+    env.step(np.full(6, 7.0, np.float32))  # out-of-range actions are clipped, not rejected
+    np.testing.assert_array_equal(env.physics.data.ctrl, 1.0)
+
+
+def test_check_task_message():
+    with pytest.raises(ValueError, match=r'unknown task "walker-rn"; did you mean: .*walker-run.*\(see envs.TASKS\)'):
+        envs.check_task("walker-rn")
+    with pytest.raises(ValueError, match=r'^unknown task "zzz" \(see envs.TASKS\)$'):
+        envs.make_env("zzz", seed=0)
+    envs.check_task("cheetah-jump")
+
+
+@pytest.mark.parametrize(
+    "task, stock, speed",
+    [
+        ("walker-run-backwards", "walker-run", 8),
+        ("walker-walk-backwards", "walker-walk", 1),
+        ("hopper-hop-backwards", "hopper-hop", 2),
+    ],
+)
+def test_backwards_tasks_reward_backwards_motion(task, stock, speed):
+    custom, parent = envs.make_env(task, 0), envs.make_env(stock, 0)
+    for env in (custom, parent):
+        env.reset()
+    back, front = _qvel(custom, rootx=-speed), _qvel(custom, rootx=speed)
+    upright = np.zeros(custom.physics.model.nq)
+    assert _reward_at(custom, upright, back) > 0.9 and _reward_at(parent, upright, back) < 0.5
+    assert _reward_at(parent, upright, front) > 0.9 and _reward_at(custom, upright, front) < 0.5
+
+
+def test_cheetah_custom_rewards():
+    run, backwards, front, back, jump = (
+        envs.make_env(t, 0)
+        for t in ("cheetah-run", "cheetah-run-backwards", "cheetah-run-front", "cheetah-run-back", "cheetah-jump")
+    )
+    for env in (run, backwards, front, back, jump):
+        env.reset()
+    zeros = np.zeros(run.physics.model.nq)
+    assert _reward_at(backwards, zeros, _qvel(run, rootx=-10)) == pytest.approx(1.0)
+    assert _reward_at(run, zeros, _qvel(run, rootx=-10)) == 0.0
+    assert _reward_at(backwards, zeros, _qvel(run, rootx=10)) == 0.0
+    # Nose down (rooty > 0) lifts the back foot: balancing on the front foot. Nose up lifts the front foot.
+    fast = _qvel(run, rootx=6)
+    assert _reward_at(front, zeros, fast, rooty=0.4) > 0.9 and _reward_at(front, zeros, fast, rooty=-0.4) < 0.2
+    assert _reward_at(back, zeros, fast, rooty=-0.4) > 0.9 and _reward_at(back, zeros, fast, rooty=0.4) < 0.2
+    assert (
+        _reward_at(run, zeros, fast, rooty=0.4)
+        == pytest.approx(_reward_at(run, zeros, fast, rooty=-0.4))
+        == pytest.approx(0.6)
+    )
+    assert _reward_at(front, zeros, fast) < 0.2 and _reward_at(back, zeros, fast) < 0.2  # running on both feet
+    assert _reward_at(front, zeros, fast, rootz=0.5) < 0.2  # jumping with both feet up is not balancing on one
+    # Jump: torso 1.2 m up and level; standing (0.7 m) and rearing (torso vertical) get nothing.
+    assert _reward_at(jump, zeros, rootz=0.5) == pytest.approx(1.0)
+    assert _reward_at(jump, zeros) < 0.3 and _reward_at(jump, zeros, rootz=0.5, rooty=-np.pi / 2) < 1e-9
+    assert _reward_at(run, zeros, rootz=0.5) == 0.0
+
+
+def test_pendulum_spin_reward():
+    spin, swingup = envs.make_env("pendulum-spin", 0), envs.make_env("pendulum-swingup", 0)
+    for env in (spin, swingup):
+        env.reset()
+    assert _reward_at(spin, [0.0], [0.0]) == 0.0 and _reward_at(swingup, [0.0], [0.0]) == 1.0  # still upright
+    assert _reward_at(spin, [np.pi], [-8.0]) == 1.0 and _reward_at(swingup, [np.pi], [-8.0]) == 0.0  # spinning, at the bottom
+
+
+def test_cup_spin_reward():
+    spin, catch = envs.make_env("cup-spin", 0), envs.make_env("cup-catch", 0)
+    for env in (spin, catch):
+        env.reset()
+    # Ball level with the string anchor (z 0.492), 0.25 m to the side, moving up at 3 m/s: 12 rad/s about the anchor.
+    orbit_qpos, orbit_qvel = [0, 0, 0.25, 0.292], [0, 0, 0, 3.0]
+    assert _reward_at(spin, orbit_qpos, orbit_qvel) == 1.0 and _reward_at(catch, orbit_qpos, orbit_qvel) == 0.0
+    in_cup = [0, 0, 0, 0.35]  # ball at z 0.55, inside the cup
+    assert _reward_at(catch, in_cup) == 1.0 and _reward_at(spin, in_cup, [0, 0, 3.0, 0]) < 0.1
+
+
+def test_three_link_reacher():
+    env = envs.make_env("reacher-three-hard", 0)
+    env.reset()
+    physics = env.physics
+    assert env.action_dim == 3 and physics.model.njnt == 3 and env.obs_dim == 8
+    with physics.reset_context():
+        physics.data.qpos[:] = 0
+    np.testing.assert_allclose(physics.named.data.geom_xpos["finger", :2], [0.24, 0], atol=1e-9)  # stock reach
+    assert physics.named.model.geom_size["target", 0] == 0.015
+    with physics.reset_context():
+        physics.named.model.geom_pos["target", :2] = physics.named.data.geom_xpos["finger", :2]
+    assert env._env.task.get_reward(physics) == 1.0
+    # The third motor moves the tip: with the other two motors off, the finger still travels.
+    start = physics.named.data.geom_xpos["finger", :2].copy()
+    for _ in range(10):
+        env.step(np.array([0, 0, 1], np.float32))
+    assert np.linalg.norm(physics.named.data.geom_xpos["finger", :2] - start) > 0.01
+
+
+def test_walker_feet_touch_the_floor():
+    env = envs.make_env("walker-stand", 0)
+    env.reset()
+    assert env.contact_names == ["left_foot", "right_foot"]
+    seen = np.zeros(2, bool)
+    for _ in range(100):  # with no torque the walker falls/lands on the floor
+        env.step(np.zeros(6, np.float32))
+        seen |= env.contacts()
+    assert seen.all()
+    with env.physics.reset_context():
+        env.physics.named.data.qpos["rootz"] = 1.0  # lifted 1 m: nothing touches
+    assert not env.contacts().any()
+
+
+def test_push_changes_the_torso_trajectory():
+    pushed, free = envs.make_env("walker-walk", 1), envs.make_env("walker-walk", 1)
+    for env in (pushed, free):
+        env.reset()
+    pushed.push(np.array([100.0, 0, 0]))
+    for _ in range(10):
+        pushed.step(np.zeros(6, np.float32))
+        free.step(np.zeros(6, np.float32))
+    assert pushed.physics.named.data.xpos["torso", "x"] > free.physics.named.data.xpos["torso", "x"] + 0.05
+    pushed.push(np.zeros(3))
+    assert not pushed.physics.data.xfrc_applied.any()
+    pushed.push(np.array([0, 0, 5.0]), body="left_foot")
+    assert pushed.physics.named.data.xfrc_applied["left_foot", 2] == 5.0
+    pushed.reset()
+    assert not pushed.physics.data.xfrc_applied.any()
+
+
+def test_physics_shifts():
+    stock = envs.make_env("cheetah-run", 0).physics.model
+    shifted = envs.make_env(
+        "cheetah-run", 0, friction_scale=0.5, mass_scale=2.0, solref=(0.05, 1.0), solimp=(0.8, 0.9, 0.01)
+    ).physics.model
+    np.testing.assert_allclose(shifted.geom_friction, 0.5 * stock.geom_friction)
+    np.testing.assert_allclose(shifted.body_mass, 2 * stock.body_mass)
+    np.testing.assert_allclose(shifted.body_subtreemass, 2 * stock.body_subtreemass)
+    np.testing.assert_allclose(shifted.geom_solref, np.tile([0.05, 1.0], (stock.ngeom, 1)))
+    np.testing.assert_allclose(shifted.geom_solimp[:, :3], np.tile([0.8, 0.9, 0.01], (stock.ngeom, 1)))
+    with pytest.raises(ValueError, match="solref needs 2 values"):
+        envs.make_env("cheetah-run", 0, solref=(0.02,))
+    # A slippery floor changes the rollout of the same actions.
+    rollouts = []
+    for friction in (1.0, 0.1):
+        env = envs.make_env("cheetah-run", 0, friction_scale=friction)
+        env.reset()
+        rng = np.random.default_rng(0)
+        for _ in range(50):
+            obs = env.step(rng.uniform(-1, 1, 6).astype(np.float32))[0]
+        rollouts.append(obs)
+    assert not np.allclose(*rollouts)
+
+
+def test_pad():
+    x = np.ones((2, 3), np.float32)
+    padded = envs.pad(x, 5)
+    assert padded.shape == (2, 5) and padded.dtype == np.float32 and padded[:, 3:].sum() == 0
+
+
+def test_render():
+    frame = envs.make_env("cartpole-swingup", 0).render(width=64, height=48)
+    assert frame.shape == (48, 64, 3) and frame.dtype == np.uint8

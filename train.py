@@ -1,0 +1,381 @@
+"""Online training of TD-MPC2 with a PRISM world model on DeepMind Control tasks (paper §IV; TD-MPC2's loop).
+
+    python train.py --task walker-run --num-experts 4
+    python train.py --task cartpole-swingup --model-size 1 --steps 100000
+    python train.py --resume runs/walker-run__prism-k4__s1
+
+Writes runs/{run_name}/: config.json, eval.csv (step,reward,seed; env steps), train.csv, checkpoint.pt.
+Every step flag counts environment steps (agent steps x action repeat), the unit of TD-MPC2's curves.
+"""
+
+import csv
+import dataclasses
+import json
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import torch
+import tyro
+
+import envs
+import prism
+import tdmpc
+from eval import evaluate
+
+ACTION_REPEAT = 2
+# flags that define the experiment: a resumed run must keep them
+STRUCTURAL = ("task", "seed", "buffer_size", "seed_steps") + tuple(f.name for f in dataclasses.fields(tdmpc.AgentConfig))
+
+
+@dataclass
+class Args:
+    task: str = "walker-run"
+    """DMC task, TD-MPC2's names (walker-run, cartpole-swingup, cup-catch, ...; see envs.TASKS)"""
+    steps: int = 1_000_000
+    """total environment steps"""
+    seed: int = 1
+    """random seed (torch, numpy, environment)"""
+    run_dir: str | None = None
+    """output directory (default runs/{task}__{dynamics}-k{K}__s{seed})"""
+    resume: str | None = None
+    """continue the run in this directory from its checkpoint (flags not given are taken from its config.json)"""
+    device: str = "auto"
+    """torch device: auto (CUDA if present), cpu, cuda, cuda:1, ..."""
+    threads: int = 0
+    """torch CPU threads (0: torch's default); use 1 for runs that share the machine"""
+    compile: bool = False
+    """torch.compile the planner's rollout and the update (opt-in; the eager code is the reference)"""
+    track: bool = False
+    """log to Weights & Biases (needs `pip install wandb`)"""
+    wandb_project: str = "prism-wm"
+    """W&B project when --track"""
+    save_video: bool = False
+    """write an MP4 of the first evaluation episode at each evaluation"""
+    eval_freq: int = 10_000
+    """evaluate every this many environment steps"""
+    eval_episodes: int = 10
+    """episodes per evaluation"""
+    checkpoint_freq: int = 10_000
+    """save checkpoint.pt every this many environment steps (at episode ends) and at the end"""
+    log_freq: int = 1000
+    """write a train.csv row every this many environment steps"""
+    seed_steps: int | None = None
+    """environment steps of random actions before learning (default max(1000, 5 x episode length) agent steps)"""
+    buffer_size: int | None = None
+    """replay capacity in environment steps (default: --steps, so nothing is overwritten)"""
+    agent: Annotated[tdmpc.AgentConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=tdmpc.AgentConfig)
+
+
+class UsageError(Exception):
+    """A mistake in the command line or the run directory: printed as one line, exit code 2."""
+
+
+def check_args(args: Args) -> None:
+    a = args.agent
+    try:
+        envs.check_task(args.task)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    if a.dynamics not in ("prism", "moe", "mlp"):
+        raise UsageError(f"--dynamics {a.dynamics!r} is not one of prism, moe, mlp")
+    if a.model_size not in tdmpc.MODEL_SIZES:
+        raise UsageError(f"--model-size {a.model_size} is not one of {', '.join(map(str, tdmpc.MODEL_SIZES))}")
+    mlp_dim = a.mlp_dim or tdmpc.MODEL_SIZES[a.model_size][1]
+    expert_dim = a.expert_dim or mlp_dim // 2
+    latent_dim = a.latent_dim or tdmpc.MODEL_SIZES[a.model_size][2]
+    if latent_dim % a.simnorm_dim:
+        raise UsageError(f"--latent-dim {latent_dim} must be a multiple of --simnorm-dim {a.simnorm_dim}")
+    if a.dynamics != "mlp" and not 1 <= a.num_experts <= expert_dim:
+        raise UsageError(
+            f"--num-experts {a.num_experts} must be between 1 and the expert width {expert_dim} (raise --expert-dim)"
+        )
+    positive = {
+        "steps": args.steps,
+        "eval-freq": args.eval_freq,
+        "eval-episodes": args.eval_episodes,
+        "horizon": a.horizon,
+        "batch-size": a.batch_size,
+        "num-samples": a.num_samples,
+        "iterations": a.iterations,
+        "num-elites": a.num_elites,
+        "checkpoint-freq": args.checkpoint_freq,
+        "log-freq": args.log_freq,
+        "lr": a.lr,
+        "gs-eps": a.gs_eps,
+        "tau-start": a.tau_start,
+        "tau-end": a.tau_end,
+        "temperature": a.temperature,
+        "min-std": a.min_std,
+    }
+    for name, value in positive.items():
+        if not value > 0:
+            raise UsageError(f"--{name} must be positive (got {value})")
+    if a.num_elites > a.num_samples - a.num_pi_trajs or a.num_pi_trajs < 0:
+        raise UsageError(
+            f"need 0 <= --num-pi-trajs and --num-elites <= --num-samples - --num-pi-trajs (got {a.num_elites}, "
+            f"{a.num_samples}, {a.num_pi_trajs})"
+        )
+    if args.seed_steps is not None and args.seed_steps < 0:
+        raise UsageError(f"--seed-steps must be >= 0 (got {args.seed_steps})")
+    if args.buffer_size is not None and args.buffer_size < args.steps:
+        raise UsageError(
+            f"--buffer-size {args.buffer_size} is smaller than --steps {args.steps}; the buffer does not overwrite"
+        )
+
+
+def resolve_resume(args: Args) -> Args:
+    """Effective config of a resumed run: its config.json, with flags given on this command line that are not structural."""
+    run_dir = Path(args.resume)
+    if not (run_dir / "config.json").is_file() or not (run_dir / "checkpoint.pt").is_file():
+        raise UsageError(
+            f"--resume {run_dir}: no config.json and checkpoint.pt there; give the directory of a run started by train.py"
+        )
+    saved = json.loads((run_dir / "config.json").read_text())
+    default, given = dataclasses.asdict(Args()), dataclasses.asdict(args)
+    flat = lambda d: {**{k: v for k, v in d.items() if k != "agent"}, **d["agent"]}  # noqa: E731
+    default, given, merged = flat(default), flat(given), flat(saved)
+    for name, value in given.items():
+        if name in ("resume", "run_dir") or value == default[name] or value == merged.get(name):
+            continue
+        if name in STRUCTURAL:
+            raise UsageError(
+                f"--resume {run_dir} holds a run with --{name.replace('_', '-')} {merged.get(name)}, "
+                f"not {value}: drop the flag or start a new run"
+            )
+        merged[name] = value
+    top = {k: v for k, v in merged.items() if k in default and k not in dataclasses.asdict(tdmpc.AgentConfig())}
+    agent = tdmpc.AgentConfig(**{k: merged[k] for k in dataclasses.asdict(tdmpc.AgentConfig())})
+    return dataclasses.replace(Args(**{**top, "agent": agent}), resume=str(run_dir), run_dir=str(run_dir))
+
+
+def truncate_csv(path: Path, max_step: int) -> None:
+    """Drop rows logged after the checkpoint (they will be produced again by the resumed run)."""
+    if path.exists():
+        lines = path.read_text().splitlines(keepends=True)
+        path.write_text("".join(lines[:1] + [ln for ln in lines[1:] if int(ln.split(",", 1)[0]) <= max_step]))
+
+
+class CSVLog:
+    """Append-only CSV with a fixed header, flushed each row so a crash loses nothing already written."""
+
+    def __init__(self, path: Path, header: list[str]):
+        new = not path.exists()
+        self.file = open(path, "a", newline="")
+        self.writer = csv.DictWriter(self.file, fieldnames=header, extrasaction="ignore")
+        if new:
+            self.writer.writeheader()
+
+    def write(self, row: dict) -> None:
+        self.writer.writerow(row)
+        self.file.flush()
+
+
+TRAIN_FIELDS = [
+    "step",
+    "agent_step",
+    "episode",
+    "episode_reward",
+    "sps",
+    "consistency_loss",
+    "reward_loss",
+    "value_loss",
+    "pi_loss",
+    "pi_entropy",
+    "grad_norm",
+    "q_scale",
+    "tau",
+    "gate_entropy",
+    "ortho_error",
+    "expert_load_max",
+]
+
+
+def main(args: Args) -> None:
+    if args.resume:
+        args = resolve_resume(args)
+    check_args(args)
+    cfg = args.agent
+    run_name = f"{args.task}__{cfg.dynamics}" + (f"-k{cfg.num_experts}" if cfg.dynamics != "mlp" else "") + f"__s{args.seed}"
+    run_dir = Path(args.run_dir or f"runs/{run_name}")
+    if not args.resume and (run_dir / "checkpoint.pt").exists():
+        raise UsageError(f"{run_dir} already holds a run: pass --resume {run_dir} to continue it, or choose another --run-dir")
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / ".write_test").touch()
+        (run_dir / ".write_test").unlink()
+    except OSError as e:
+        raise UsageError(f"cannot write to run directory {run_dir} ({e.strerror}): choose another --run-dir") from None
+
+    # seeding, device
+    np_rng = np.random.default_rng(args.seed)
+    torch.manual_seed(args.seed)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = args.device if args.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise UsageError(f"--device {device} asked for CUDA, which this torch build or machine lacks: use --device cpu")
+
+    # environments, agent, replay buffer
+    env, eval_env = envs.make_env(args.task, args.seed), envs.make_env(args.task, args.seed + 10_000)
+    episode_length = env.episode_length
+    seed_steps = (args.seed_steps // ACTION_REPEAT) if args.seed_steps is not None else max(1000, 5 * episode_length)
+    total_steps = args.steps // ACTION_REPEAT
+    capacity = (args.buffer_size or args.steps) // ACTION_REPEAT + episode_length
+    agent = tdmpc.TDMPC2(cfg, env.obs_dim, env.action_dim, episode_lengths=(episode_length,), device=device)
+    buffer = tdmpc.ReplayBuffer(capacity, env.obs_dim, env.action_dim, cfg.horizon, episode_length, seed=args.seed)
+    if args.compile:
+        agent.value = torch.compile(agent.value)
+        agent.update = torch.compile(agent.update)
+
+    m = agent.model
+    counts = {"encoder": m.encoder, "dynamics": m.dynamics, "reward": m.reward, "policy": m.pi, "Q ensemble": m.qs}
+    family = cfg.dynamics + (
+        f" K={cfg.num_experts}, h={cfg.expert_dim or (cfg.mlp_dim or tdmpc.MODEL_SIZES[cfg.model_size][1]) // 2}"
+        if cfg.dynamics != "mlp"
+        else ""
+    )
+    print(f"{args.task} | {family} | size {cfg.model_size} | device {device} | run dir {run_dir}")
+    print(
+        "parameters: "
+        + ", ".join(f"{k} {prism.count_parameters(v) / 1e6:.3f}M" for k, v in counts.items())
+        + f", total {prism.count_parameters(m) - prism.count_parameters(m.target_qs):,}"
+    )
+
+    step, episode = 0, 0
+    if args.resume:
+        ckpt = tdmpc.load_checkpoint(run_dir / "checkpoint.pt", config=dataclasses.asdict(args))
+        agent.load_state_dict(ckpt["agent"])
+        buffer.load_state_dict(ckpt["buffer"])
+        step, episode = ckpt["step"], ckpt["episode"]
+        np_rng.bit_generator.state = ckpt["rng"]["numpy"]
+        torch.set_rng_state(ckpt["rng"]["torch"])
+        env.set_rng_state(ckpt["rng"]["env"])
+        eval_env.set_rng_state(ckpt["rng"]["eval_env"])
+        # train.csv rows up to the checkpoint were logged before it; the evaluation at its step comes after it
+        truncate_csv(run_dir / "train.csv", step * ACTION_REPEAT)
+        truncate_csv(run_dir / "eval.csv", step * ACTION_REPEAT - 1)
+        print(f"resumed at env step {step * ACTION_REPEAT} (episode {episode}, {buffer.num_steps} transitions in the buffer)")
+    (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
+    eval_log = CSVLog(run_dir / "eval.csv", ["step", "reward", "seed"])
+    train_log = CSVLog(run_dir / "train.csv", TRAIN_FIELDS)
+    wandb = None
+    if args.track:
+        import wandb  # optional dependency
+
+        wandb.init(project=args.wandb_project, name=run_name, config=dataclasses.asdict(args), resume="allow", id=run_name)
+
+    def save():
+        state = {
+            "config": dataclasses.asdict(args),
+            "agent": agent.state_dict(),
+            "buffer": buffer.state_dict(),
+            "step": step,
+            "episode": episode,
+            "rng": {
+                "numpy": np_rng.bit_generator.state,
+                "torch": torch.get_rng_state(),
+                "env": env.get_rng_state(),
+                "eval_env": eval_env.get_rng_state(),
+            },
+        }
+        tdmpc.save_checkpoint(state, run_dir / "checkpoint.pt")
+
+    # SIGTERM behaves like Ctrl-C: stop at once; the checkpoint of the last episode end stays valid
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    sums, num_logged, last_log_step, last_time = {}, 0, step, time.time()
+    start_time, start_step = time.time(), step
+    try:
+        while step < total_steps:
+            # ---- episode boundary: evaluate (at the first episode end at or after each multiple of --eval-freq)
+            if step * ACTION_REPEAT % args.eval_freq < episode_length * ACTION_REPEAT or step == 0:
+                video = run_dir / "videos" / f"step{step * ACTION_REPEAT}.mp4" if args.save_video else None
+                returns = evaluate(agent, eval_env, args.eval_episodes, video_path=video)
+                eval_log.write({"step": step * ACTION_REPEAT, "reward": f"{np.mean(returns):.2f}", "seed": args.seed})
+                print(f"eval  step {step * ACTION_REPEAT:>8} | return {np.mean(returns):7.1f} +- {np.std(returns):5.1f}")
+                if wandb:
+                    wandb.log({"eval/episode_reward": np.mean(returns)}, step=step * ACTION_REPEAT)
+            obs, done, t0 = env.reset(), False, True
+            ep_obs, ep_action, ep_reward = [obs], [], []
+            while not done:
+                if step < seed_steps:
+                    action = np_rng.uniform(-1, 1, env.action_dim).astype(np.float32)
+                else:
+                    action = agent.act(obs, t0=t0)
+                obs, reward, done, _ = env.step(action)
+                ep_obs.append(obs), ep_action.append(action), ep_reward.append(reward)
+                step, t0 = step + 1, False
+                if step >= seed_steps and buffer.num_starts > 0:
+                    # pretrain with as many updates as seed steps collected, then one update per agent step
+                    for _ in range(step if agent.num_updates == 0 else 1):
+                        metrics = agent.update(*buffer.sample(cfg.batch_size, agent.device)[:3])
+                        for k, v in metrics.items():
+                            sums[k] = sums.get(k, 0.0) + v
+                        num_logged += 1
+            buffer.add(np.stack(ep_obs), np.stack(ep_action), np.array(ep_reward, np.float32))
+            episode += 1
+
+            # ---- logging and checkpoints, at episode ends
+            now = time.time()
+            sps = (step - last_log_step) * ACTION_REPEAT / max(now - last_time, 1e-9)
+            eta = (total_steps - step) * (now - start_time) / max(step - start_step, 1)
+            row = {
+                "step": step * ACTION_REPEAT,
+                "agent_step": step,
+                "episode": episode,
+                "episode_reward": f"{sum(ep_reward):.2f}",
+                "sps": f"{sps:.2f}",
+                **{k: f"{float(v) / max(num_logged, 1):.6g}" for k, v in sums.items()},
+            }
+            if step * ACTION_REPEAT - last_log_step * ACTION_REPEAT >= args.log_freq or step >= total_steps:
+                train_log.write(row)
+                if wandb:
+                    wandb.log(
+                        {
+                            ("charts/" if k in ("episode_reward", "sps", "tau") else "losses/") + k: float(v)
+                            for k, v in row.items()
+                            if k not in ("step",)
+                        },
+                        step=step * ACTION_REPEAT,
+                    )
+                sums, num_logged, last_log_step, last_time = {}, 0, step, now
+            if step * ACTION_REPEAT % args.checkpoint_freq < episode_length * ACTION_REPEAT or step >= total_steps:
+                save()
+            print(
+                f"train step {step * ACTION_REPEAT:>8}/{args.steps} (agent {step}) | episode {episode} | "
+                f"return {sum(ep_reward):7.1f} | SPS {sps:5.1f} | ETA {eta / 3600:5.2f} h",
+                flush=True,
+            )
+        returns = evaluate(agent, eval_env, args.eval_episodes)
+        eval_log.write({"step": step * ACTION_REPEAT, "reward": f"{np.mean(returns):.2f}", "seed": args.seed})
+        print(f"eval  step {step * ACTION_REPEAT:>8} | return {np.mean(returns):7.1f} +- {np.std(returns):5.1f} (final)")
+    except KeyboardInterrupt:
+        print(
+            f"interrupted at env step {step * ACTION_REPEAT}; resume from the last checkpoint with: "
+            f"python train.py --resume {run_dir}",
+            file=sys.stderr,
+        )
+        sys.exit(130)
+    finally:
+        if wandb:
+            wandb.finish()
+
+
+if __name__ == "__main__":
+    try:
+        main(tyro.cli(Args))
+    except UsageError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except tdmpc.CheckpointError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except OSError as e:
+        if e.errno == 28:  # ENOSPC
+            print(f"error: disk full while writing ({e.filename}); free space and resume with --resume", file=sys.stderr)
+            sys.exit(2)
+        raise
