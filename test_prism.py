@@ -667,3 +667,17 @@ def test_pad():
 def test_render():
     frame = envs.make_env("cartpole-swingup", 0).render(width=64, height=48)
     assert frame.shape == (48, 64, 3) and frame.dtype == np.uint8
+
+
+def test_nonfinite_update_is_detected_and_not_applied():
+    torch.manual_seed(0)
+    agent, buffer = tiny_agent(), filled_buffer()
+    agent.update(*buffer.sample(8, "cpu")[:3])
+    with torch.no_grad():
+        agent.model.dynamics.head.expert1.weight[0, 0, 0] = float("nan")  # a fault inside one expert
+    before = {k: v.clone() for k, v in agent.model.state_dict().items()}
+    with pytest.raises(tdmpc.NonFiniteError, match=r"non-finite consistency loss.*at update 2.*dynamics"):
+        agent.update(*buffer.sample(8, "cpu")[:3])
+    after = agent.model.state_dict()
+    assert all(torch.equal(before[k], after[k]) or k.endswith("expert1.weight") for k in before)  # nothing stepped
+    assert agent.num_updates == 1
