@@ -144,15 +144,13 @@ class Analysis:
 
 
 def load_all(cmd: Analysis) -> tuple[Path, list[tuple[Path, str, tdmpc.TDMPC2, dict, list]]]:
-    """The output folder, and (path, unique label, agent, config, evaluation envs) per checkpoint."""
+    """The output folder and, per checkpoint, (path, unique label, agent, config, evaluation envs)."""
     device, loaded, labels = auto_device(cmd.device), [], []
     for path in cmd.checkpoints:
         agent, config, task_envs = load_agent(path, device, cmd.seed)
         labels.append(label(config) if label(config) not in labels else f"{label(config)} #{len(labels) + 1}")
         loaded.append((Path(path), labels[-1], agent, config, task_envs))
-    out = Path(cmd.out or Path(cmd.checkpoints[0]).parent / "analysis")
-    out.mkdir(parents=True, exist_ok=True)
-    return out, loaded
+    return Path(cmd.out or Path(cmd.checkpoints[0]).parent / "analysis"), loaded  # created by save_figure
 
 
 def task_index(config: dict, index: int = 0) -> int | None:

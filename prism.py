@@ -114,11 +114,10 @@ def gram_schmidt(u: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
     vs = []
     for k in range(u.shape[-2]):
         u_k = u[..., k, :]  # (..., h)
-        if vs:
-            v_prev = torch.stack(vs, dim=-2)  # (..., k, h)
-            coeffs = torch.einsum("...ih,...h->...i", v_prev, u_k)  # <v_i, u_k>, (..., k)
-            u_k = u_k - torch.einsum("...i,...ih->...h", coeffs, v_prev)
-        vs.append(u_k / (torch.linalg.vector_norm(u_k, dim=-1, keepdim=True) + eps))
+        v_tilde = u_k
+        for v_i in vs:  # elementwise products: faster than batched tiny matmuls over the samples
+            v_tilde = v_tilde - (v_i * u_k).sum(-1, keepdim=True) * v_i
+        vs.append(v_tilde / (torch.linalg.vector_norm(v_tilde, dim=-1, keepdim=True) + eps))
     return torch.stack(vs, dim=-2)
 
 
@@ -151,7 +150,7 @@ class MoE(nn.Module):
         u = self.expert2(self.expert1(x)).transpose(0, 1)  # (N, K, h)
         v = gram_schmidt(u, self.eps) if self.orthogonal else u  # (N, K, h)
         w = F.softmax(self.gate(x) / self.tau, dim=-1)  # (N, K)
-        m = torch.einsum("nk,nkh->nh", w, v)  # (N, h)
+        m = (w.unsqueeze(-1) * v).sum(-2)  # (N, h), sum_k w_k v_k
         y = self.head(m).view(*lead, -1)
         return (y, moe_diagnostics(w, v)) if diagnostics else y
 

@@ -89,8 +89,8 @@ class AgentConfig:
     vmin: float = -10.0
     vmax: float = 10.0
     simnorm_dim: int = 8
-    task_dim: int = 96
-    """task embedding size in multi-task training (64 for mt30 at sizes 5-48)"""
+    task_dim: int | None = None
+    """task embedding size in multi-task training (default 96; train.py uses 64 for mt30 at model sizes 5-48)"""
     dropout: float = 0.01
     """dropout on the first Q layer"""
 
@@ -170,7 +170,7 @@ class WorldModel(nn.Module):
         expert_dim = cfg.expert_dim or mlp_dim // 2
         self.latent_dim, self.action_dim, self.num_q = latent_dim, action_dim, num_q
         self.multitask = num_tasks > 1
-        task_dim = cfg.task_dim if self.multitask else 0
+        task_dim = (cfg.task_dim or 96) if self.multitask else 0
         if self.multitask:
             self.task_emb = nn.Embedding(num_tasks, task_dim, max_norm=1.0)
         masks = (
@@ -435,7 +435,8 @@ class TDMPC2:
     def update(self, obs, action, reward, task=None) -> dict[str, torch.Tensor]:
         """One gradient step on (obs (H+1, B, O), action (H, B, A), reward (H, B, 1), task (B,) or None).
 
-        Returns detached scalar tensors (no host sync here; the caller decides when to read them)."""
+        Returns detached scalar tensors (no host sync here; the caller decides when to read them); with a task and a gated
+        dynamics also (num_tasks,) sums of the per-sample gate entropy and sample counts per task."""
         cfg, m, H = self.cfg, self.model, self.cfg.horizon
         tau = (
             m.moe_blocks()[0].tau.clone() if m.moe_blocks() else torch.ones(())
@@ -515,6 +516,12 @@ class TDMPC2:
             out["expert_load_max"] = (
                 torch.stack([i["load"] for i in infos]).mean(0).max()
             )
+            if task is not None:  # per-task sums over the batch (index_add: no host sync); the caller divides
+                w = torch.stack([i["w"] for i in infos])  # (H, B, K)
+                entropy = -(w * torch.log(w + 1e-12)).sum(-1).mean(0)  # (B,)
+                zeros = torch.zeros(m.action_masks.shape[0], device=self.device)  # (num_tasks,)
+                out["task_gate_entropy_sum"] = zeros.index_add(0, task, entropy)
+                out["task_samples"] = zeros.index_add(0, task, torch.ones_like(entropy))
         return out
 
     def update_pi(self, zs, task):
@@ -747,7 +754,7 @@ def load_checkpoint(path: Path, config: dict | None = None, keys=("agent",)) -> 
         )
     if config is not None:
         saved = state.get("config", {})
-        for name in ["task"] + [f.name for f in dataclasses.fields(AgentConfig)]:
+        for name in ["task", "tasks"] + [f.name for f in dataclasses.fields(AgentConfig)]:
             a, b = (
                 saved.get("agent", {}).get(name, saved.get(name)),
                 config.get("agent", {}).get(name, config.get(name)),

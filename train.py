@@ -2,10 +2,17 @@
 
     python train.py --task walker-run --num-experts 4
     python train.py --task cartpole-swingup --model-size 1 --steps 100000
+    python train.py --tasks walker --model-size 1 --steps 300000   # multi-task: walker-stand, -walk, -run
     python train.py --resume runs/walker-run__prism-k4__s1
 
 Writes runs/{run_name}/: config.json, eval.csv (step,reward,seed; env steps), train.csv, checkpoint.pt.
 Every step flag counts environment steps (agent steps x action repeat), the unit of TD-MPC2's curves.
+
+Multi-task (--tasks, TD-MPC2's recipe trained online): one agent and one replay buffer; episode e collects task
+e % num_tasks (round-robin); batches are uniform over all stored slices, so tasks mix in proportion to their episodes
+(equal up to one). Observations are zero-padded to the largest task's, actions cut to each task's own dimensions (the
+padded ones masked to 0). eval.csv gains a task column (one row per task per evaluation) and eval_summary.csv holds
+step,score,seed and each task's return, score being the mean normalised return (return / 1000, the paper's 0-1 scale).
 """
 
 import csv
@@ -29,13 +36,15 @@ from eval import evaluate
 
 ACTION_REPEAT = 2
 # flags that define the experiment: a resumed run must keep them
-STRUCTURAL = ("task", "seed", "buffer_size", "seed_steps") + tuple(f.name for f in dataclasses.fields(tdmpc.AgentConfig))
+STRUCTURAL = ("task", "tasks", "seed", "buffer_size", "seed_steps") + tuple(f.name for f in dataclasses.fields(tdmpc.AgentConfig))
 
 
 @dataclass
 class Args:
-    task: str = "walker-run"
-    """DMC task, TD-MPC2's names (walker-run, cartpole-swingup, cup-catch, ...; see envs.TASKS)"""
+    task: str | None = None
+    """DMC task, TD-MPC2's names (walker-run, cartpole-swingup, cup-catch, ...; see envs.TASKS); default walker-run"""
+    tasks: list[str] | None = None
+    """multi-task training on 2 or more tasks instead of --task: names and/or named sets (mt30, walker, cheetah, cartpole)"""
     steps: int = 1_000_000
     """total environment steps"""
     seed: int = 1
@@ -65,7 +74,9 @@ class Args:
     log_freq: int = 1000
     """write a train.csv row every this many environment steps"""
     seed_steps: int | None = None
-    """environment steps of random actions before learning (default max(1000, 5 x episode length) agent steps)"""
+    """environment steps of random actions before learning (default max(1000, 5 x episode length) agent steps, in
+    multi-task runs rounded up to whole rounds of the task cycle: every task gets the same number, at least 1, of random
+    episodes)"""
     buffer_size: int | None = None
     """replay capacity in environment steps (default: --steps, so nothing is overwritten)"""
     agent: Annotated[tdmpc.AgentConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=tdmpc.AgentConfig)
@@ -75,10 +86,37 @@ class UsageError(Exception):
     """A mistake in the command line or the run directory: printed as one line, exit code 2."""
 
 
+def expand_tasks(tasks: list[str] | None) -> list[str] | None:
+    """--tasks with named sets (envs.TASK_SETS) replaced by their tasks; unknown and repeated tasks are errors."""
+    if tasks is None:
+        return None
+    expanded = [t for name in tasks for t in envs.TASK_SETS.get(name, [name])]
+    for task in expanded:
+        try:
+            envs.check_task(task)
+        except ValueError as e:
+            raise UsageError(f"--tasks: {e}; named sets: {', '.join(envs.TASK_SETS)}") from None
+    repeated = sorted({t for t in expanded if expanded.count(t) > 1})
+    if repeated:
+        raise UsageError(f"--tasks lists {', '.join(repeated)} more than once (named sets count too): give each task once")
+    if len(expanded) < 2:
+        raise UsageError(f"--tasks needs at least 2 tasks (got {', '.join(expanded)}): use --task for single-task training")
+    return expanded
+
+
+def describe(tasks: list[str]) -> str:
+    """A multi-task run's task list in a message: named set, or the tasks (abbreviated beyond 4)."""
+    name = next((k for k, v in envs.TASK_SETS.items() if v == tasks), None)
+    listed = ", ".join(tasks) if len(tasks) <= 4 else ", ".join(tasks[:3]) + ", ..."
+    return f"{name or f'mt{len(tasks)}'} ({listed})"
+
+
 def check_args(args: Args) -> None:
     a = args.agent
+    if args.task is not None and args.tasks is not None:
+        raise UsageError(f"give --task (one task) or --tasks (several), not both (got --task {args.task} and --tasks)")
     try:
-        envs.check_task(args.task)
+        envs.check_task(args.task) if args.tasks is None else None
     except ValueError as e:
         raise UsageError(str(e)) from None
     if a.dynamics not in ("prism", "moe", "mlp"):
@@ -139,6 +177,10 @@ def resolve_resume(args: Args) -> Args:
     default, given = dataclasses.asdict(Args()), dataclasses.asdict(args)
     flat = lambda d: {**{k: v for k, v in d.items() if k != "agent"}, **d["agent"]}  # noqa: E731
     default, given, merged = flat(default), flat(given), flat(saved)
+    if given["tasks"] is not None and merged.get("tasks") is None:
+        raise UsageError(f"--resume {run_dir} holds a single-task run ({merged['task']}), not a multi-task one: drop --tasks")
+    if given["task"] is not None and merged.get("tasks") is not None:
+        raise UsageError(f"--resume {run_dir} holds a multi-task run on {describe(merged['tasks'])}, not --task {given['task']}")
     for name, value in given.items():
         if name in ("resume", "run_dir") or value == default[name] or value == merged.get(name):
             continue
