@@ -113,7 +113,7 @@ def load_agent(checkpoint: Path, device: str = "cpu", seed: int = 0) -> tuple[td
     cfg = tdmpc.AgentConfig(**{k: v for k, v in config["agent"].items() if k in fields})
     task_envs = make_eval_envs(config, seed)
     obs_dim, action_dim = task_envs[0].obs_dim, task_envs[0].action_dim
-    masks = None  # multi-task: the task's own action dimensions
+    masks = None  # multi-task: 1 on each task's own action dimensions, 0 on the padding
     if len(task_envs) > 1:
         masks = [[1.0] * e.env.action_dim + [0.0] * (action_dim - e.env.action_dim) for e in task_envs]
     agent = tdmpc.TDMPC2(cfg, obs_dim, action_dim, num_tasks=len(task_envs), action_masks=masks,
@@ -424,9 +424,11 @@ def run_gating(cmd: Gating) -> None:
     if cmd.push_at < 2:
         raise UsageError(f"--push-at must be at least 2 (got {cmd.push_at}): the band needs steps before the push")
     out, loaded = load_all(cmd)
-    for path, name, *_ in (entry for entry in loaded if entry[3]["agent"]["dynamics"] == "mlp"):
-        print(f"{name} ({path}): mlp dynamics have no gate; skipped")
-    if not (loaded := [entry for entry in loaded if entry[3]["agent"]["dynamics"] != "mlp"]):
+    for path, name, _, config, _ in loaded:
+        if config["agent"]["dynamics"] == "mlp":
+            print(f"{name} ({path}): mlp dynamics have no gate; skipped")
+    loaded = [entry for entry in loaded if entry[3]["agent"]["dynamics"] != "mlp"]
+    if not loaded:
         raise UsageError("only mlp checkpoints given: the gate exists only in prism and moe dynamics")
     fig, axes = pyplot().subplots(3, len(loaded), figsize=(5 * len(loaded), 7), squeeze=False, sharex=True)
     results, end = [], cmd.push_at + cmd.push_steps
@@ -466,8 +468,10 @@ def run_gating(cmd: Gating) -> None:
         ax_h.plot(u["entropy"], ls="--", lw=0.8, label="unpushed")
         ax_h.set(ylabel="gate entropy H(w) (nats)")
         names = env.contact_names
-        ax_c.imshow(p["contacts"].T, aspect="auto", cmap="Greys", extent=(0, len(p["w"]), len(names), 0))
-        ax_c.set(yticks=np.arange(len(names)) + 0.5, yticklabels=names, xlabel="agent step", ylabel="contacts (pushed)")
+        if names:
+            ax_c.imshow(p["contacts"].T, aspect="auto", cmap="Greys", extent=(0, len(p["w"]), len(names), 0))
+        ax_c.set(yticks=np.arange(len(names)) + 0.5, yticklabels=names, xlabel="agent step",
+                 ylabel="contacts (pushed)" if names else "no contact readout for this domain")
         for ax in (ax_w, ax_h):
             ax.legend(fontsize=6, loc="upper right")
         for ax in (ax_w, ax_h, ax_c):
@@ -713,8 +717,9 @@ def run_speed(cmd: Speed) -> None:
             width = matched_mlp_dim(speed_config(cmd, size, "prism", cmd.match_k, cmd.mlp_dim), env.obs_dim, env.action_dim)
             variants.append((size, f"mlp matched to prism K={cmd.match_k}", "mlp", 4, width))
     rows = []
-    spawn = multiprocessing.get_context("spawn")  # a fresh process per variant: its own peak memory, no shared caches
-    with concurrent.futures.ProcessPoolExecutor(1, mp_context=spawn, max_tasks_per_child=1) as pool:
+    fresh = multiprocessing.get_context("forkserver")  # a fresh process per variant, forked from one that only imported
+    fresh.set_forkserver_preload(["torch", "torch._dynamo", "envs", "tdmpc"])  # torch._dynamo: imported by optimisers, 2-4 s
+    with concurrent.futures.ProcessPoolExecutor(1, mp_context=fresh, max_tasks_per_child=1) as pool:
         for row in pool.map(speed_row, *zip(*[(cmd, *v) for v in variants])):
             rows.append(row)
             print(", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()), flush=True)
