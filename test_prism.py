@@ -1,6 +1,8 @@
 """Unit tests against independent references, CLI errors, checkpoints, and tiny end-to-end runs."""
 
+import csv
 import json
+import math
 import os
 import signal
 import subprocess
@@ -14,6 +16,7 @@ import torch
 import torch.nn.functional as F
 
 import envs
+import eval as ev
 import prism
 import tdmpc
 
@@ -444,6 +447,155 @@ def test_curves_plot(tiny_run, tmp_path):
     assert (tmp_path / "c.png").stat().st_size > 5000
 
 
+# -------------------------------------------------------------------- eval.py analyses
+def read_csv(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory):
+    """Untrained tiny walker-walk agents saved as train.py saves them (config = train.Args); train.py -> eval.py end to
+    end is test_eval_returns_and_video's job, and these analyses need a checkpoint, not a good one."""
+    import dataclasses
+
+    import torch
+
+    import envs
+    import tdmpc
+    import train
+
+    env, paths = envs.make_env("walker-walk", 0), {}
+    for dynamics in ("prism", "mlp"):
+        cfg = tdmpc.AgentConfig(dynamics=dynamics, model_size=1, mlp_dim=32, expert_dim=16, enc_dim=32, latent_dim=16,
+                                num_samples=16, iterations=1, num_elites=4, num_pi_trajs=2, batch_size=16)
+        torch.manual_seed(0)
+        agent = tdmpc.TDMPC2(cfg, env.obs_dim, env.action_dim)
+        paths[dynamics] = tmp_path_factory.mktemp("runs") / f"{dynamics}.pt"
+        config = dataclasses.asdict(train.Args(task="walker-walk", steps=1000, agent=cfg))
+        tdmpc.save_checkpoint({"config": config, "agent": agent.state_dict()}, paths[dynamics])
+    return paths
+
+
+def test_fidelity(checkpoints, tmp_path):
+    proc = run("eval.py", "fidelity", "--checkpoints", checkpoints["prism"], checkpoints["mlp"], "--episodes", 1,
+               "--max-horizon", 5, "--out", tmp_path)
+    assert "prism K=4" in proc.stdout and "mlp" in proc.stdout
+    rows = read_csv(tmp_path / "fidelity.csv")
+    assert len(rows) == 2 * 5 and [int(r["H"]) for r in rows[:5]] == [1, 2, 3, 4, 5]
+    for r in rows:
+        assert int(r["starts"]) == 500 - 5 + 1  # every step of the episode that has 5 steps after it
+        for k in ("cosine", "mse", "reward_fidelity"):
+            assert float(r[f"{k}_lo"]) <= float(r[k]) <= float(r[f"{k}_hi"]), (k, r)
+        assert -1 <= float(r["cosine"]) <= 1 and float(r["mse"]) >= 0 and 0 < float(r["reward_fidelity"]) <= 1
+    assert (tmp_path / "fidelity.png").stat().st_size > 5000
+
+
+def test_gating_push_and_mutual_information(checkpoints, tmp_path):
+    proc = run("eval.py", "gating", "--checkpoints", checkpoints["prism"], checkpoints["mlp"], "--push-at", 20,
+               "--push-steps", 5, "--window", 10, "--permutations", 20, "--out", tmp_path)
+    assert "mlp dynamics have no gate; skipped" in proc.stdout
+    (result,) = json.loads((tmp_path / "gating.json").read_text())  # the mlp checkpoint is skipped
+    K = 4
+    for k in ("before", "during", "after"):
+        assert 0 <= result[f"entropy_{k}"] <= math.log(K) + 1e-6
+    assert math.isclose(result["return_lost"], result["return_unpushed"] - result["return_pushed"])
+    assert result["seconds_per_step"] == pytest.approx(0.05)  # walker: 0.025 s control timestep x action repeat 2
+    for k in ("entropy", "reward"):
+        steps = result[f"{k}_recovery_steps"]
+        assert steps is None or (steps >= 0 and result[f"{k}_recovery_s"] == pytest.approx(steps * 0.05))
+    assert result["contact_names"] == ["left_foot", "right_foot"]
+    for k in ("mi_argmax", "mi_w1_bins"):
+        mi = result[k]
+        assert mi["mi_bits"] >= 0 and 0 <= mi["shuffled_mean"] <= mi["shuffled_p95"] and 0 < mi["p_value"] <= 1
+    steps = result["per_step"]
+    w = np.array(steps["pushed"]["w"])
+    assert w.shape == (500, K) and np.allclose(w.sum(1), 1, atol=1e-5)
+    pushed, unpushed = np.array(steps["pushed"]["reward"]), np.array(steps["unpushed"]["reward"])
+    np.testing.assert_array_equal(pushed[:20], unpushed[:20])  # same seed: identical until the push
+    assert not np.array_equal(pushed[20:40], unpushed[20:40])  # the 60 N push changes what follows
+    assert (tmp_path / "gating.png").stat().st_size > 5000
+
+
+def test_transfer(checkpoints, tmp_path):
+    run("eval.py", "transfer", "--checkpoints", checkpoints["mlp"], "--episodes", 1, "--friction-scale", 0.5,
+        "--mass-scale", "--solref", "None", "--out", tmp_path)
+    rows = {r["shift"]: r for r in read_csv(tmp_path / "transfer.csv")}
+    assert set(rows) == {"source", "friction x0.5"}
+    source = rows["source"]
+    assert float(source["target_mean"]) == float(source["source_mean"]) and float(source["drop_pct"]) == 0
+    assert float(source["success_pct"]) == 100  # one episode is always >= 0.8 x its own mean (returns are >= 0)
+    shifted = rows["friction x0.5"]
+    drop = 100 * (1 - float(shifted["target_mean"]) / float(shifted["source_mean"]))
+    assert float(shifted["drop_pct"]) == pytest.approx(drop, rel=1e-4, abs=1e-3) and float(shifted["success_pct"]) in (0, 100)
+    assert (tmp_path / "transfer.png").stat().st_size > 5000
+
+
+def test_speed_table_ii(tmp_path):
+    import envs
+    import tdmpc
+
+    out = tmp_path / "speed.csv"
+    run("eval.py", "speed", "--sizes", 1, "--dynamics", "mlp", "--match-k", 4, "--mlp-dim", 32, "--num-samples", 16,
+        "--iterations", 1, "--repeats", 2, "--threads", 1, "--out", out)
+    rows = {r["model"]: r for r in read_csv(out)}
+    assert list(rows) == ["mlp", "mlp matched to prism K=4"]
+    for r in rows.values():
+        assert float(r["plan_ms"]) > 0 and float(r["plans_per_s"]) == pytest.approx(1e3 / float(r["plan_ms"]), rel=1e-3)
+        assert float(r["wm_steps_per_s"]) > 0 and float(r["peak_mem_mb"]) >= 0 and float(r["param_mb"]) > 0
+        assert float(r["rel_speed"]) == pytest.approx(float(rows["mlp"]["plan_s"]) / float(r["plan_s"]), rel=1e-3)
+    env = envs.make_env("walker-run", 0)
+    prism4 = tdmpc.WorldModel(tdmpc.AgentConfig(model_size=1, mlp_dim=32, num_experts=4), env.obs_dim, env.action_dim)
+    target = sum(p.numel() for net in (prism4.dynamics, prism4.reward) for p in net.parameters())
+    matched = rows["mlp matched to prism K=4"]
+    assert int(matched["mlp_dim"]) > 32 and abs(int(matched["dyn_reward_params"]) - target) / target < 0.05
+
+
+def test_analysis_helpers():
+    rng = np.random.default_rng(0)
+    # t-SNE / PCA embedding: three well-separated clusters of gate weights stay separated in 2-D
+    centres = np.array([[0.85, 0.05, 0.05, 0.05], [0.05, 0.85, 0.05, 0.05], [0.05, 0.05, 0.05, 0.85]])
+    w = np.concatenate([c + rng.normal(0, 0.01, (40, 4)) for c in centres])
+    points, method = ev.embed_2d(w)
+    assert points.shape == (120, 2) and np.isfinite(points).all() and ("t-SNE" in method or "PCA" in method)
+    means = np.array([points[i * 40:(i + 1) * 40].mean(0) for i in range(3)])
+    spread = max(points[i * 40:(i + 1) * 40].std(0).max() for i in range(3))
+    assert min(np.linalg.norm(means[i] - means[j]) for i in range(3) for j in range(i)) > 5 * spread
+    # mutual information: I(x; x) = H(x); independent labels give about 0, below the shuffled 95th percentile
+    x = rng.integers(0, 4, 2000)
+    assert ev.mutual_information(x, x) == pytest.approx(np.log2(4), abs=0.01)
+    test = ev.mi_test(x, rng.integers(0, 4, 2000), permutations=50, seed=0)
+    assert 0 <= test["mi_bits"] < 0.02 and test["p_value"] > 0.01
+    assert ev.mi_test(x, x % 2, permutations=50, seed=0)["p_value"] < 0.05  # a function of x: clearly above the baseline
+    # bootstrap CI brackets the mean and narrows with more data
+    mean, lo, hi = ev.bootstrap_ci(rng.normal(1.0, 1.0, (400, 3)))
+    assert (lo <= mean).all() and (mean <= hi).all() and np.allclose(mean, 1.0, atol=0.2) and (hi - lo < 0.4).all()
+    # recovery: a step that returns to baseline after 7 steps
+    signal = np.r_[np.zeros(50), np.full(5, 10.0), np.full(7, 5.0), np.zeros(50)] + rng.normal(0, 0.1, 112)
+    assert ev.recovery_steps(signal, 50, 55, window=30, tolerance=3.0, settle=5) == 7
+    with pytest.raises(ev.UsageError, match="--solimp needs 3 or 5 values"):
+        ev.run_transfer(ev.Transfer(checkpoints=[Path("unused.pt")], solimp=(0.9, 0.95)))
+
+
+@pytest.mark.parametrize("args,message", [
+    (["fidelity", "--checkpoints", "/nonexistent/checkpoint.pt"], "no such checkpoint"),
+    (["fidelity", "--checkpoints", "/nonexistent/checkpoint.pt", "--episodes", "0"], "--episodes must be positive"),
+    (["fidelity", "--checkpoints", "/nonexistent/checkpoint.pt", "--max-horizon", "0"], "--max-horizon must be positive"),
+])
+def test_eval_analysis_errors(args, message):
+    proc = run("eval.py", *args, check=False)
+    assert proc.returncode == 2 and message in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
+def test_gating_needs_a_gate_and_tsne_needs_tasks(checkpoints, tmp_path):
+    """In-process (each subprocess costs seconds of imports): the UsageError that main() turns into `error: ...`, exit 2."""
+    with pytest.raises(ev.UsageError, match="only mlp checkpoints"):
+        ev.run_gating(ev.Gating(checkpoints=[checkpoints["mlp"]], out=tmp_path))
+    with pytest.raises(ev.UsageError, match="single-task"):
+        ev.run_tsne(ev.Tsne(checkpoints=[checkpoints["prism"]], out=tmp_path))
+    assert not any(tmp_path.iterdir())  # nothing written on an error
+
+
 # -------------------------------------------------------------------- envs.py
 def _reward_at(env, qpos=None, qvel=None, **named_qpos):
     """The task's reward for a state set by hand (the whole qpos/qvel, then named joints)."""
@@ -681,3 +833,145 @@ def test_nonfinite_update_is_detected_and_not_applied():
     after = agent.model.state_dict()
     assert all(torch.equal(before[k], after[k]) or k.endswith("expert1.weight") for k in before)  # nothing stepped
     assert agent.num_updates == 1
+
+
+# -------------------------------------------------------------------- multi-task
+MT_TASKS = ["cartpole-swingup", "reacher-easy", "walker-stand"]  # obs 5 / 6 / 24, action 1 / 2 / 6: both get padded
+
+
+def _one_line_error(proc, message):
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1 and message in lines[0], proc.stderr
+
+
+# 4 random episodes (no learning: --seed-steps > --steps, which keeps the run to about 30 s), evaluations at 0 and 4000
+MT_ARGS = ["--steps", 4000, "--seed-steps", 10_000, "--eval-freq", 4000, "--checkpoint-freq", 1000, "--horizon", 1, *TINY]
+
+
+@pytest.fixture(scope="module")
+def mt_run(tmp_path_factory):
+    """A 3-task run cycling cartpole, reacher, walker, cartpole; evaluations of every task at env steps 0 and 4000."""
+    run_dir = tmp_path_factory.mktemp("mt") / "mt3"
+    proc = run("train.py", "--tasks", *MT_TASKS, *MT_ARGS, "--run-dir", run_dir)
+    return run_dir, proc.stdout
+
+
+def test_multitask_outputs(mt_run):
+    run_dir, stdout = mt_run
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["tasks"] == MT_TASKS and config["task"] is None and config["agent"]["task_dim"] == 96
+    evals = [ln.split(",") for ln in (run_dir / "eval.csv").read_text().splitlines()]
+    assert evals[0] == ["step", "reward", "seed", "task"]
+    assert [(r[0], r[3]) for r in evals[1:]] == [(s, t) for s in ("0", "4000") for t in MT_TASKS]
+    summary = [ln.split(",") for ln in (run_dir / "eval_summary.csv").read_text().splitlines()]
+    assert summary[0] == ["step", "score", "seed", *MT_TASKS] and [r[0] for r in summary[1:]] == ["0", "4000"]
+    for row in summary[1:]:
+        returns = [float(r[1]) for r in evals[1:] if r[0] == row[0]]
+        assert [float(x) for x in row[3:]] == returns and float(row[1]) == pytest.approx(np.mean(returns) / 1000, abs=1e-4)
+    header = (run_dir / "train.csv").read_text().splitlines()[0].split(",")
+    assert [h for h in header if h.startswith("gate_entropy/")] == [f"gate_entropy/{t}" for t in MT_TASKS]
+    assert "mt3 (cartpole-swingup, reacher-easy, walker-stand), obs 24, action 6" in stdout
+    assert "MB per 1M transitions" in stdout and "| score " in stdout
+
+
+def test_multitask_cycles_tasks_and_masks_actions(mt_run):
+    run_dir, stdout = mt_run
+    for episode, task in enumerate(MT_TASKS + MT_TASKS[:1], 1):
+        assert f"| episode {episode} ({task}) |" in stdout
+    buffer = torch.load(run_dir / "checkpoint.pt", weights_only=True)["buffer"]
+    assert buffer["counts"][3] == 4
+    # 500 steps + the final observation per episode, in collection order
+    task, obs, action = (buffer[k].numpy().reshape(4, 501, -1) for k in ("task", "obs", "action"))
+    assert (task[..., 0] == np.array([0, 1, 2, 0])[:, None]).all()  # round-robin, episode by episode
+    for e, (obs_dim, action_dim) in enumerate([(5, 1), (6, 2), (24, 6), (5, 1)]):
+        assert (obs[e, :, obs_dim:] == 0).all() and (action[e, :, action_dim:] == 0).all()  # padded dimensions stay 0
+        assert np.abs(obs[e, :, :obs_dim]).sum() > 0 and (action[e, :-1, :action_dim] != 0).all()
+
+
+def test_multitask_agent_on_mt30():
+    """All 30 MT30 envs build; the agent plans with masked actions and takes an update with per-task gate entropy."""
+    import train
+
+    torch.manual_seed(0)
+    task_envs = train.make_envs(envs.MT30, seed=0)
+    obs_dim, action_dim = task_envs[0].obs_dim, task_envs[0].action_dim
+    own = [e.env.action_dim for e in task_envs]
+    assert len(task_envs) == 30 and (obs_dim, action_dim) == (24, 6)
+    masks = [[1.0] * d + [0.0] * (action_dim - d) for d in own]
+    small = dict(model_size=1, mlp_dim=32, expert_dim=16, enc_dim=32, latent_dim=16, num_samples=16, num_elites=4)
+    cfg = tdmpc.AgentConfig(**small, num_pi_trajs=2, iterations=1, task_dim=8)
+    agent = tdmpc.TDMPC2(cfg, obs_dim, action_dim, 30, masks, [e.episode_length for e in task_envs])
+    buffer = tdmpc.ReplayBuffer(30 * 8, obs_dim, action_dim, cfg.horizon, 8, seed=0)
+    rng = np.random.default_rng(0)
+    for i, env in enumerate(task_envs):
+        obs = [env.reset()]
+        actions = [envs.pad(rng.uniform(-1, 1, own[i]).astype(np.float32), action_dim) for _ in range(8)]
+        obs += [env.step(a)[0] for a in actions]  # the env takes the padded action and uses its own dimensions
+        buffer.add(np.stack(obs), np.stack(actions), np.zeros(8, np.float32), task=i)
+        action = agent.act(obs[-1], t0=True, task=i)
+        assert action.shape == (6,) and (action[own[i] :] == 0).all() and (action[: own[i]] != 0).all()
+    per_million = tdmpc.ReplayBuffer(10_000, obs_dim, action_dim, 3, 500).nbytes / 10_000  # bytes per transition = MB per 1M
+    assert per_million == pytest.approx((24 + 6 + 1) * 4 + 8 + 8, rel=0.01)  # obs, action, reward, task id, slice start
+    obs, action, reward, task = buffer.sample(64, "cpu")
+    with torch.no_grad():  # reference: per-sample gate entropy of the dynamics over the horizon, averaged per task
+        z, entropy = agent.model.encode(obs[0], task), 0
+        for t in range(cfg.horizon):
+            z, info = agent.model.next(z, action[t], task, diagnostics=True)
+            entropy = entropy + -(info["w"] * torch.log(info["w"] + 1e-12)).sum(-1) / cfg.horizon
+    out = agent.update(obs, action, reward, task)
+    counts = torch.bincount(task, minlength=30).float()
+    torch.testing.assert_close(out["task_samples"], counts)
+    torch.testing.assert_close(out["task_gate_entropy_sum"], torch.zeros(30).index_add(0, task, entropy), rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["--tasks", "walker-stand", "walker-rn"], 'unknown task "walker-rn"; did you mean: walker-run'),
+        (["--tasks", "walker", "walker-run"], "--tasks lists walker-run more than once"),
+        (["--tasks", "walker-walk"], "--tasks needs at least 2 tasks"),
+        (["--task", "walker-walk", "--tasks", "cartpole"], "not both"),
+    ],
+)
+def test_multitask_cli_errors(args, message):
+    _one_line_error(run("train.py", *args, check=False), message)
+
+
+def test_multitask_resume_mismatch(tmp_path):
+    for name, config, args, message in [
+        ("single", {"task": "cartpole-swingup", "agent": {}}, ["--tasks", "cartpole"], "holds a single-task run"),
+        ("multi", {"task": None, "tasks": MT_TASKS, "agent": {}}, ["--task", "walker-run"], "holds a multi-task run on mt3"),
+    ]:
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "config.json").write_text(json.dumps(config))
+        (tmp_path / name / "checkpoint.pt").write_bytes(b"")
+        _one_line_error(run("train.py", "--resume", tmp_path / name, *args, check=False), message)
+
+
+def test_multitask_kill_and_resume_matches_uninterrupted(mt_run, tmp_path):
+    """kill -9 after episode 2's checkpoint, resume: the same buffer, round-robin position and evaluations as mt_run."""
+    full, _ = mt_run
+    killed = tmp_path / "killed"
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "train.py"), "--tasks", *MT_TASKS, *map(str, MT_ARGS), "--run-dir", str(killed)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        env=ENV,
+        cwd=ROOT,
+    )
+    for line in proc.stdout:  # printed after episode 2's checkpoint: kill during episode 3 (or just after it)
+        if "train step     2000" in line:
+            proc.send_signal(signal.SIGKILL)
+            break
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL
+    assert "resumed at env step" in run("train.py", "--resume", killed).stdout
+    reference = torch.load(full / "checkpoint.pt", weights_only=True)
+    resumed = torch.load(killed / "checkpoint.pt", weights_only=True)
+    assert resumed["step"] == reference["step"] == 2000 and resumed["episode"] == 4
+    for key in ("obs", "action", "reward", "task"):
+        assert torch.equal(resumed["buffer"][key], reference["buffer"][key])  # RNG states of every task's env came back
+    assert resumed["rng"]["eval_env"] == reference["rng"]["eval_env"] and len(resumed["rng"]["env"]) == 3
+    for name in ("eval.csv", "eval_summary.csv"):
+        assert (killed / name).read_text() == (full / name).read_text()

@@ -32,11 +32,13 @@ import tyro
 import envs
 import prism
 import tdmpc
-from eval import evaluate
+from eval import PaddedEnv, evaluate
 
 ACTION_REPEAT = 2
 # flags that define the experiment: a resumed run must keep them
-STRUCTURAL = ("task", "tasks", "seed", "buffer_size", "seed_steps") + tuple(f.name for f in dataclasses.fields(tdmpc.AgentConfig))
+STRUCTURAL = ("task", "tasks", "seed", "buffer_size", "seed_steps") + tuple(
+    f.name for f in dataclasses.fields(tdmpc.AgentConfig)
+)
 
 
 @dataclass
@@ -50,7 +52,7 @@ class Args:
     seed: int = 1
     """random seed (torch, numpy, environment)"""
     run_dir: str | None = None
-    """output directory (default runs/{task}__{dynamics}-k{K}__s{seed})"""
+    """output directory (default runs/{task}__{dynamics}-k{K}__s{seed}; multi-task: the set's name or mt{N} for task)"""
     resume: str | None = None
     """continue the run in this directory from its checkpoint (flags not given are taken from its config.json)"""
     device: str = "auto"
@@ -104,11 +106,14 @@ def expand_tasks(tasks: list[str] | None) -> list[str] | None:
     return expanded
 
 
+def set_name(tasks: list[str]) -> str:
+    """A multi-task run's name: its named set (envs.TASK_SETS), else mt{number of tasks}."""
+    return next((k for k, v in envs.TASK_SETS.items() if v == tasks), f"mt{len(tasks)}")
+
+
 def describe(tasks: list[str]) -> str:
-    """A multi-task run's task list in a message: named set, or the tasks (abbreviated beyond 4)."""
-    name = next((k for k, v in envs.TASK_SETS.items() if v == tasks), None)
-    listed = ", ".join(tasks) if len(tasks) <= 4 else ", ".join(tasks[:3]) + ", ..."
-    return f"{name or f'mt{len(tasks)}'} ({listed})"
+    """A multi-task run's tasks in a message: its name and the tasks (abbreviated beyond 4)."""
+    return f"{set_name(tasks)} ({', '.join(tasks) if len(tasks) <= 4 else ', '.join(tasks[:3]) + ', ...'})"
 
 
 def check_args(args: Args) -> None:
@@ -116,7 +121,8 @@ def check_args(args: Args) -> None:
     if args.task is not None and args.tasks is not None:
         raise UsageError(f"give --task (one task) or --tasks (several), not both (got --task {args.task} and --tasks)")
     try:
-        envs.check_task(args.task) if args.tasks is None else None
+        if args.tasks is None:
+            envs.check_task(args.task)
     except ValueError as e:
         raise UsageError(str(e)) from None
     if a.dynamics not in ("prism", "moe", "mlp"):
@@ -180,7 +186,9 @@ def resolve_resume(args: Args) -> Args:
     if given["tasks"] is not None and merged.get("tasks") is None:
         raise UsageError(f"--resume {run_dir} holds a single-task run ({merged['task']}), not a multi-task one: drop --tasks")
     if given["task"] is not None and merged.get("tasks") is not None:
-        raise UsageError(f"--resume {run_dir} holds a multi-task run on {describe(merged['tasks'])}, not --task {given['task']}")
+        raise UsageError(
+            f"--resume {run_dir} holds a multi-task run on {describe(merged['tasks'])}, not --task {given['task']}"
+        )
     for name, value in given.items():
         if name in ("resume", "run_dir") or value == default[name] or value == merged.get(name):
             continue
@@ -193,6 +201,14 @@ def resolve_resume(args: Args) -> Args:
     top = {k: v for k, v in merged.items() if k in default and k not in dataclasses.asdict(tdmpc.AgentConfig())}
     agent = tdmpc.AgentConfig(**{k: merged[k] for k in dataclasses.asdict(tdmpc.AgentConfig())})
     return dataclasses.replace(Args(**{**top, "agent": agent}), resume=str(run_dir), run_dir=str(run_dir))
+
+
+def make_envs(tasks: list[str], seed: int) -> list:
+    """One env per task; with several, padded to the largest observation and action sizes (eval.PaddedEnv, TD-MPC2's)."""
+    made = [envs.make_env(task, seed) for task in tasks]
+    if len(made) == 1:
+        return made
+    return [PaddedEnv(e, max(e.obs_dim for e in made), max(e.action_dim for e in made)) for e in made]
 
 
 def truncate_csv(path: Path, max_step: int) -> None:
@@ -238,11 +254,19 @@ TRAIN_FIELDS = [
 
 
 def main(args: Args) -> None:
+    args = dataclasses.replace(args, tasks=expand_tasks(args.tasks))
     if args.resume:
         args = resolve_resume(args)
+    if args.tasks is None and args.task is None:
+        args = dataclasses.replace(args, task="walker-run")  # the default task
     check_args(args)
-    cfg = args.agent
-    run_name = f"{args.task}__{cfg.dynamics}" + (f"-k{cfg.num_experts}" if cfg.dynamics != "mlp" else "") + f"__s{args.seed}"
+    if args.tasks and args.agent.task_dim is None:  # DESIGN.md: 96, and 64 for mt30 at model sizes 5-48 (TD-MPC2)
+        mt30 = sorted(args.tasks) == sorted(envs.MT30) and args.agent.model_size >= 5
+        args = dataclasses.replace(args, agent=dataclasses.replace(args.agent, task_dim=64 if mt30 else 96))
+    cfg, multitask = args.agent, args.tasks is not None
+    task_names = args.tasks or [args.task]
+    family_name = cfg.dynamics + (f"-k{cfg.num_experts}" if cfg.dynamics != "mlp" else "")
+    run_name = f"{set_name(task_names) if multitask else args.task}__{family_name}__s{args.seed}"
     run_dir = Path(args.run_dir or f"runs/{run_name}")
     if not args.resume and (run_dir / "checkpoint.pt").exists():
         raise UsageError(f"{run_dir} already holds a run: pass --resume {run_dir} to continue it, or choose another --run-dir")
@@ -262,14 +286,21 @@ def main(args: Args) -> None:
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise UsageError(f"--device {device} asked for CUDA, which this torch build or machine lacks: use --device cpu")
 
-    # environments, agent, replay buffer
-    env, eval_env = envs.make_env(args.task, args.seed), envs.make_env(args.task, args.seed + 10_000)
-    episode_length = env.episode_length
+    # environments (multi-task: padded to the largest observation and action), agent, replay buffer
+    train_envs, eval_envs = make_envs(task_names, args.seed), make_envs(task_names, args.seed + 10_000)
+    obs_dim, action_dim = train_envs[0].obs_dim, train_envs[0].action_dim
+    task_action_dims = [getattr(e, "env", e).action_dim for e in train_envs]  # each task's own action size
+    action_masks = [[1.0] * d + [0.0] * (action_dim - d) for d in task_action_dims]  # (num_tasks, action_dim)
+    episode_length = max(e.episode_length for e in train_envs)
     seed_steps = (args.seed_steps // ACTION_REPEAT) if args.seed_steps is not None else max(1000, 5 * episode_length)
+    if args.seed_steps is None and multitask:  # whole rounds of the task cycle: the same number of random episodes each
+        cycle = episode_length * len(task_names)
+        seed_steps = -(-seed_steps // cycle) * cycle
     total_steps = args.steps // ACTION_REPEAT
     capacity = (args.buffer_size or args.steps) // ACTION_REPEAT + episode_length
-    agent = tdmpc.TDMPC2(cfg, env.obs_dim, env.action_dim, episode_lengths=(episode_length,), device=device)
-    buffer = tdmpc.ReplayBuffer(capacity, env.obs_dim, env.action_dim, cfg.horizon, episode_length, seed=args.seed)
+    lengths = tuple(e.episode_length for e in train_envs)  # per-task discounts
+    agent = tdmpc.TDMPC2(cfg, obs_dim, action_dim, len(task_names), action_masks, lengths, device=device)
+    buffer = tdmpc.ReplayBuffer(capacity, obs_dim, action_dim, cfg.horizon, episode_length, seed=args.seed)
     if args.compile:
         agent.value = torch.compile(agent.value)
         agent.update = torch.compile(agent.update)
@@ -281,11 +312,16 @@ def main(args: Args) -> None:
         if cfg.dynamics != "mlp"
         else ""
     )
-    print(f"{args.task} | {family} | size {cfg.model_size} | device {device} | run dir {run_dir}")
+    tasks_text = f"{describe(task_names)}, obs {obs_dim}, action {action_dim}, task dim {cfg.task_dim}" if multitask else ""
+    print(f"{tasks_text or args.task} | {family} | size {cfg.model_size} | device {device} | run dir {run_dir}")
     print(
         "parameters: "
         + ", ".join(f"{k} {prism.count_parameters(v) / 1e6:.3f}M" for k, v in counts.items())
         + f", total {prism.count_parameters(m) - prism.count_parameters(m.target_qs):,}"
+    )
+    print(
+        f"replay buffer: {buffer.nbytes / 1e6:.1f} MB for capacity {capacity:,} transitions "
+        f"({buffer.nbytes / capacity:.0f} MB per 1M transitions = 2M env steps); {seed_steps * ACTION_REPEAT} seed env steps"
     )
 
     step, episode = 0, 0
@@ -293,18 +329,23 @@ def main(args: Args) -> None:
         ckpt = tdmpc.load_checkpoint(run_dir / "checkpoint.pt", config=dataclasses.asdict(args))
         agent.load_state_dict(ckpt["agent"])
         buffer.load_state_dict(ckpt["buffer"])
-        step, episode = ckpt["step"], ckpt["episode"]
+        step, episode = ckpt["step"], ckpt["episode"]  # the episode counter is also the round-robin position
         np_rng.bit_generator.state = ckpt["rng"]["numpy"]
         torch.set_rng_state(ckpt["rng"]["torch"])
-        env.set_rng_state(ckpt["rng"]["env"])
-        eval_env.set_rng_state(ckpt["rng"]["eval_env"])
+        for key, task_envs in (("env", train_envs), ("eval_env", eval_envs)):
+            states = ckpt["rng"][key] if multitask else [ckpt["rng"][key]]  # single-task: one dict, as before
+            for env, state in zip(task_envs, states, strict=True):
+                env.set_rng_state(state)
         # train.csv rows up to the checkpoint were logged before it; the evaluation at its step comes after it
         truncate_csv(run_dir / "train.csv", step * ACTION_REPEAT)
         truncate_csv(run_dir / "eval.csv", step * ACTION_REPEAT - 1)
+        truncate_csv(run_dir / "eval_summary.csv", step * ACTION_REPEAT - 1)
         print(f"resumed at env step {step * ACTION_REPEAT} (episode {episode}, {buffer.num_steps} transitions in the buffer)")
     (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
-    eval_log = CSVLog(run_dir / "eval.csv", ["step", "reward", "seed"])
-    train_log = CSVLog(run_dir / "train.csv", TRAIN_FIELDS)
+    eval_log = CSVLog(run_dir / "eval.csv", ["step", "reward", "seed"] + ["task"] * multitask)
+    summary_log = CSVLog(run_dir / "eval_summary.csv", ["step", "score", "seed", *task_names]) if multitask else None
+    gate_fields = [f"gate_entropy/{t}" for t in task_names] if multitask and cfg.dynamics != "mlp" else []
+    train_log = CSVLog(run_dir / "train.csv", TRAIN_FIELDS + gate_fields)
     wandb = None
     if args.track:
         import wandb  # optional dependency
@@ -312,6 +353,8 @@ def main(args: Args) -> None:
         wandb.init(project=args.wandb_project, name=run_name, config=dataclasses.asdict(args), resume="allow", id=run_name)
 
     def save():
+        env_states = [e.get_rng_state() for e in train_envs]
+        eval_states = [e.get_rng_state() for e in eval_envs]
         state = {
             "config": dataclasses.asdict(args),
             "agent": agent.state_dict(),
@@ -321,11 +364,34 @@ def main(args: Args) -> None:
             "rng": {
                 "numpy": np_rng.bit_generator.state,
                 "torch": torch.get_rng_state(),
-                "env": env.get_rng_state(),
-                "eval_env": eval_env.get_rng_state(),
+                "env": env_states if multitask else env_states[0],
+                "eval_env": eval_states if multitask else eval_states[0],
             },
         }
         tdmpc.save_checkpoint(state, run_dir / "checkpoint.pt")
+
+    def run_evaluation(final: bool = False) -> None:
+        """Evaluate every task: eval.csv rows, eval_summary.csv (multi-task), a progress line, W&B."""
+        env_step, means = step * ACTION_REPEAT, []
+        for i, (name, env) in enumerate(zip(task_names, eval_envs)):
+            video = None
+            if args.save_video and not final:
+                video = run_dir / "videos" / (f"step{env_step}_{name}.mp4" if multitask else f"step{env_step}.mp4")
+            returns = evaluate(agent, env, args.eval_episodes, task=i if multitask else None, video_path=video)
+            means.append(float(np.mean(returns)))
+            eval_log.write({"step": env_step, "reward": f"{means[-1]:.2f}", "seed": args.seed, "task": name})
+        returns_text = {t: f"{r:.2f}" for t, r in zip(task_names, means)}
+        score = float(np.mean(means)) / envs.EPISODE_ENV_STEPS  # normalised: DMC returns are at most 1000
+        end = " (final)" if final else ""
+        if multitask:
+            summary_log.write({"step": env_step, "score": f"{score:.4f}", "seed": args.seed, **returns_text})
+            per_task = " | " + ", ".join(f"{t} {r:.0f}" for t, r in zip(task_names, means)) if len(means) <= 8 else ""
+            print(f"eval  step {env_step:>8} | score {score:.3f}{per_task}{end}")
+        else:
+            print(f"eval  step {env_step:>8} | return {means[0]:7.1f} +- {np.std(returns):5.1f}{end}")
+        if wandb:
+            per_task = {f"eval/episode_reward/{t}": r for t, r in zip(task_names, means)} if multitask else {}
+            wandb.log({"eval/episode_reward": np.mean(means), "eval/score": score, **per_task}, step=env_step)
 
     # SIGTERM behaves like Ctrl-C: stop at once; the checkpoint of the last episode end stays valid
     signal.signal(signal.SIGTERM, signal.default_int_handler)
@@ -335,43 +401,46 @@ def main(args: Args) -> None:
         while step < total_steps:
             # ---- episode boundary: evaluate (at the first episode end at or after each multiple of --eval-freq)
             if step * ACTION_REPEAT % args.eval_freq < episode_length * ACTION_REPEAT or step == 0:
-                video = run_dir / "videos" / f"step{step * ACTION_REPEAT}.mp4" if args.save_video else None
-                returns = evaluate(agent, eval_env, args.eval_episodes, video_path=video)
-                eval_log.write({"step": step * ACTION_REPEAT, "reward": f"{np.mean(returns):.2f}", "seed": args.seed})
-                print(f"eval  step {step * ACTION_REPEAT:>8} | return {np.mean(returns):7.1f} +- {np.std(returns):5.1f}")
-                if wandb:
-                    wandb.log({"eval/episode_reward": np.mean(returns)}, step=step * ACTION_REPEAT)
+                run_evaluation()
+            i = episode % len(task_names)  # round-robin over the tasks, episode by episode
+            env, task = train_envs[i], (i if multitask else None)
             obs, done, t0 = env.reset(), False, True
             ep_obs, ep_action, ep_reward = [obs], [], []
             while not done:
-                if step < seed_steps:
-                    action = np_rng.uniform(-1, 1, env.action_dim).astype(np.float32)
+                if step < seed_steps:  # random in the task's own dimensions, 0 in the padded ones
+                    action = envs.pad(np_rng.uniform(-1, 1, task_action_dims[i]).astype(np.float32), action_dim)
                 else:
-                    action = agent.act(obs, t0=t0)
+                    action = agent.act(obs, t0=t0, task=task)  # masked by the planner
                 obs, reward, done, _ = env.step(action)
                 ep_obs.append(obs), ep_action.append(action), ep_reward.append(reward)
                 step, t0 = step + 1, False
                 if step >= seed_steps and buffer.num_starts > 0:
                     # pretrain with as many updates as seed steps collected, then one update per agent step
                     for _ in range(step if agent.num_updates == 0 else 1):
-                        metrics = agent.update(*buffer.sample(cfg.batch_size, agent.device)[:3])
+                        batch = buffer.sample(cfg.batch_size, agent.device)  # obs, action, reward, task
+                        metrics = agent.update(*(batch if multitask else batch[:3]))
                         for k, v in metrics.items():
                             sums[k] = sums.get(k, 0.0) + v
                         num_logged += 1
-            buffer.add(np.stack(ep_obs), np.stack(ep_action), np.array(ep_reward, np.float32))
+            buffer.add(np.stack(ep_obs), np.stack(ep_action), np.array(ep_reward, np.float32), task=i)
             episode += 1
 
             # ---- logging and checkpoints, at episode ends
             now = time.time()
             sps = (step - last_log_step) * ACTION_REPEAT / max(now - last_time, 1e-9)
             eta = (total_steps - step) * (now - start_time) / max(step - start_step, 1)
+            gates = {}
+            if "task_samples" in sums:  # per-task gate entropy: mean over that task's samples in the logged updates
+                samples, entropy = sums["task_samples"].tolist(), sums["task_gate_entropy_sum"].tolist()
+                gates = {f"gate_entropy/{t}": f"{h / n:.6g}" for t, h, n in zip(task_names, entropy, samples) if n}
             row = {
                 "step": step * ACTION_REPEAT,
                 "agent_step": step,
                 "episode": episode,
                 "episode_reward": f"{sum(ep_reward):.2f}",
                 "sps": f"{sps:.2f}",
-                **{k: f"{float(v) / max(num_logged, 1):.6g}" for k, v in sums.items()},
+                **{k: f"{float(v) / max(num_logged, 1):.6g}" for k, v in sums.items() if not k.startswith("task_")},
+                **gates,
             }
             if step * ACTION_REPEAT - last_log_step * ACTION_REPEAT >= args.log_freq or step >= total_steps:
                 train_log.write(row)
@@ -388,13 +457,12 @@ def main(args: Args) -> None:
             if step * ACTION_REPEAT % args.checkpoint_freq < episode_length * ACTION_REPEAT or step >= total_steps:
                 save()
             print(
-                f"train step {step * ACTION_REPEAT:>8}/{args.steps} (agent {step}) | episode {episode} | "
-                f"return {sum(ep_reward):7.1f} | SPS {sps:5.1f} | ETA {eta / 3600:5.2f} h",
+                f"train step {step * ACTION_REPEAT:>8}/{args.steps} (agent {step}) | episode {episode}"
+                + (f" ({task_names[i]})" if multitask else "")
+                + f" | return {sum(ep_reward):7.1f} | SPS {sps:5.1f} | ETA {eta / 3600:5.2f} h",
                 flush=True,
             )
-        returns = evaluate(agent, eval_env, args.eval_episodes)
-        eval_log.write({"step": step * ACTION_REPEAT, "reward": f"{np.mean(returns):.2f}", "seed": args.seed})
-        print(f"eval  step {step * ACTION_REPEAT:>8} | return {np.mean(returns):7.1f} +- {np.std(returns):5.1f} (final)")
+        run_evaluation(final=True)
     except KeyboardInterrupt:
         print(
             f"interrupted at env step {step * ACTION_REPEAT}; resume from the last checkpoint with: "
