@@ -109,7 +109,7 @@ def two_hot(x: torch.Tensor, vmin: float, vmax: float, num_bins: int) -> torch.T
     pos = (
         symlog(x).clamp(vmin, vmax) - vmin
     ) / bin_size  # (..., 1), in [0, num_bins - 1]
-    lower = pos.floor().clamp(max=num_bins - 2)
+    lower = pos.nan_to_num(0.0).floor().clamp(0, num_bins - 2)  # a NaN target stays NaN in offset (and in the loss)
     offset = pos - lower
     target = torch.zeros(*x.shape[:-1], num_bins, device=x.device, dtype=x.dtype)
     target.scatter_(-1, lower.long(), 1 - offset)
@@ -716,10 +716,14 @@ def save_checkpoint(state: dict, path: Path) -> None:
     """Atomic save: write a temporary file, fsync, rename over the old one. A kill at any moment leaves a valid file."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        torch.save({"version": CHECKPOINT_VERSION, **state}, f)
-        f.flush()
-        os.fsync(f.fileno())
+    try:
+        with open(tmp, "wb") as f:
+            torch.save({"version": CHECKPOINT_VERSION, **state}, f)
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError:  # disk full, quota, I/O error: the previous checkpoint is untouched
+        tmp.unlink(missing_ok=True)
+        raise
     os.replace(tmp, path)
     dir_fd = os.open(path.parent, os.O_RDONLY)
     try:

@@ -447,6 +447,115 @@ def test_curves_plot(tiny_run, tmp_path):
     assert (tmp_path / "c.png").stat().st_size > 5000
 
 
+# -------------------------------------------------------------------- robustness: crashes, signals, faults, disk
+ROBUST = ["--task", "cartpole-swingup", "--seed-steps", 1000, "--eval-freq", 100_000, "--checkpoint-freq", 1000, *TINY]
+
+
+def wait_for(predicate, timeout=120.0):
+    end = time.time() + timeout
+    while not predicate():
+        assert time.time() < end, "timed out"
+        time.sleep(0.05)
+
+
+def test_random_kills_never_break_the_checkpoint(tmp_path):
+    """SIGKILL at random moments, three times, resuming each time: the checkpoint always loads and the run finishes."""
+    import random
+
+    rng, run_dir = random.Random(0), tmp_path / "r"
+    ckpt = run_dir / "checkpoint.pt"
+    for i in range(3):
+        args = [*ROBUST, "--steps", 5000, "--run-dir", run_dir] if i == 0 else ["--resume", run_dir]
+        proc = subprocess.Popen([sys.executable, str(ROOT / "train.py"), *map(str, args)], env=ENV, cwd=ROOT,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        wait_for(ckpt.exists)
+        time.sleep(rng.uniform(0.0, 3.0))
+        proc.kill()
+        proc.wait()
+        state = torch.load(ckpt, weights_only=True)  # whatever the moment, the file on disk is a whole checkpoint
+        assert state["buffer"]["counts"][2] == state["step"]
+    run("train.py", "--resume", run_dir)
+    assert torch.load(ckpt, weights_only=True)["step"] == 2500
+
+
+def test_half_written_checkpoint_is_ignored(tmp_path, tiny_run):
+    """A crash inside save_checkpoint leaves at most a stray .tmp: the previous checkpoint stays valid and resumable."""
+    import shutil
+
+    run_dir = tmp_path / "r"
+    shutil.copytree(tiny_run, run_dir)
+    good = (run_dir / "checkpoint.pt").read_bytes()
+    (run_dir / "checkpoint.pt.tmp").write_bytes(good[: len(good) // 2])  # what a kill during the write leaves
+    assert tdmpc.load_checkpoint(run_dir / "checkpoint.pt")["step"] == 1000
+    run("train.py", "--resume", run_dir, "--steps", 3000)
+    assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["step"] == 1500
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_interrupt_saves_a_checkpoint(tmp_path, sig):
+    run_dir = tmp_path / "r"
+    proc = subprocess.Popen([sys.executable, str(ROOT / "train.py"), *map(str, [*ROBUST, "--steps", 4000, "--run-dir", run_dir])],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
+    for line in proc.stdout:
+        if "train step     2000" in line:  # episode 2 saved; interrupt during episode 3
+            time.sleep(1.0)
+            proc.send_signal(sig)
+            break
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and "--resume" in err, err
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    assert 1000 < state["step"] < 1500 and state["buffer"]["counts"][2] == state["step"]  # the partial episode was kept
+    run("train.py", "--resume", run_dir)
+    assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["step"] == 2000
+
+
+def test_disk_full_on_save(tmp_path):
+    run_dir = tmp_path / "r"
+    run_dir.mkdir()
+    (run_dir / "checkpoint.pt.tmp").symlink_to("/dev/full")  # every write there fails with ENOSPC
+    proc = run("train.py", *ROBUST, "--steps", 2000, "--run-dir", run_dir, check=False)
+    assert proc.returncode == 2 and "disk full" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
+def corrupt(run_dir: Path, edit) -> None:
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    edit(state)
+    tdmpc.save_checkpoint({k: v for k, v in state.items() if k != "version"}, run_dir / "checkpoint.pt")
+
+
+def test_nan_stops_the_run_and_keeps_the_checkpoint(tmp_path, tiny_run):
+    import shutil
+
+    run_dir = tmp_path / "r"
+    shutil.copytree(tiny_run, run_dir)
+    corrupt(run_dir, lambda s: s["agent"]["model"]["dynamics.head.expert1.weight"].view(-1)[0].fill_(float("nan")))
+    before = (run_dir / "checkpoint.pt").read_bytes()
+    proc = run("train.py", "--resume", run_dir, "--steps", 3000, check=False)
+    assert proc.returncode == 3, proc.stderr
+    assert "non-finite consistency loss" in proc.stderr and "dynamics" in proc.stderr and "env step 2002" in proc.stderr
+    assert (run_dir / "checkpoint.pt").read_bytes() == before
+
+
+def test_nan_batches_can_be_skipped(tmp_path, tiny_run):
+    import shutil
+
+    run_dir = tmp_path / "r"
+    shutil.copytree(tiny_run, run_dir)
+    corrupt(run_dir, lambda s: s["buffer"]["obs"][700].fill_(float("nan")))  # one bad transition in the replay buffer
+    proc = run("train.py", "--resume", run_dir, "--steps", 3000, "--skip-nonfinite")
+    assert "skipped" in proc.stdout
+    rows = (run_dir / "train.csv").read_text().splitlines()
+    last = dict(zip(rows[0].split(","), rows[-1].split(",")))
+    assert int(last["skipped_updates"]) > 0 and np.isfinite(float(last["consistency_loss"]))
+
+
+def test_memory_command(tmp_path):
+    out = tmp_path / "memory.json"
+    run("eval.py", "memory", "--updates", 200, "--every", 50, "--capacity", 5000, "--out", out)
+    result = json.loads(out.read_text())
+    assert result["buffer_nbytes"] == result["buffer_bytes_predicted"] and len(result["rss_mb"]) == 4
+
+
 # -------------------------------------------------------------------- eval.py analyses
 def read_csv(path):
     with open(path) as f:

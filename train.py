@@ -17,7 +17,9 @@ step,score,seed and each task's return, score being the mean normalised return (
 
 import csv
 import dataclasses
+import errno
 import json
+import os
 import signal
 import sys
 import time
@@ -79,6 +81,8 @@ class Args:
     """environment steps of random actions before learning (default max(1000, 5 x episode length) agent steps, in
     multi-task runs rounded up to whole rounds of the task cycle: every task gets the same number, at least 1, of random
     episodes)"""
+    skip_nonfinite: bool = False
+    """skip an update whose loss, gradient or gate weights are NaN/inf (and count it) instead of stopping the run"""
     buffer_size: int | None = None
     """replay capacity in environment steps (default: --steps, so nothing is overwritten)"""
     agent: Annotated[tdmpc.AgentConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=tdmpc.AgentConfig)
@@ -86,6 +90,15 @@ class Args:
 
 class UsageError(Exception):
     """A mistake in the command line or the run directory: printed as one line, exit code 2."""
+
+
+class NumericalFault(Exception):
+    """A NaN/inf in a loss, gradient or gate weight: printed as one line, exit code 3, the last checkpoint is kept."""
+
+
+def rss_mb() -> float:
+    """Resident memory of this process in MB (logged in train.csv; flat over a run unless something leaks)."""
+    return int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20 if sys.platform == "linux" else 0.0
 
 
 def expand_tasks(tasks: list[str] | None) -> list[str] | None:
@@ -239,6 +252,8 @@ TRAIN_FIELDS = [
     "episode",
     "episode_reward",
     "sps",
+    "rss_mb",
+    "skipped_updates",
     "consistency_loss",
     "reward_loss",
     "value_loss",
@@ -393,20 +408,32 @@ def main(args: Args) -> None:
             per_task = {f"eval/episode_reward/{t}": r for t, r in zip(task_names, means)} if multitask else {}
             wandb.log({"eval/episode_reward": np.mean(means), "eval/score": score, **per_task}, step=env_step)
 
-    # SIGTERM behaves like Ctrl-C: stop at once; the checkpoint of the last episode end stays valid
-    signal.signal(signal.SIGTERM, signal.default_int_handler)
+    # Ctrl-C / SIGTERM: finish the agent step, keep the partial episode, save, exit 130 (a second one stops at once;
+    # during an evaluation the evaluation is abandoned: the agent is then exactly as at the last episode end)
+    stop = {"requested": False, "in_eval": False}
+
+    def on_signal(signum, frame):
+        if stop["requested"] or stop["in_eval"]:
+            raise KeyboardInterrupt
+        stop["requested"] = True
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    skipped = 0
     sums, num_logged, last_log_step, last_time = {}, 0, step, time.time()
     start_time, start_step = time.time(), step
     try:
-        while step < total_steps:
+        while step < total_steps and not stop["requested"]:
             # ---- episode boundary: evaluate (at the first episode end at or after each multiple of --eval-freq)
             if step * ACTION_REPEAT % args.eval_freq < episode_length * ACTION_REPEAT or step == 0:
+                stop["in_eval"] = True
                 run_evaluation()
+                stop["in_eval"] = False
             i = episode % len(task_names)  # round-robin over the tasks, episode by episode
             env, task = train_envs[i], (i if multitask else None)
             obs, done, t0 = env.reset(), False, True
             ep_obs, ep_action, ep_reward = [obs], [], []
-            while not done:
+            while not done and not stop["requested"] and step < total_steps:  # the last episode may be cut at --steps
                 if step < seed_steps:  # random in the task's own dimensions, 0 in the padded ones
                     action = envs.pad(np_rng.uniform(-1, 1, task_action_dims[i]).astype(np.float32), action_dim)
                 else:
@@ -414,15 +441,26 @@ def main(args: Args) -> None:
                 obs, reward, done, _ = env.step(action)
                 ep_obs.append(obs), ep_action.append(action), ep_reward.append(reward)
                 step, t0 = step + 1, False
+                if done:  # store the episode before this step's updates (pretraining then sees every seed episode)
+                    buffer.add(np.stack(ep_obs), np.stack(ep_action), np.array(ep_reward, np.float32), task=i)
                 if step >= seed_steps and buffer.num_starts > 0:
                     # pretrain with as many updates as seed steps collected, then one update per agent step
                     for _ in range(step if agent.num_updates == 0 else 1):
                         batch = buffer.sample(cfg.batch_size, agent.device)  # obs, action, reward, task
-                        metrics = agent.update(*(batch if multitask else batch[:3]))
+                        try:
+                            metrics = agent.update(*(batch if multitask else batch[:3]))
+                        except tdmpc.NonFiniteError as e:
+                            if not args.skip_nonfinite:
+                                raise NumericalFault(f"{e} (env step {step * ACTION_REPEAT}); the last good checkpoint "
+                                                     f"{run_dir / 'checkpoint.pt'} is kept (or rerun with --skip-nonfinite)")
+                            skipped += 1
+                            print(f"skipped update at env step {step * ACTION_REPEAT}: {e}", flush=True)
+                            continue
                         for k, v in metrics.items():
                             sums[k] = sums.get(k, 0.0) + v
                         num_logged += 1
-            buffer.add(np.stack(ep_obs), np.stack(ep_action), np.array(ep_reward, np.float32), task=i)
+            if not done and ep_action:  # interrupted: keep the partial episode as a truncated one (like a time limit)
+                buffer.add(np.stack(ep_obs), np.stack(ep_action), np.array(ep_reward, np.float32), task=i)
             episode += 1
 
             # ---- logging and checkpoints, at episode ends
@@ -439,6 +477,8 @@ def main(args: Args) -> None:
                 "episode": episode,
                 "episode_reward": f"{sum(ep_reward):.2f}",
                 "sps": f"{sps:.2f}",
+                "rss_mb": f"{rss_mb():.1f}",
+                "skipped_updates": skipped,
                 **{k: f"{float(v) / max(num_logged, 1):.6g}" for k, v in sums.items() if not k.startswith("task_")},
                 **gates,
             }
@@ -462,13 +502,18 @@ def main(args: Args) -> None:
                 + f" | return {sum(ep_reward):7.1f} | SPS {sps:5.1f} | ETA {eta / 3600:5.2f} h",
                 flush=True,
             )
+        if stop["requested"]:
+            save()
+            stop["saved"] = True
+            raise KeyboardInterrupt
         run_evaluation(final=True)
     except KeyboardInterrupt:
-        print(
-            f"interrupted at env step {step * ACTION_REPEAT}; resume from the last checkpoint with: "
-            f"python train.py --resume {run_dir}",
-            file=sys.stderr,
-        )
+        if stop["in_eval"] and not stop["requested"]:  # abandoned evaluation: the agent is as at the last episode end
+            save()
+            stop["saved"] = True
+        kept = "checkpoint saved" if stop.get("saved") else "stopped at once, the last checkpoint is kept"
+        print(f"interrupted at env step {step * ACTION_REPEAT}, {kept}; continue with: python train.py --resume {run_dir}",
+              file=sys.stderr)
         sys.exit(130)
     finally:
         if wandb:
@@ -484,8 +529,12 @@ if __name__ == "__main__":
     except tdmpc.CheckpointError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
+    except NumericalFault as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(3)
     except OSError as e:
-        if e.errno == 28:  # ENOSPC
-            print(f"error: disk full while writing ({e.filename}); free space and resume with --resume", file=sys.stderr)
+        if e.errno == errno.ENOSPC:
+            print(f"error: disk full while writing the checkpoint or logs ({e.strerror}); the previous checkpoint is intact: "
+                  "free space and continue with --resume", file=sys.stderr)
             sys.exit(2)
         raise
