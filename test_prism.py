@@ -14,11 +14,13 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+import tyro
 
 import envs
 import eval as ev
 import prism
 import tdmpc
+import train
 
 ROOT = Path(__file__).resolve().parent
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
@@ -554,6 +556,134 @@ def test_memory_command(tmp_path):
     run("eval.py", "memory", "--updates", 200, "--every", 50, "--capacity", 5000, "--out", out)
     result = json.loads(out.read_text())
     assert result["buffer_nbytes"] == result["buffer_bytes_predicted"] and len(result["rss_mb"]) == 4
+
+
+# -------------------------------------------------------------------- sweeps (train.py sweep)
+SWEEP = [sys.executable, str(ROOT / "train.py"), "sweep"]
+# 2 episodes of random actions (--seed-steps beyond --steps: no updates, the cheapest run that checkpoints part-way),
+# evaluated at 0, 1000 (after the first checkpoint) and 2000 env steps
+CELL = ["--steps", "2000", "--seed-steps", "4000", "--eval-freq", "1000", "--checkpoint-freq", "1000", *TINY]
+
+
+def sweep(*args, check=True):
+    proc = subprocess.run([*SWEEP, *map(str, args)], capture_output=True, text=True, env=ENV, cwd=ROOT, timeout=600)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"sweep {args} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
+    return proc
+
+
+def test_sweep_dry_run_grid(tmp_path, capsys):
+    """In-process: 2 K x 2 H x (prism, mlp) x 2 seeds = 8 prism cells + 4 mlp cells (mlp ignores K), named by their
+    settings, each with the flags after -- and its share of threads."""
+    args = ["--num-experts", "2", "4", "--horizon", "3", "5", "--dynamics", "prism", "mlp", "--seed", "1", "2",
+            "--task", "cartpole-swingup", "--sweep-dir", str(tmp_path), "--workers", "2", "--dry-run",
+            "--", "--steps", "20000", "--model-size", "1"]  # fmt: skip
+    assert train.sweep_main(tyro.cli(train.Sweep, args=args)) == 0
+    lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("python train.py")]
+    assert len(lines) == 12
+    names = sorted(ln.split("--run-dir ")[1].split()[0].rsplit("/", 1)[1] for ln in lines)
+    assert names[0] == "cartpole-swingup__mlp__h3__s1" and "cartpole-swingup__prism-k4__h5__s2" in names
+    assert len(set(names)) == 12 and sum("__mlp__" in n for n in names) == 4
+    assert all(ln.endswith("--steps 20000 --model-size 1") for ln in lines)
+    threads = max(1, len(os.sched_getaffinity(0)) // 2)
+    assert all(f"--threads {threads}" in ln for ln in lines)
+    assert not any("--num-experts" in ln for ln in lines if "--dynamics mlp" in ln)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--task", "cartpole-swing"], "unknown task"),
+        (["--num-experts", "2", "0"], "--num-experts 0"),
+        (["--dynamics", "prism", "transformer"], "--dynamics 'transformer'"),
+        (["--seed"], "--seed needs at least one value"),
+        (["--", "--horizon", "5"], "--horizon after --"),
+        (["--workers", "0"], "--workers"),
+    ],
+)
+def test_sweep_usage_errors(args, message):
+    with pytest.raises(train.UsageError, match=message):
+        train.sweep_main(tyro.cli(train.Sweep, args=[*args, "--dry-run"]))
+
+
+def test_sweep_usage_error_is_one_line():
+    proc = sweep("--num-experts", "0", "--dry-run", check=False)
+    assert proc.returncode == 2 and proc.stderr.strip().count("\n") == 0 and proc.stderr.startswith("error: --num-experts 0")
+
+
+def test_sweep_pool_kill_resume_skip(tmp_path):
+    """Local pool, 2 cells: the first is SIGKILLed after its first checkpoint; it is reported with its log and the other
+    cell still runs. A rerun resumes the killed cell (--resume, its log says so), skips the finished one, and
+    aggregates both into sweep.csv (mean, IQM, CI) and the figures."""
+    grid = ["--task", "cartpole-swingup", "--dynamics", "prism", "mlp", "--num-experts", "2", "--sweep-dir", tmp_path,
+            "--workers", "1"]  # fmt: skip
+    args = [*grid, "--", *CELL]
+    prism, mlp = tmp_path / "cartpole-swingup__prism-k2__h3__s1", tmp_path / "cartpole-swingup__mlp__h3__s1"
+    proc = subprocess.Popen([*SWEEP, *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV,
+                            cwd=ROOT)  # fmt: skip
+    try:
+        deadline = time.time() + 300
+        while not (prism / "checkpoint.pt").exists() and time.time() < deadline and proc.poll() is None:
+            time.sleep(0.05)
+        log = (prism / "sweep.log").read_text()
+        pid = int(log.split("# sweep: pid ")[1].split()[0])  # the cell's train.py process
+        os.kill(pid, signal.SIGKILL)
+        out, _ = proc.communicate(timeout=300)
+    finally:
+        proc.kill()
+    assert "(final)" not in log and proc.returncode == 1, out
+    assert f"FAILED {prism.name}: killed by signal 9; log {prism / 'sweep.log'}" in out
+    assert f"finished {mlp.name}" in out and "1 of 2 cells failed" in out
+    assert int(read_csv(prism / "eval.csv")[-1]["step"]) < 2000 and read_csv(mlp / "eval.csv")[-1]["step"] == "2000"
+
+    out = sweep(*args).stdout
+    assert "2 cells" in out and "0 to start, 1 to resume, 1 finished" in out
+    log = (prism / "sweep.log").read_text()
+    assert "resume " in log and "--resume" in log and "resumed at env step 1000" in log and "(final)" in log
+    assert (mlp / "sweep.log").read_text().count("# sweep 20") == 1  # skipped: never started again
+    steps = [int(r["step"]) for r in read_csv(prism / "eval.csv")]
+    assert steps == [0, 1000, 2000]  # the killed attempt's rows after its checkpoint were dropped, none repeated
+    rows = read_csv(tmp_path / "sweep.csv")
+    assert [r["dynamics"] for r in rows] == ["mlp", "prism"]
+    assert {"mean", "mean_lo", "mean_hi", "iqm", "iqm_lo", "iqm_hi", "runs"} <= set(rows[0])
+    assert all(float(r["iqm_lo"]) <= float(r["iqm"]) <= float(r["iqm_hi"]) for r in rows)
+    for name in ("return_vs_k.png", "return_vs_horizon.png", "curves.png", "cells.csv"):
+        assert (tmp_path / name).stat().st_size > 0
+    assert "0 to start, 0 to resume, 2 finished" in sweep(*grid, "--aggregate-only", "--", *CELL).stdout
+
+
+def test_sweep_submitit_local_executor_and_failing_cell(tmp_path):
+    """The --slurm path through submitit's LocalExecutor (one job array running run_cell): a cell with an unreadable
+    checkpoint fails (train.py exits 2) and is reported; the other cell finishes and is aggregated."""
+    bad = tmp_path / "cartpole-swingup__prism-k3__h3__s1"
+    bad.mkdir(parents=True)
+    (bad / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    args = ["--task", "cartpole-swingup", "--num-experts", "2", "3", "--sweep-dir", tmp_path, "--slurm",
+            "--executor", "local", "--cpus-per-task", "1", "--gpus-per-task", "0", "--time", "10",
+            "--", *CELL[:2], "--seed-steps", "4000", *TINY]  # fmt: skip
+    proc = sweep(*args, check=False)
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert "submitted 2 jobs (local" in proc.stdout
+    assert f"FAILED {bad.name}: exit code 2; log {bad / 'sweep.log'}" in proc.stdout
+    assert "error: --resume" in (bad / "sweep.log").read_text()  # a damaged run directory
+    good = tmp_path / "cartpole-swingup__prism-k2__h3__s1"
+    assert f"finished {good.name}" in proc.stdout and "--threads 1" in (good / "sweep.log").read_text()
+    assert read_csv(good / "eval.csv")[-1]["step"] == "2000"
+    rows = read_csv(tmp_path / "sweep.csv")
+    assert len(rows) == 1 and rows[0]["num_experts"] == "2" and rows[0]["runs"] == "1"
+
+
+def test_iqm_and_stratified_bootstrap():
+    import numpy as np
+    from scipy.stats import trim_mean
+
+    x = np.array([5.0, 1.0, 9.0, 3.0, 7.0, 100.0, -50.0, 4.0])
+    assert np.isclose(train.iqm(x), trim_mean(x, 0.25))
+    stats = train.stratified_bootstrap({"a": np.array([1.0, 2.0, 3.0]), "b": np.array([10.0, 10.0])})
+    assert np.isclose(stats["mean"], 26 / 5)
+    assert stats["mean_lo"] <= stats["mean"] <= stats["mean_hi"]
+    # stratified: every resample keeps 3 seeds of a and 2 of b, so the mean stays within [(3*1+20)/5, (3*3+20)/5]
+    assert 23 / 5 <= stats["mean_lo"] and stats["mean_hi"] <= 29 / 5
 
 
 # -------------------------------------------------------------------- eval.py analyses

@@ -4,6 +4,7 @@
     python train.py --task cartpole-swingup --model-size 1 --steps 100000
     python train.py --tasks walker --model-size 1 --steps 300000   # multi-task: walker-stand, -walk, -run
     python train.py --resume runs/walker-run__prism-k4__s1
+    python train.py sweep --num-experts 2 4 --horizon 3 5 --dynamics prism mlp --seed 1 2 -- --steps 100000 --model-size 1
 
 Writes runs/{run_name}/: config.json, eval.csv (step,reward,seed; env steps), train.csv, checkpoint.pt.
 Every step flag counts environment steps (agent steps x action repeat), the unit of TD-MPC2's curves.
@@ -15,17 +16,22 @@ padded ones masked to 0). eval.csv gains a task column (one row per task per eva
 step,score,seed and each task's return, score being the mean normalised return (return / 1000, the paper's 0-1 scale).
 """
 
+import concurrent.futures
 import csv
 import dataclasses
 import errno
+import itertools
 import json
 import os
+import shlex
 import signal
+import socket
+import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
@@ -34,7 +40,10 @@ import tyro
 import envs
 import prism
 import tdmpc
-from eval import PaddedEnv, evaluate
+from eval import PaddedEnv, evaluate, print_table, pyplot, read_curve, save_figure, write_csv
+
+TRAIN_PY = Path(__file__).resolve()
+EVAL_PY = TRAIN_PY.with_name("eval.py")
 
 ACTION_REPEAT = 2
 # flags that define the experiment: a resumed run must keep them
@@ -520,8 +529,326 @@ def main(args: Args) -> None:
             wandb.finish()
 
 
+# ---------------------------------------------------------------------------------------------------- sweeps (issue 5)
+# set by the sweep for each cell, so not accepted among the train.py flags after --
+SWEEP_SET = ("--task", "--tasks", "--dynamics", "--num-experts", "--horizon", "--seed", "--run-dir", "--resume")
+
+
+@dataclass
+class Sweep:
+    """Train every cell of a grid (the product of the lists; mlp cells ignore K) and aggregate the finished ones.
+    Flags after -- go to every cell's train.py (e.g. -- --steps 100000 --model-size 1). Running the same command again
+    skips the cells that finished and resumes the ones that stopped part-way."""
+
+    task: list[str] = field(default_factory=lambda: ["walker-run"])
+    """DMC tasks"""
+    dynamics: list[str] = field(default_factory=lambda: ["prism"])
+    """world-model families: prism, moe, mlp"""
+    num_experts: list[int] = field(default_factory=lambda: [4])
+    """expert counts K (prism and moe cells)"""
+    horizon: list[int] = field(default_factory=lambda: [3])
+    """planning and training horizons H"""
+    seed: list[int] = field(default_factory=lambda: [1])
+    """random seeds"""
+    train_args: Annotated[list[str], tyro.conf.Positional, tyro.conf.arg(metavar="-- TRAIN.PY-FLAGS")] = field(
+        default_factory=list
+    )
+    """train.py flags for every cell, after -- (see python train.py --help)"""
+    sweep_dir: Path = Path("runs/sweep")
+    """folder of the cells' run directories ({task}__{dynamics}-k{K}__h{H}__s{seed}), sweep.csv and the figures"""
+    workers: int = 1
+    """cells run at once on this machine, each with (CPU cores // workers) torch threads"""
+    dry_run: bool = False
+    """print the command of every cell and exit"""
+    aggregate_only: bool = False
+    """run nothing: aggregate the finished cells into sweep.csv and the figures"""
+    fidelity: bool = False
+    """also run `eval.py fidelity` on the finished cells of the first seed (one figure per task and horizon)"""
+    slurm: bool = False
+    """submit the unfinished cells as one Slurm job array through submitit instead of running them here"""
+    executor: Literal["slurm", "local"] = "slurm"
+    """with --slurm: slurm, or local (submitit's LocalExecutor runs the same job array on this machine; for tests)"""
+    partition: str | None = None
+    """with --slurm: Slurm partition (default: the cluster's)"""
+    time: int = 1440
+    """with --slurm: time limit per cell in minutes (a cell cut off is resumed by the next sweep)"""
+    gpus_per_task: int = 1
+    """with --slurm: GPUs per cell"""
+    cpus_per_task: int = 4
+    """with --slurm: CPU cores per cell (also its torch threads)"""
+    mem_gb: int = 32
+    """with --slurm: memory per cell in GB (the replay buffer holds all --steps)"""
+    wait: bool = True
+    """with --slurm: wait for the jobs and aggregate (--no-wait: submit and exit; aggregate later with --aggregate-only)"""
+
+
+@dataclass(frozen=True)
+class Cell:
+    task: str
+    dynamics: str
+    num_experts: int | None  # None for mlp
+    horizon: int
+    seed: int
+    run_dir: Path  # absolute, so that a cell runs the same from any working directory (submitit jobs)
+    flags: tuple[str, ...]  # train.py flags, --threads included
+    steps: int
+    threads: int
+
+
+def sweep_cells(sweep: Sweep) -> list[Cell]:
+    """The grid, each cell checked as train.py checks a run: task x dynamics x K x horizon x seed, one cell without K per
+    mlp combination. A mistake the user made in any cell is a UsageError before anything runs."""
+    axes = {"task": sweep.task, "dynamics": sweep.dynamics, "num-experts": sweep.num_experts, "horizon": sweep.horizon}
+    for name, values in {**axes, "seed": sweep.seed}.items():
+        if not values:
+            raise UsageError(f"--{name} needs at least one value")
+    given = {flag.split("=")[0] for flag in sweep.train_args if flag.startswith("--")}
+    for flag in SWEEP_SET:
+        if flag in given:
+            hint = "use --sweep-dir" if flag == "--run-dir" else "give it before -- (it takes a list)"
+            raise UsageError(f"{flag} after -- is set by the sweep for each cell: {hint}")
+    if sweep.workers < 1:
+        raise UsageError(f"--workers must be at least 1 (got {sweep.workers})")
+    base = tyro.cli(Args, args=sweep.train_args, prog="train.py")  # train.py's parser: unknown flags fail as there
+    threads = base.threads or (sweep.cpus_per_task if sweep.slurm else max(1, len(os.sched_getaffinity(0)) // sweep.workers))
+    cells = {}
+    grid = itertools.product(*(dict.fromkeys(v) for v in (sweep.task, sweep.dynamics, sweep.num_experts, sweep.horizon)))
+    for (task, dynamics, k, horizon), seed in itertools.product(grid, dict.fromkeys(sweep.seed)):
+        k = None if dynamics == "mlp" else k
+        agent = dataclasses.replace(
+            base.agent, dynamics=dynamics, horizon=horizon, num_experts=base.agent.num_experts if k is None else k
+        )
+        check_args(dataclasses.replace(base, task=task, seed=seed, agent=agent))
+        family = dynamics if k is None else f"{dynamics}-k{k}"
+        run_dir = sweep.sweep_dir.resolve() / f"{task}__{family}__h{horizon}__s{seed}"
+        grid_flags = ["--task", task, "--dynamics", dynamics, *(["--num-experts", str(k)] if k is not None else [])]
+        grid_flags += ["--horizon", str(horizon), "--seed", str(seed), "--run-dir", str(run_dir)]
+        thread_flags = [] if base.threads else ["--threads", str(threads)]
+        flags = (*grid_flags, *thread_flags, *sweep.train_args)
+        cells[run_dir] = Cell(task, dynamics, k, horizon, seed, run_dir, flags, base.steps, threads)
+    return list(cells.values())  # mlp cells repeated over K appear once
+
+
+def cell_status(cell: Cell) -> str:
+    """finished, resume (a checkpoint, the run not done) or start. A run's final evaluation (at >= --steps) is the last
+    row it writes, after its last checkpoint, so eval.csv tells; no need to load a checkpoint that holds the buffer."""
+    if not (cell.run_dir / "checkpoint.pt").is_file():
+        return "start"
+    rows = (cell.run_dir / "eval.csv").read_text().splitlines()[1:] if (cell.run_dir / "eval.csv").is_file() else []
+    return "finished" if rows and int(rows[-1].split(",")[0]) >= cell.steps else "resume"
+
+
+def cell_flags(cell: Cell, status: str) -> list[str]:
+    return [*cell.flags, *(["--resume", str(cell.run_dir)] if status == "resume" else [])]
+
+
+def run_cell(cell: Cell) -> int:
+    """Start, resume or skip one cell: a train.py subprocess that logs to {run_dir}/sweep.log; returns its exit code.
+    The local pool and every submitit job run this same function; it decides start or resume when it runs."""
+    status = cell_status(cell)
+    if status == "finished":
+        return 0
+    cell.run_dir.mkdir(parents=True, exist_ok=True)
+    if status == "start":  # logs of an attempt that died before its first checkpoint would be appended to
+        for name in ("config.json", "eval.csv", "train.csv"):
+            (cell.run_dir / name).unlink(missing_ok=True)
+    command = [sys.executable, str(TRAIN_PY), *cell_flags(cell, status)]
+    # one OpenMP pool of `threads` per cell; PASSIVE: threads sleep at barriers instead of spinning on shared cores
+    env = {**os.environ, "OMP_NUM_THREADS": str(cell.threads), "OMP_WAIT_POLICY": "PASSIVE"}
+    with open(cell.run_dir / "sweep.log", "a") as log:
+        log.write(f"# sweep {time.strftime('%Y-%m-%d %H:%M:%S')} on {socket.gethostname()}: {status} {shlex.join(command)}\n")
+        log.flush()
+        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env)
+        log.write(f"# sweep: pid {process.pid}\n")
+        log.flush()
+        return process.wait()
+
+
+def exit_text(code: int) -> str:
+    return f"killed by signal {-code}" if code < 0 else f"exit code {code}"
+
+
+def run_pool(cells: list[Cell], workers: int):
+    """(cell, exit code or failure text) as each finishes, `workers` cells at a time on this machine."""
+    pool = concurrent.futures.ThreadPoolExecutor(workers)  # threads that wait on subprocesses
+    try:
+        futures = {pool.submit(run_cell, cell): cell for cell in cells}
+        for future in concurrent.futures.as_completed(futures):
+            yield futures[future], future.result()
+    finally:  # Ctrl-C: start no further cells (the running ones got the SIGINT too and stop at once)
+        pool.shutdown(cancel_futures=True)
+
+
+def run_submitit(sweep: Sweep, cells: list[Cell]):
+    """Submit one job array (one job per cell, each running run_cell); (cell, exit code or failure text) as each ends."""
+    import submitit  # needed only with --slurm
+
+    folder = sweep.sweep_dir / "submitit"
+    if sweep.executor == "slurm" and not any(Path(p, "sbatch").is_file() for p in os.environ["PATH"].split(os.pathsep)):
+        raise UsageError("--slurm: no sbatch on this machine; run the sweep on a Slurm login node, or add --executor local")
+    executor = submitit.AutoExecutor(folder=folder, cluster=sweep.executor)
+    executor.update_parameters(name="prism-sweep", timeout_min=sweep.time, nodes=1, tasks_per_node=1,
+                               cpus_per_task=sweep.cpus_per_task, gpus_per_node=sweep.gpus_per_task, mem_gb=sweep.mem_gb,
+                               slurm_partition=sweep.partition)  # fmt: skip
+    jobs = executor.map_array(run_cell, cells)
+    print(f"submitted {len(jobs)} jobs ({sweep.executor}: {jobs[0].job_id.split('_')[0]}, ...); submitit logs in {folder}")
+    cell_of = {job.job_id: cell for job, cell in zip(jobs, cells)}
+    for job in submitit.helpers.as_completed(jobs) if sweep.wait else []:
+        error = job.exception()  # the job itself failed (time limit, node failure): not the cell's exit code
+        yield cell_of[job.job_id], job.result() if error is None else f"job failed ({str(error).splitlines()[0]})"
+
+
+def iqm(x: np.ndarray) -> np.ndarray:
+    """Interquartile mean over the last axis: the mean of the middle 50% (rliable's IQM, scipy's trim_mean(x, 0.25))."""
+    cut = x.shape[-1] // 4
+    return np.sort(x, axis=-1)[..., cut : x.shape[-1] - cut].mean(-1)
+
+
+def stratified_bootstrap(scores: dict[str, np.ndarray], resamples: int = 2000, seed: int = 0) -> dict[str, float]:
+    """Mean and IQM of the pooled final returns, each with a 95% percentile CI from resampling the seeds of each task
+    (stratified by task, as rliable; a plain bootstrap over seeds with one task)."""
+    rng = np.random.default_rng(seed)
+    samples = np.concatenate([x[rng.integers(0, len(x), (resamples, len(x)))] for x in scores.values()], axis=1)  # (B, N)
+    pooled, out = np.concatenate(list(scores.values())), {}
+    for name, statistic in (("mean", lambda x: x.mean(-1)), ("iqm", iqm)):
+        low, high = np.percentile(statistic(samples), [2.5, 97.5])
+        out |= {name: float(statistic(pooled)), f"{name}_lo": float(low), f"{name}_hi": float(high)}
+    return out
+
+
+def sweep_aggregate(sweep: Sweep, cells: list[Cell]) -> None:
+    """Final returns of the finished cells: cells.csv, and sweep.csv and a table per dynamics x K x horizon (over seeds,
+    tasks pooled); then the figures."""
+    done = [cell for cell in cells if cell_status(cell) == "finished"]
+    print(f"aggregating {len(done)} finished of {len(cells)} cells")
+    if not done:
+        return
+    curves = {cell: read_curve(cell.run_dir / "eval.csv") for cell in done}  # step -> [reward]
+    final = {cell: curve[max(curve)][0] for cell, curve in curves.items()}  # the final evaluation
+    groups: dict[tuple, dict[str, list[float]]] = {}  # (dynamics, K, horizon) -> task -> final return of each seed
+    for cell in done:
+        groups.setdefault((cell.dynamics, cell.num_experts or 0, cell.horizon), {}).setdefault(cell.task, []).append(
+            final[cell]
+        )
+    rows = []
+    for (dynamics, k, horizon), by_task in sorted(groups.items()):
+        stats = stratified_bootstrap({task: np.array(v) for task, v in by_task.items()})
+        runs = sum(map(len, by_task.values()))
+        rows.append(dict(dynamics=dynamics, num_experts=k or "", horizon=horizon, tasks=len(by_task), runs=runs) | stats)
+    write_csv(sweep.sweep_dir / "sweep.csv", rows)
+    settings = lambda c: dict(task=c.task, dynamics=c.dynamics, num_experts=c.num_experts or "", horizon=c.horizon)  # noqa: E731
+    cell_rows = [{"run": c.run_dir.name, **settings(c), "seed": c.seed, "final_return": final[c]} for c in done]
+    write_csv(sweep.sweep_dir / "cells.csv", cell_rows)
+    print_table(rows, list(rows[0]))
+    sweep_figures(sweep.sweep_dir, rows, curves)
+
+
+def errorbar_iqm(ax, x: str, rows: list[dict], **style) -> None:
+    """IQM of the final return against rows' column x, with its 95% CI as error bars."""
+    y, low, high = (np.array([r[k] for r in rows]) for k in ("iqm", "iqm_lo", "iqm_hi"))
+    ax.errorbar([r[x] for r in rows], y, [y - low, high - y], capsize=3, **style)
+
+
+def sweep_figures(out: Path, rows: list[dict], curves: dict[Cell, dict[int, list[float]]]) -> None:
+    """return_vs_k.png, return_vs_horizon.png (sweep.csv's IQM and CI) and curves.png (eval.csv, a panel per group)."""
+    plt = pyplot()
+    horizons, families = sorted({r["horizon"] for r in rows}), dict.fromkeys((r["dynamics"], r["num_experts"]) for r in rows)
+    fig_k, ax_k = plt.subplots(figsize=(6, 4))  # a line per family (prism, moe) and horizon; mlp a horizontal band
+    for i, h in enumerate(horizons):
+        for dynamics, fmt in (("prism", "-o"), ("moe", "--s")):
+            line = [r for r in rows if (r["dynamics"], r["horizon"]) == (dynamics, h)]
+            if line:
+                errorbar_iqm(ax_k, "num_experts", line, fmt=fmt, color=f"C{i}", label=f"{dynamics} H={h}")
+        for r in (r for r in rows if (r["dynamics"], r["horizon"]) == ("mlp", h)):
+            ax_k.axhline(r["iqm"], color=f"C{i}", ls=":", label=f"mlp H={h}")
+            ax_k.axhspan(r["iqm_lo"], r["iqm_hi"], color=f"C{i}", alpha=0.1)
+    ax_k.set(xlabel="experts K", xticks=sorted({r["num_experts"] for r in rows if r["num_experts"] != ""}))
+    fig_h, ax_h = plt.subplots(figsize=(6, 4))  # a line per family and K
+    for dynamics, k in families:
+        line = [r for r in rows if (r["dynamics"], r["num_experts"]) == (dynamics, k)]
+        errorbar_iqm(ax_h, "horizon", line, fmt="-o", label=dynamics + (f" K={k}" if k != "" else ""))
+    ax_h.set(xlabel="horizon H", xticks=horizons)
+    for fig, ax, name in ((fig_k, ax_k, "return_vs_k.png"), (fig_h, ax_h, "return_vs_horizon.png")):
+        ax.set(ylabel="final return")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+        fig.text(0.01, 0.01, "IQM over seeds (tasks pooled) and 95% stratified bootstrap CI", fontsize=6, color="gray")
+        save_figure(fig, out / name)
+    groups = list(dict.fromkeys((c.dynamics, c.num_experts, c.horizon) for c in curves))
+    columns, lines = min(4, len(groups)), -(-len(groups) // 4)
+    fig, axes = plt.subplots(lines, columns, figsize=(3.5 * columns, 2.8 * lines), squeeze=False, sharey=True)
+    for ax, (dynamics, k, h) in zip(axes.flat, groups):
+        for cell in (c for c in curves if (c.dynamics, c.num_experts, c.horizon) == (dynamics, k, h)):
+            curve = curves[cell]
+            ax.plot(list(curve), [v[0] for v in curve.values()], marker="o", ms=2, label=f"{cell.task} s{cell.seed}")
+        ax.set_title(dynamics + (f" K={k}" if k else "") + f" H={h}", fontsize=9)
+        ax.set(xlabel="environment steps", ylabel="episode return")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6)
+    for ax in axes.flat[len(groups) :]:
+        ax.set_visible(False)
+    save_figure(fig, out / "curves.png")
+    print(f"wrote {out}/: sweep.csv, cells.csv, return_vs_k.png, return_vs_horizon.png, curves.png")
+
+
+def sweep_fidelity(sweep: Sweep, cells: list[Cell]) -> int:
+    """eval.py fidelity (open-loop fidelity vs rollout length) on the finished cells of the first seed, one call per
+    task and training horizon so that its lines are the families and K; returns the number of calls that failed."""
+    failed = 0
+    for task, horizon in itertools.product(dict.fromkeys(sweep.task), dict.fromkeys(sweep.horizon)):
+        picked = [c for c in cells if (c.task, c.horizon, c.seed) == (task, horizon, sweep.seed[0])]
+        checkpoints = [str(c.run_dir / "checkpoint.pt") for c in picked if cell_status(c) == "finished"]
+        if checkpoints:
+            out = sweep.sweep_dir / "fidelity" / f"{task}__h{horizon}"
+            command = [sys.executable, str(EVAL_PY), "fidelity", "--checkpoints", *checkpoints, "--out", str(out)]
+            failed += subprocess.run(command).returncode != 0
+    return failed
+
+
+def sweep_main(sweep: Sweep) -> int:
+    """python train.py sweep: print, run (local pool or submitit) and aggregate the grid; exit code 1 if a cell failed."""
+    cells = sweep_cells(sweep)
+    status = {cell: cell_status(cell) for cell in cells}
+    counts = {s: sum(v == s for v in status.values()) for s in ("start", "resume", "finished")}
+    print(f"{len(cells)} cells in {sweep.sweep_dir}: {counts['start']} to start, {counts['resume']} to resume, "
+          f"{counts['finished']} finished")  # fmt: skip
+    if sweep.dry_run:
+        for cell in cells:
+            line = "python train.py " + shlex.join(cell_flags(cell, status[cell]))
+            print(f"# finished: {line}" if status[cell] == "finished" else line)
+        return 0
+    pending, failed = [c for c in cells if status[c] != "finished"], []
+    if pending and not sweep.aggregate_only:
+        results = run_submitit(sweep, pending) if sweep.slurm else run_pool(pending, sweep.workers)
+        try:
+            for i, (cell, outcome) in enumerate(results, 1):
+                if outcome == 0:
+                    print(f"[{i}/{len(pending)}] finished {cell.run_dir.name}", flush=True)
+                else:
+                    failed.append(cell)
+                    why = exit_text(outcome) if isinstance(outcome, int) else outcome
+                    print(
+                        f"[{i}/{len(pending)}] FAILED {cell.run_dir.name}: {why}; log {cell.run_dir / 'sweep.log'}", flush=True
+                    )
+        except KeyboardInterrupt:
+            print("interrupted: rerun the same command to resume the cells from their checkpoints", file=sys.stderr)
+            return 130
+        if sweep.slurm and not sweep.wait:
+            return 0
+    sweep_aggregate(sweep, cells)
+    failed_fidelity = sweep_fidelity(sweep, cells) if sweep.fidelity else 0
+    if failed or failed_fidelity:
+        names = ", ".join(c.run_dir.name for c in failed)
+        print(f"error: {len(failed)} of {len(pending)} cells failed ({names}); {failed_fidelity} fidelity runs failed; "
+              f"see the logs, fix, and rerun the same command to resume", file=sys.stderr)  # fmt: skip
+        return 1
+    return 0
+
+
 if __name__ == "__main__":
     try:
+        if sys.argv[1:2] == ["sweep"]:  # python train.py sweep ...: a grid of runs (Sweep)
+            sys.exit(sweep_main(tyro.cli(Sweep, args=sys.argv[2:], prog="train.py sweep")))
         main(tyro.cli(Args))
     except UsageError as e:
         print(f"error: {e}", file=sys.stderr)
