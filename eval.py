@@ -37,8 +37,15 @@ import tdmpc
 PUBLISHED = Path(__file__).resolve().parent.parent / "shared" / "reference" / "published"
 
 
-def evaluate(agent: tdmpc.TDMPC2, env: envs.DMCEnv, episodes: int, task: int | None = None, video_path: Path | None = None,
-             record: list | None = None, push: tuple[int, int, np.ndarray] | None = None) -> list[float]:
+def evaluate(
+    agent: tdmpc.TDMPC2,
+    env: envs.DMCEnv,
+    episodes: int,
+    task: int | None = None,
+    video_path: Path | None = None,
+    record: list | None = None,
+    push: tuple[int, int, np.ndarray] | None = None,
+) -> list[float]:
     """Returns of `episodes` episodes with the planner in eval mode (no exploration noise); optionally an MP4 of the first.
 
     record: a list that receives one dict per episode: obs (L+1, O), action (L, A), reward (L,) and contacts (L, C) (the
@@ -116,8 +123,15 @@ def load_agent(checkpoint: Path, device: str = "cpu", seed: int = 0) -> tuple[td
     masks = None  # multi-task: 1 on each task's own action dimensions, 0 on the padding
     if len(task_envs) > 1:
         masks = [[1.0] * e.env.action_dim + [0.0] * (action_dim - e.env.action_dim) for e in task_envs]
-    agent = tdmpc.TDMPC2(cfg, obs_dim, action_dim, num_tasks=len(task_envs), action_masks=masks,
-                         episode_lengths=[e.episode_length for e in task_envs], device=device)
+    agent = tdmpc.TDMPC2(
+        cfg,
+        obs_dim,
+        action_dim,
+        num_tasks=len(task_envs),
+        action_masks=masks,
+        episode_lengths=[e.episode_length for e in task_envs],
+        device=device,
+    )
     agent.load_state_dict(state["agent"])
     return agent, config, task_envs
 
@@ -194,16 +208,20 @@ def mi_test(x: np.ndarray, y: np.ndarray, permutations: int, seed: int) -> dict:
     """MI with a shuffled-label baseline (y permuted): its mean and 95th percentile, and the permutation p-value."""
     rng = np.random.default_rng(seed)
     mi, shuffled = mutual_information(x, y), np.array([mutual_information(x, rng.permutation(y)) for _ in range(permutations)])
-    return {"mi_bits": mi, "shuffled_mean": float(shuffled.mean()), "shuffled_p95": float(np.percentile(shuffled, 95)),
-            "p_value": float((1 + (shuffled >= mi).sum()) / (1 + permutations))}
+    return {
+        "mi_bits": mi,
+        "shuffled_mean": float(shuffled.mean()),
+        "shuffled_p95": float(np.percentile(shuffled, 95)),
+        "p_value": float((1 + (shuffled >= mi).sum()) / (1 + permutations)),
+    }
 
 
 def recovery_steps(x: np.ndarray, push_at: int, push_end: int, window: int, tolerance: float, settle: int) -> int | None:
     """Agent steps after the push ends until x stays for `settle` steps within mean +- tolerance * std of the `window`
     steps before the push (None: never)."""
-    ref = x[max(0, push_at - window): push_at]
+    ref = x[max(0, push_at - window) : push_at]
     inside = np.abs(x - ref.mean()) <= tolerance * ref.std() + 1e-6
-    return next((t - push_end for t in range(push_end, len(x) - settle + 1) if inside[t: t + settle].all()), None)
+    return next((t - push_end for t in range(push_end, len(x) - settle + 1) if inside[t : t + settle].all()), None)
 
 
 def embed_2d(x: np.ndarray, seed: int = 0) -> tuple[np.ndarray, str]:
@@ -270,12 +288,21 @@ def run_returns(cmd: Returns) -> None:
     torch.manual_seed(cmd.seed)
     agent, config, task_envs = load_agent(cmd.checkpoint, auto_device(cmd.device), cmd.seed)
     returns = evaluate(agent, task_envs[0], cmd.episodes, task=task_index(config), video_path=cmd.video)
-    result = {"task": config_tasks(config)[0], "dynamics": config["agent"]["dynamics"], "checkpoint": str(cmd.checkpoint),
-              "episodes": cmd.episodes, "mean": float(np.mean(returns)), "std": float(np.std(returns)), "returns": returns}
+    result = {
+        "task": config_tasks(config)[0],
+        "dynamics": config["agent"]["dynamics"],
+        "checkpoint": str(cmd.checkpoint),
+        "episodes": cmd.episodes,
+        "mean": float(np.mean(returns)),
+        "std": float(np.std(returns)),
+        "returns": returns,
+    }
     out = cmd.out or Path(cmd.checkpoint).with_name("returns.json")
     out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"{result['task']} ({config['agent']['dynamics']}): {result['mean']:.1f} +- {result['std']:.1f} over {cmd.episodes} "
-          f"episodes -> {out}" + (f", video {cmd.video}" if cmd.video else ""))
+    print(
+        f"{result['task']} ({config['agent']['dynamics']}): {result['mean']:.1f} +- {result['std']:.1f} over {cmd.episodes} "
+        f"episodes -> {out}" + (f", video {cmd.video}" if cmd.video else "")
+    )
 
 
 @dataclass
@@ -321,7 +348,7 @@ def run_curves(cmd: Curves) -> None:
                 mean = np.array([np.mean(v) for v in curve.values()])
                 std = np.array([np.std(v) for v in curve.values()])
                 seeds = len(next(iter(curve.values())))
-                line, = ax.plot(list(curve), mean, ls="--", lw=1, label=f"{algo} (published, {seeds} seeds)")
+                (line,) = ax.plot(list(curve), mean, ls="--", lw=1, label=f"{algo} (published, {seeds} seeds)")
                 ax.fill_between(list(curve), mean - std, mean + std, color=line.get_color(), alpha=0.1)
     ax.set(xlabel="environment steps", ylabel="episode return", title=", ".join(sorted(tasks)), xlim=(0, max_step * 1.02))
     ax.grid(alpha=0.3)
@@ -380,7 +407,7 @@ def run_fidelity(cmd: Fidelity) -> None:
             row = {"model": name, "checkpoint": str(path), "H": h + 1, "starts": sum(len(p["mse"]) for p in parts)}
             rows.append(row | {f"{k}{s}": float(v[h]) for k, vs in stats.items() for s, v in zip(("", "_lo", "_hi"), vs)})
         for ax, k in zip(axes, ("cosine", "reward_fidelity")):
-            line, = ax.plot(horizons, stats[k][0], label=name)
+            (line,) = ax.plot(horizons, stats[k][0], label=name)
             ax.fill_between(horizons, stats[k][1], stats[k][2], color=line.get_color(), alpha=0.2)
     for ax, ylabel in zip(axes, ("latent cosine similarity", "reward fidelity exp(-|r_hat - r|)")):
         ax.set(xlabel="open-loop horizon H (agent steps)", ylabel=ylabel)
@@ -419,8 +446,14 @@ class Gating(Analysis):
 
 
 def run_gating(cmd: Gating) -> None:
-    require_positive(push_steps=cmd.push_steps, window=cmd.window, tolerance=cmd.tolerance, settle=cmd.settle, bins=cmd.bins,
-                     permutations=cmd.permutations)
+    require_positive(
+        push_steps=cmd.push_steps,
+        window=cmd.window,
+        tolerance=cmd.tolerance,
+        settle=cmd.settle,
+        bins=cmd.bins,
+        permutations=cmd.permutations,
+    )
     if cmd.push_at < 2:
         raise UsageError(f"--push-at must be at least 2 (got {cmd.push_at}): the band needs steps before the push")
     out, loaded = load_all(cmd)
@@ -444,11 +477,23 @@ def run_gating(cmd: Gating) -> None:
             runs[kind] = {"return": ret, "w": w, "entropy": -(w * np.log(w + 1e-12)).sum(1), **record[0]}
         p, u = runs["pushed"], runs["unpushed"]
         dt = env._env.control_timestep() * env.action_repeat  # seconds per agent step (DMCEnv has no public accessor)
-        r = {"model": name, "checkpoint": str(path), "task": config_tasks(config)[0], "force_N": list(cmd.force),
-             "push_at": cmd.push_at, "push_steps": cmd.push_steps, "seconds_per_step": dt, "return_unpushed": u["return"],
-             "return_pushed": p["return"], "return_lost": u["return"] - p["return"]}
-        windows = {"before": slice(max(0, cmd.push_at - cmd.window), cmd.push_at), "during": slice(cmd.push_at, end),
-                   "after": slice(end, end + cmd.window)}
+        r = {
+            "model": name,
+            "checkpoint": str(path),
+            "task": config_tasks(config)[0],
+            "force_N": list(cmd.force),
+            "push_at": cmd.push_at,
+            "push_steps": cmd.push_steps,
+            "seconds_per_step": dt,
+            "return_unpushed": u["return"],
+            "return_pushed": p["return"],
+            "return_lost": u["return"] - p["return"],
+        }
+        windows = {
+            "before": slice(max(0, cmd.push_at - cmd.window), cmd.push_at),
+            "during": slice(cmd.push_at, end),
+            "after": slice(end, end + cmd.window),
+        }
         r |= {f"entropy_{k}": float(p["entropy"][window].mean()) for k, window in windows.items()}
         for k in ("entropy", "reward"):
             steps = recovery_steps(p[k], cmd.push_at, end, cmd.window, cmd.tolerance, cmd.settle)
@@ -470,8 +515,12 @@ def run_gating(cmd: Gating) -> None:
         names = env.contact_names
         if names:
             ax_c.imshow(p["contacts"].T, aspect="auto", cmap="Greys", extent=(0, len(p["w"]), len(names), 0))
-        ax_c.set(yticks=np.arange(len(names)) + 0.5, yticklabels=names, xlabel="agent step",
-                 ylabel="contacts (pushed)" if names else "no contact readout for this domain")
+        ax_c.set(
+            yticks=np.arange(len(names)) + 0.5,
+            yticklabels=names,
+            xlabel="agent step",
+            ylabel="contacts (pushed)" if names else "no contact readout for this domain",
+        )
         for ax in (ax_w, ax_h):
             ax.legend(fontsize=6, loc="upper right")
         for ax in (ax_w, ax_h, ax_c):
@@ -481,9 +530,22 @@ def run_gating(cmd: Gating) -> None:
     (out / "gating.json").write_text(json.dumps(results, indent=1, default=lambda x: x.tolist()) + "\n")
     for r in results:
         r.update({f"{k}_{s}": r[k][s] for k in ("mi_argmax", "mi_w1_bins") if k in r for s in ("mi_bits", "shuffled_p95")})
-    print_table(results, ["model", "entropy_before", "entropy_during", "entropy_after", "return_lost", "entropy_recovery_s",
-                          "reward_recovery_s", "mi_argmax_mi_bits", "mi_argmax_shuffled_p95", "mi_w1_bins_mi_bits",
-                          "mi_w1_bins_shuffled_p95"])
+    print_table(
+        results,
+        [
+            "model",
+            "entropy_before",
+            "entropy_during",
+            "entropy_after",
+            "return_lost",
+            "entropy_recovery_s",
+            "reward_recovery_s",
+            "mi_argmax_mi_bits",
+            "mi_argmax_shuffled_p95",
+            "mi_w1_bins_mi_bits",
+            "mi_w1_bins_shuffled_p95",
+        ],
+    )
     print(f"wrote {out / 'gating.png'}, {out / 'gating.json'} (entropy in nats, MI in bits, recovery from the push end)")
 
 
@@ -520,8 +582,10 @@ def run_tsne(cmd: Tsne) -> None:
             ax.scatter(*points[index == i].T, s=4, color=colours(i % colours.N), label=task)
         ax.set(title=f"{name}\n{method}", xticks=[], yticks=[])
         ax.legend(fontsize=5, markerscale=2, ncol=2)
-        rows += [{"model": name, "checkpoint": str(path), "task": tasks[i], "x": float(x), "y": float(y), "method": method}
-                 for i, (x, y) in zip(index, points)]
+        rows += [
+            {"model": name, "checkpoint": str(path), "task": tasks[i], "x": float(x), "y": float(y), "method": method}
+            for i, (x, y) in zip(index, points)
+        ]
     save_figure(fig, out / "tsne.png")
     write_csv(out / "tsne.csv", rows)
     print(f"embedding: {rows[0]['method']}; {len(rows)} points -> {out / 'tsne.png'}, {out / 'tsne.csv'}")
@@ -546,13 +610,20 @@ class Transfer(Analysis):
 
 
 def run_transfer(cmd: Transfer) -> None:
-    require_positive(episodes=cmd.episodes, success_frac=cmd.success_frac, friction_scale=min(cmd.friction_scale, default=1),
-                     mass_scale=min(cmd.mass_scale, default=1))
+    require_positive(
+        episodes=cmd.episodes,
+        success_frac=cmd.success_frac,
+        friction_scale=min(cmd.friction_scale, default=1),
+        mass_scale=min(cmd.mass_scale, default=1),
+    )
     if cmd.solimp is not None and len(cmd.solimp) not in (3, 5):
         raise UsageError(f"--solimp needs 3 or 5 values (dmin dmax width [midpoint power]), got {len(cmd.solimp)}")
-    shifts = ([("source", {})] + [(f"friction x{f:g}", {"friction_scale": f}) for f in cmd.friction_scale]
-              + [(f"mass x{m:g}", {"mass_scale": m}) for m in cmd.mass_scale]
-              + [(f"{k} {' '.join(map(str, v))}", {k: v}) for k, v in (("solref", cmd.solref), ("solimp", cmd.solimp)) if v])
+    shifts = (
+        [("source", {})]
+        + [(f"friction x{f:g}", {"friction_scale": f}) for f in cmd.friction_scale]
+        + [(f"mass x{m:g}", {"mass_scale": m}) for m in cmd.mass_scale]
+        + [(f"{k} {' '.join(map(str, v))}", {k: v}) for k, v in (("solref", cmd.solref), ("solimp", cmd.solimp)) if v]
+    )
     out, loaded = load_all(cmd)
     rows = []
     for path, name, agent, config, _ in loaded:
@@ -563,11 +634,20 @@ def run_transfer(cmd: Transfer) -> None:
             returns[shift] = np.array(evaluate(agent, env, cmd.episodes, task=task_index(config)))
         source = returns["source"]
         for shift, target in returns.items():
-            rows.append({"model": name, "checkpoint": str(path), "shift": shift, "episodes": cmd.episodes,
-                         "source_mean": float(source.mean()), "source_std": float(source.std()),
-                         "target_mean": float(target.mean()), "target_std": float(target.std()),
-                         "drop_pct": float(100 * (1 - target.mean() / source.mean())) if source.mean() else None,
-                         "success_pct": float(100 * (target >= cmd.success_frac * source.mean()).mean())})
+            rows.append(
+                {
+                    "model": name,
+                    "checkpoint": str(path),
+                    "shift": shift,
+                    "episodes": cmd.episodes,
+                    "source_mean": float(source.mean()),
+                    "source_std": float(source.std()),
+                    "target_mean": float(target.mean()),
+                    "target_std": float(target.std()),
+                    "drop_pct": float(100 * (1 - target.mean() / source.mean())) if source.mean() else None,
+                    "success_pct": float(100 * (target >= cmd.success_frac * source.mean()).mean()),
+                }
+            )
     fig, ax = pyplot().subplots(figsize=(max(6, 1.2 * len(shifts) * len(loaded)), 4))
     width = 0.8 / len(loaded)
     for j, (_, name, *_) in enumerate(loaded):
@@ -635,12 +715,21 @@ def median_seconds(fn, repeats: int, device: str, warmup: int = 0) -> float:
 
 def speed_config(cmd: Speed, size: int, family: str, num_experts: int, mlp_dim: int | None) -> tdmpc.AgentConfig:
     n = cmd.num_samples
-    return tdmpc.AgentConfig(dynamics=family, num_experts=num_experts, model_size=size, mlp_dim=mlp_dim, num_samples=n,
-                             iterations=cmd.iterations, num_pi_trajs=min(24, n // 4), num_elites=min(64, n // 4))
+    return tdmpc.AgentConfig(
+        dynamics=family,
+        num_experts=num_experts,
+        model_size=size,
+        mlp_dim=mlp_dim,
+        num_samples=n,
+        iterations=cmd.iterations,
+        num_pi_trajs=min(24, n // 4),
+        num_elites=min(64, n // 4),
+    )
 
 
 def matched_mlp_dim(cfg: tdmpc.AgentConfig, obs_dim: int, action_dim: int) -> int:
     """The mlp_dim at which mlp dynamics + reward have the parameter count nearest that of cfg's (PRISM) two nets."""
+
     def count(config):
         model = tdmpc.WorldModel(config, obs_dim, action_dim)
         return prism.count_parameters(model.dynamics) + prism.count_parameters(model.reward)
@@ -691,13 +780,19 @@ def speed_row(cmd: Speed, size: int, name: str, family: str, num_experts: int, m
     plan_s = median_seconds(lambda: agent.act(obs, t0=False), cmd.repeats, device, warmup=5)  # warm-up: also compilation
     rollout_s = median_seconds(rollout, cmd.repeats, device, warmup=5)
     peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0
-    row = {"model_size": size, "model": name, "mlp_dim": cfg.mlp_dim or tdmpc.MODEL_SIZES[size][1],
-           "params": prism.count_parameters(m) - prism.count_parameters(m.target_qs),
-           "dyn_reward_params": prism.count_parameters(m.dynamics) + prism.count_parameters(m.reward),
-           "plan_s": plan_s, "plan_ms": plan_s * 1e3, "plans_per_s": 1 / plan_s,
-           "wm_steps_per_s": cfg.num_samples * cfg.horizon / rollout_s,
-           "param_mb": sum(t.numel() * t.element_size() for t in m.state_dict().values()) / 2**20,
-           "peak_mem_mb": torch.cuda.max_memory_allocated() / 2**20 if cuda else peak_kib / 1024}
+    row = {
+        "model_size": size,
+        "model": name,
+        "mlp_dim": cfg.mlp_dim or tdmpc.MODEL_SIZES[size][1],
+        "params": prism.count_parameters(m) - prism.count_parameters(m.target_qs),
+        "dyn_reward_params": prism.count_parameters(m.dynamics) + prism.count_parameters(m.reward),
+        "plan_s": plan_s,
+        "plan_ms": plan_s * 1e3,
+        "plans_per_s": 1 / plan_s,
+        "wm_steps_per_s": cfg.num_samples * cfg.horizon / rollout_s,
+        "param_mb": sum(t.numel() * t.element_size() for t in m.state_dict().values()) / 2**20,
+        "peak_mem_mb": torch.cuda.max_memory_allocated() / 2**20 if cuda else peak_kib / 1024,
+    }
     row["update_s"] = median_seconds(lambda: agent.update(*buffer.sample(cfg.batch_size, device)[:3]), cmd.repeats, device, 5)
     row["env_s"] = median_seconds(lambda: env.step(rng.uniform(-1, 1, env.action_dim)), cmd.repeats, device)
     row["agent_step_s"] = plan_s + row["update_s"] + row["env_s"]
@@ -705,8 +800,12 @@ def speed_row(cmd: Speed, size: int, name: str, family: str, num_experts: int, m
 
 
 def run_speed(cmd: Speed) -> None:
-    require_positive(repeats=cmd.repeats, num_samples=cmd.num_samples, iterations=cmd.iterations,
-                     num_experts=min(cmd.num_experts, default=1))
+    require_positive(
+        repeats=cmd.repeats,
+        num_samples=cmd.num_samples,
+        iterations=cmd.iterations,
+        num_experts=min(cmd.num_experts, default=1),
+    )
     auto_device(cmd.device)
     env, variants = envs.make_env(cmd.task, 0), []
     for size in cmd.sizes:
@@ -728,11 +827,26 @@ def run_speed(cmd: Speed) -> None:
         r["rel_speed"] = baseline[r["model_size"]] / r["plan_s"] if r["model_size"] in baseline else None
     cmd.out.parent.mkdir(parents=True, exist_ok=True)
     write_csv(cmd.out, rows)
-    print_table(rows, ["model_size", "model", "mlp_dim", "dyn_reward_params", "plan_ms", "plans_per_s", "wm_steps_per_s",
-                       "param_mb", "peak_mem_mb", "rel_speed"])
+    print_table(
+        rows,
+        [
+            "model_size",
+            "model",
+            "mlp_dim",
+            "dyn_reward_params",
+            "plan_ms",
+            "plans_per_s",
+            "wm_steps_per_s",
+            "param_mb",
+            "peak_mem_mb",
+            "rel_speed",
+        ],
+    )
     memory = "peak CUDA memory allocated" if rows[0]["device"].startswith("cuda") else "growth of the process's peak RSS"
-    print(f"peak_mem_mb: {memory} while building the agent and planning (param_mb: its weights and buffers); "
-          f"rel_speed: mlp plan time / this one -> {cmd.out}")
+    print(
+        f"peak_mem_mb: {memory} while building the agent and planning (param_mb: its weights and buffers); "
+        f"rel_speed: mlp plan time / this one -> {cmd.out}"
+    )
 
 
 @dataclass
@@ -767,15 +881,25 @@ def rss_mb() -> float:
 def run_memory(cmd: Memory) -> None:
     require_positive(updates=cmd.updates, every=cmd.every, plan_every=cmd.plan_every, capacity=cmd.capacity)
     env = envs.make_env(cmd.task, 0)
-    cfg = tdmpc.AgentConfig(model_size=cmd.model_size, mlp_dim=cmd.mlp_dim, latent_dim=cmd.latent_dim, enc_dim=cmd.enc_dim,
-                            batch_size=cmd.batch_size, num_samples=cmd.num_samples, num_elites=16)
+    cfg = tdmpc.AgentConfig(
+        model_size=cmd.model_size,
+        mlp_dim=cmd.mlp_dim,
+        latent_dim=cmd.latent_dim,
+        enc_dim=cmd.enc_dim,
+        batch_size=cmd.batch_size,
+        num_samples=cmd.num_samples,
+        num_elites=16,
+    )
     agent = tdmpc.TDMPC2(cfg, env.obs_dim, env.action_dim)
     rng = np.random.default_rng(0)
     buffer = tdmpc.ReplayBuffer(20 * env.episode_length, env.obs_dim, env.action_dim, cfg.horizon, env.episode_length)
     for _ in range(20):
         length = env.episode_length
-        buffer.add(rng.normal(size=(length + 1, env.obs_dim)).astype(np.float32),
-                   rng.uniform(-1, 1, (length, env.action_dim)).astype(np.float32), rng.random(length).astype(np.float32))
+        buffer.add(
+            rng.normal(size=(length + 1, env.obs_dim)).astype(np.float32),
+            rng.uniform(-1, 1, (length, env.action_dim)).astype(np.float32),
+            rng.random(length).astype(np.float32),
+        )
     obs, samples = np.zeros(env.obs_dim, np.float32), []
     start = time.perf_counter()
     for i in range(1, cmd.updates + 1):
@@ -784,29 +908,44 @@ def run_memory(cmd: Memory) -> None:
             agent.act(obs, t0=False)
         if i % cmd.every == 0:
             samples.append((i, rss_mb()))
-    steady = np.array(samples[len(samples) // 5:])  # skip the allocator's warm-up
+    steady = np.array(samples[len(samples) // 5 :])  # skip the allocator's warm-up
     slope = float(np.polyfit(steady[:, 0], steady[:, 1], 1)[0] * 10_000) if len(steady) > 1 else float("nan")
 
     # the replay buffer: bytes predicted from its capacity, and the growth of RSS when it is filled
     before = rss_mb()
     big = tdmpc.ReplayBuffer(cmd.capacity, env.obs_dim, env.action_dim, cfg.horizon, env.episode_length)
     length = env.episode_length
-    chunk = (np.zeros((length + 1, env.obs_dim), np.float32), np.zeros((length, env.action_dim), np.float32),
-             np.zeros(length, np.float32))
+    chunk = (
+        np.zeros((length + 1, env.obs_dim), np.float32),
+        np.zeros((length, env.action_dim), np.float32),
+        np.zeros(length, np.float32),
+    )
     while big.num_rows + length + 1 <= len(big.obs):
         big.add(*chunk)
     rows = len(big.obs)
     predicted = rows * (4 * (env.obs_dim + env.action_dim + 1) + 8 + 8)  # float32 obs/action/reward, int64 task and start
-    result = {"updates": cmd.updates, "seconds": time.perf_counter() - start, "rss_mb": samples,
-              "rss_slope_mb_per_10k_updates": slope, "rss_first_mb": samples[0][1], "rss_last_mb": samples[-1][1],
-              "buffer_capacity_steps": cmd.capacity, "buffer_bytes_predicted": predicted, "buffer_nbytes": big.nbytes,
-              "buffer_rss_growth_mb": rss_mb() - before, "buffer_mb_per_million_steps": big.nbytes / 2**20 / cmd.capacity * 1e6,
-              "task": cmd.task, "config": dataclasses.asdict(cfg)}
+    result = {
+        "updates": cmd.updates,
+        "seconds": time.perf_counter() - start,
+        "rss_mb": samples,
+        "rss_slope_mb_per_10k_updates": slope,
+        "rss_first_mb": samples[0][1],
+        "rss_last_mb": samples[-1][1],
+        "buffer_capacity_steps": cmd.capacity,
+        "buffer_bytes_predicted": predicted,
+        "buffer_nbytes": big.nbytes,
+        "buffer_rss_growth_mb": rss_mb() - before,
+        "buffer_mb_per_million_steps": big.nbytes / 2**20 / cmd.capacity * 1e6,
+        "task": cmd.task,
+        "config": dataclasses.asdict(cfg),
+    }
     cmd.out.parent.mkdir(parents=True, exist_ok=True)
     cmd.out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"RSS {samples[0][1]:.1f} -> {samples[-1][1]:.1f} MB over {cmd.updates} updates: {slope:+.2f} MB per 10k updates; "
-          f"replay buffer of {cmd.capacity} steps: {big.nbytes / 2**20:.1f} MB (predicted {predicted / 2**20:.1f}), "
-          f"RSS grew {result['buffer_rss_growth_mb']:.1f} MB when filled -> {cmd.out}")
+    print(
+        f"RSS {samples[0][1]:.1f} -> {samples[-1][1]:.1f} MB over {cmd.updates} updates: {slope:+.2f} MB per 10k updates; "
+        f"replay buffer of {cmd.capacity} steps: {big.nbytes / 2**20:.1f} MB (predicted {predicted / 2**20:.1f}), "
+        f"RSS grew {result['buffer_rss_growth_mb']:.1f} MB when filled -> {cmd.out}"
+    )
 
 
 class UsageError(Exception):
@@ -821,9 +960,16 @@ def auto_device(device: str) -> str:
     return device
 
 
-COMMANDS = {"returns": (Returns, run_returns), "curves": (Curves, run_curves), "fidelity": (Fidelity, run_fidelity),
-            "gating": (Gating, run_gating), "tsne": (Tsne, run_tsne), "transfer": (Transfer, run_transfer),
-            "speed": (Speed, run_speed), "memory": (Memory, run_memory)}
+COMMANDS = {
+    "returns": (Returns, run_returns),
+    "curves": (Curves, run_curves),
+    "fidelity": (Fidelity, run_fidelity),
+    "gating": (Gating, run_gating),
+    "tsne": (Tsne, run_tsne),
+    "transfer": (Transfer, run_transfer),
+    "speed": (Speed, run_speed),
+    "memory": (Memory, run_memory),
+}
 
 if __name__ == "__main__":
     cmd = tyro.extras.subcommand_cli_from_dict({name: cls for name, (cls, _) in COMMANDS.items()})

@@ -106,9 +106,7 @@ def symexp(x):
 def two_hot(x: torch.Tensor, vmin: float, vmax: float, num_bins: int) -> torch.Tensor:
     """Scalars x (..., 1) -> soft two-hot targets (..., num_bins) over symlog space in [vmin, vmax]."""
     bin_size = (vmax - vmin) / (num_bins - 1)
-    pos = (
-        symlog(x).clamp(vmin, vmax) - vmin
-    ) / bin_size  # (..., 1), in [0, num_bins - 1]
+    pos = (symlog(x).clamp(vmin, vmax) - vmin) / bin_size  # (..., 1), in [0, num_bins - 1]
     lower = pos.nan_to_num(0.0).floor().clamp(0, num_bins - 2)  # a NaN target stays NaN in offset (and in the loss)
     offset = pos - lower
     target = torch.zeros(*x.shape[:-1], num_bins, device=x.device, dtype=x.dtype)
@@ -116,21 +114,15 @@ def two_hot(x: torch.Tensor, vmin: float, vmax: float, num_bins: int) -> torch.T
     return target.scatter_add_(-1, lower.long() + 1, offset)
 
 
-def two_hot_inv(
-    logits: torch.Tensor, vmin: float, vmax: float, num_bins: int
-) -> torch.Tensor:
+def two_hot_inv(logits: torch.Tensor, vmin: float, vmax: float, num_bins: int) -> torch.Tensor:
     """Logits (..., num_bins) -> expected scalar (..., 1), the inverse of two_hot on its support."""
-    bins = torch.linspace(
-        vmin, vmax, num_bins, device=logits.device, dtype=logits.dtype
-    )
+    bins = torch.linspace(vmin, vmax, num_bins, device=logits.device, dtype=logits.dtype)
     return symexp((F.softmax(logits, dim=-1) * bins).sum(-1, keepdim=True))
 
 
 def soft_ce(logits, target, vmin, vmax, num_bins):
     """Cross-entropy between predicted logits (..., num_bins) and the two-hot encoding of target (..., 1)."""
-    return -(two_hot(target, vmin, vmax, num_bins) * F.log_softmax(logits, dim=-1)).sum(
-        -1, keepdim=True
-    )
+    return -(two_hot(target, vmin, vmax, num_bins) * F.log_softmax(logits, dim=-1)).sum(-1, keepdim=True)
 
 
 class RunningScale(nn.Module):
@@ -143,9 +135,7 @@ class RunningScale(nn.Module):
 
     @torch.no_grad()
     def update(self, q):
-        lo, hi = torch.quantile(
-            q.detach().float().flatten(), torch.tensor([0.05, 0.95], device=q.device)
-        )
+        lo, hi = torch.quantile(q.detach().float().flatten(), torch.tensor([0.05, 0.95], device=q.device))
         self.value.lerp_(hi - lo, self.tau).clamp_(min=1.0)
 
 
@@ -174,9 +164,7 @@ class WorldModel(nn.Module):
         if self.multitask:
             self.task_emb = nn.Embedding(num_tasks, task_dim, max_norm=1.0)
         masks = (
-            torch.ones(num_tasks, action_dim)
-            if action_masks is None
-            else torch.as_tensor(action_masks, dtype=torch.float32)
+            torch.ones(num_tasks, action_dim) if action_masks is None else torch.as_tensor(action_masks, dtype=torch.float32)
         )
         self.register_buffer("action_masks", masks)  # (num_tasks, action_dim)
         self.bins = (cfg.vmin, cfg.vmax, cfg.num_bins)
@@ -222,9 +210,7 @@ class WorldModel(nn.Module):
         self.target_qs = copy.deepcopy(self.qs).requires_grad_(False)
 
     def moe_blocks(self) -> list[prism.MoE]:
-        return [
-            m for m in (self.dynamics.head, self.reward) if isinstance(m, prism.MoE)
-        ]
+        return [m for m in (self.dynamics.head, self.reward) if isinstance(m, prism.MoE)]
 
     def with_task(self, x, task):
         """Append the task embedding e_task (multi-task only); task is a (N,) long tensor broadcast over x's leading dims."""
@@ -237,9 +223,7 @@ class WorldModel(nn.Module):
         return self.encoder(self.with_task(obs, task))
 
     def next(self, z, a, task=None, diagnostics=False):
-        return self.dynamics(
-            z, self.with_task(torch.cat([z, a], -1), task), diagnostics=diagnostics
-        )
+        return self.dynamics(z, self.with_task(torch.cat([z, a], -1), task), diagnostics=diagnostics)
 
     def reward_logits(self, z, a, task=None):
         return self.reward(self.with_task(torch.cat([z, a], -1), task))
@@ -247,9 +231,7 @@ class WorldModel(nn.Module):
     def policy(self, z, task=None):
         """Tanh-Gaussian prior: returns (action, mean action, entropy estimate -log pi(a|z)), masked per task."""
         mean, log_std = self.pi(self.with_task(z, task)).chunk(2, dim=-1)
-        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (
-            torch.tanh(log_std) + 1
-        )
+        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (torch.tanh(log_std) + 1)
         eps = torch.randn_like(mean)
         if self.multitask:
             mask = self.action_masks[task].expand_as(mean)
@@ -257,13 +239,9 @@ class WorldModel(nn.Module):
         else:
             mask = torch.ones_like(mean)
         action = mean + eps * log_std.exp()
-        log_prob = ((-0.5 * eps.pow(2) - log_std - 0.5 * np.log(2 * np.pi)) * mask).sum(
-            -1, keepdim=True
-        )
+        log_prob = ((-0.5 * eps.pow(2) - log_std - 0.5 * np.log(2 * np.pi)) * mask).sum(-1, keepdim=True)
         mean, action = torch.tanh(mean), torch.tanh(action)
-        log_prob = log_prob - (torch.log(F.relu(1 - action.pow(2)) + 1e-6) * mask).sum(
-            -1, keepdim=True
-        )
+        log_prob = log_prob - (torch.log(F.relu(1 - action.pow(2)) + 1e-6) * mask).sum(-1, keepdim=True)
         return action, mean, -log_prob
 
     def q(self, z, a, task=None, kind="all", target=False, detach=False):
@@ -300,9 +278,7 @@ class TDMPC2:
     ):
         self.cfg, self.device = cfg, torch.device(device)
         self.model = (
-            WorldModel(cfg, obs_dim, action_dim, num_tasks, action_masks)
-            .to(self.device)
-            .eval()
+            WorldModel(cfg, obs_dim, action_dim, num_tasks, action_masks).to(self.device).eval()
         )  # train() only in update
         self.action_dim = action_dim
         self.iterations = cfg.iterations + 2 * (action_dim >= 20)
@@ -310,13 +286,7 @@ class TDMPC2:
         self.optim = torch.optim.Adam(
             [
                 {"params": m.encoder.parameters(), "lr": cfg.lr * 0.3},
-                {
-                    "params": [
-                        p
-                        for n, p in m.named_parameters()
-                        if not n.startswith(("encoder.", "pi.", "target_qs."))
-                    ]
-                },
+                {"params": [p for n, p in m.named_parameters() if not n.startswith(("encoder.", "pi.", "target_qs."))]},
             ],
             lr=cfg.lr,
         )
@@ -324,9 +294,7 @@ class TDMPC2:
         self.scale = RunningScale().to(self.device)
         # discount from episode length L (agent steps): clip((L/5 - 1) / (L/5), 0.95, 0.995), one per task
         lengths = torch.as_tensor(episode_lengths, dtype=torch.float32)
-        self.discounts = (
-            ((lengths / 5 - 1) / (lengths / 5)).clamp(0.95, 0.995).to(self.device)
-        )  # (num_tasks,)
+        self.discounts = ((lengths / 5 - 1) / (lengths / 5)).clamp(0.95, 0.995).to(self.device)  # (num_tasks,)
         self.num_updates = 0
         self.prev_mean = torch.zeros(cfg.horizon, action_dim, device=self.device)
         self.set_tau()
@@ -361,9 +329,7 @@ class TDMPC2:
         discount = self.discounts[0 if task is None else task]
         ret, gamma = 0.0, 1.0
         for t in range(self.cfg.horizon):
-            r = two_hot_inv(
-                self.model.reward_logits(z, actions[t], task), *self.model.bins
-            )
+            r = two_hot_inv(self.model.reward_logits(z, actions[t], task), *self.model.bins)
             z = self.model.next(z, actions[t], task)
             ret, gamma = ret + gamma * r, gamma * discount
         action, _, _ = self.model.policy(z, task)
@@ -373,11 +339,7 @@ class TDMPC2:
     def plan(self, obs, task, t0: bool, eval_mode: bool):
         """MPPI (TD-MPC2's): policy-prior trajectories plus Gaussian samples, refined around the elites."""
         cfg, H, A = self.cfg, self.cfg.horizon, self.action_dim
-        mask = (
-            torch.ones(A, device=self.device)
-            if task is None
-            else self.model.action_masks[task[0]]
-        )
+        mask = torch.ones(A, device=self.device) if task is None else self.model.action_masks[task[0]]
         z0 = self.model.encode(obs, task)  # (1, L)
         # trajectories from the policy prior, fixed over the iterations
         z = z0.expand(cfg.num_pi_trajs, -1)
@@ -394,27 +356,17 @@ class TDMPC2:
         actions = torch.empty(H, cfg.num_samples, A, device=self.device)
         actions[:, : cfg.num_pi_trajs] = pi_actions
         for _ in range(self.iterations):
-            noise = torch.randn(
-                H, cfg.num_samples - cfg.num_pi_trajs, A, device=self.device
-            )
-            actions[:, cfg.num_pi_trajs :] = (
-                mean.unsqueeze(1) + std.unsqueeze(1) * noise
-            ).clamp(-1, 1) * mask
+            noise = torch.randn(H, cfg.num_samples - cfg.num_pi_trajs, A, device=self.device)
+            actions[:, cfg.num_pi_trajs :] = (mean.unsqueeze(1) + std.unsqueeze(1) * noise).clamp(-1, 1) * mask
             value = self.value(z, actions, task).nan_to_num(0).squeeze(1)  # (N,)
             elite_value, elite_idx = torch.topk(value, cfg.num_elites)
             elite_actions = actions[:, elite_idx]  # (H, E, A)
-            score = torch.softmax(
-                cfg.temperature * elite_value, dim=0
-            )  # (E,) = exp(T (v - max)) / sum
+            score = torch.softmax(cfg.temperature * elite_value, dim=0)  # (E,) = exp(T (v - max)) / sum
             mean = torch.einsum("e,hea->ha", score, elite_actions)
-            std = torch.einsum(
-                "e,hea->ha", score, (elite_actions - mean.unsqueeze(1)) ** 2
-            ).sqrt()
+            std = torch.einsum("e,hea->ha", score, (elite_actions - mean.unsqueeze(1)) ** 2).sqrt()
             std = std.clamp(cfg.min_std, cfg.max_std) * mask
             mean = mean * mask
-        choice = torch.multinomial(
-            score, 1
-        )  # one elite, with probability = its score (TD-MPC2's Gumbel draw)
+        choice = torch.multinomial(score, 1)  # one elite, with probability = its score (TD-MPC2's Gumbel draw)
         action = elite_actions[0, choice[0]]
         if not eval_mode:
             action = action + std[0] * torch.randn(A, device=self.device)
@@ -425,12 +377,8 @@ class TDMPC2:
     def td_target(self, next_z, reward, task):
         """r + gamma * min of 2 random target Qs at (z', a' ~ pi(z')), shapes (H, B, 1)."""
         action, _, _ = self.model.policy(next_z, task)
-        discount = (
-            self.discounts[0] if task is None else self.discounts[task].unsqueeze(-1)
-        )
-        return reward + discount * self.model.q(
-            next_z, action, task, kind="min", target=True
-        )
+        discount = self.discounts[0] if task is None else self.discounts[task].unsqueeze(-1)
+        return reward + discount * self.model.q(next_z, action, task, kind="min", target=True)
 
     def update(self, obs, action, reward, task=None) -> dict[str, torch.Tensor]:
         """One gradient step on (obs (H+1, B, O), action (H, B, A), reward (H, B, 1), task (B,) or None).
@@ -438,18 +386,12 @@ class TDMPC2:
         Returns detached scalar tensors (no host sync here; the caller decides when to read them); with a task and a gated
         dynamics also (num_tasks,) sums of the per-sample gate entropy and sample counts per task."""
         cfg, m, H = self.cfg, self.model, self.cfg.horizon
-        tau = (
-            m.moe_blocks()[0].tau.clone() if m.moe_blocks() else torch.ones(())
-        )  # schedule(num_updates), set below
+        tau = m.moe_blocks()[0].tau.clone() if m.moe_blocks() else torch.ones(())  # schedule(num_updates), set below
         with torch.no_grad():
-            next_z = m.encode(
-                obs[1:], task
-            )  # (H, B, L), consistency targets from the online encoder
+            next_z = m.encode(obs[1:], task)  # (H, B, L), consistency targets from the online encoder
             td_target = self.td_target(next_z, reward, task)
         m.train()
-        rho = cfg.rho ** torch.arange(
-            H, device=self.device, dtype=torch.float32
-        )  # (H,)
+        rho = cfg.rho ** torch.arange(H, device=self.device, dtype=torch.float32)  # (H,)
         z = m.encode(obs[0], task)
         zs, consistency, infos = [z], 0.0, []
         for t in range(H):
@@ -458,30 +400,16 @@ class TDMPC2:
             zs.append(z)
             infos.append(info)
         zs = torch.stack(zs)  # (H+1, B, L)
-        reward_loss = soft_ce(
-            m.reward_logits(zs[:-1], action, task), reward, *m.bins
-        ).mean(dim=(1, 2))  # (H,)
+        reward_loss = soft_ce(m.reward_logits(zs[:-1], action, task), reward, *m.bins).mean(dim=(1, 2))  # (H,)
         q_logits = m.q(zs[:-1], action, task)  # (num_q, H, B, bins)
-        value_loss = soft_ce(
-            q_logits, td_target.unsqueeze(0).expand(m.num_q, -1, -1, -1), *m.bins
-        ).mean(dim=(0, 2, 3))
+        value_loss = soft_ce(q_logits, td_target.unsqueeze(0).expand(m.num_q, -1, -1, -1), *m.bins).mean(dim=(0, 2, 3))
         consistency = consistency / H
         reward_loss, value_loss = (rho * reward_loss).mean(), (rho * value_loss).mean()
-        loss = (
-            cfg.consistency_coef * consistency
-            + cfg.reward_coef * reward_loss
-            + cfg.value_coef * value_loss
-        )
+        loss = cfg.consistency_coef * consistency + cfg.reward_coef * reward_loss + cfg.value_coef * value_loss
         self.optim.zero_grad(set_to_none=True)
         loss.backward()
-        grad_norm = nn.utils.clip_grad_norm_(
-            [p for g in self.optim.param_groups for p in g["params"]], cfg.grad_clip
-        )
-        gate = (
-            {"gate weights": torch.stack([i["entropy"] for i in infos])}
-            if infos[0]
-            else {}
-        )
+        grad_norm = nn.utils.clip_grad_norm_([p for g in self.optim.param_groups for p in g["params"]], cfg.grad_clip)
+        gate = {"gate weights": torch.stack([i["entropy"] for i in infos])} if infos[0] else {}
         self.check_finite(
             {
                 "consistency loss": consistency,
@@ -513,9 +441,7 @@ class TDMPC2:
         if infos and infos[0]:
             out["gate_entropy"] = torch.stack([i["entropy"] for i in infos]).mean()
             out["ortho_error"] = torch.stack([i["ortho_error"] for i in infos]).mean()
-            out["expert_load_max"] = (
-                torch.stack([i["load"] for i in infos]).mean(0).max()
-            )
+            out["expert_load_max"] = torch.stack([i["load"] for i in infos]).mean(0).max()
             if task is not None:  # per-task sums over the batch (index_add: no host sync); the caller divides
                 w = torch.stack([i["w"] for i in infos])  # (H, B, K)
                 entropy = -(w * torch.log(w + 1e-12)).sum(-1).mean(0)  # (B,)
@@ -529,18 +455,11 @@ class TDMPC2:
         action, _, entropy = self.model.policy(zs, task)  # (H+1, B, A), (H+1, B, 1)
         q = self.model.q(zs, action, task, kind="avg", detach=True)  # (H+1, B, 1)
         self.scale.update(q[0])
-        rho = self.cfg.rho ** torch.arange(
-            len(q), device=self.device, dtype=torch.float32
-        )
-        loss = (
-            -(self.cfg.entropy_coef * entropy + q / self.scale.value).mean(dim=(1, 2))
-            * rho
-        ).mean()
+        rho = self.cfg.rho ** torch.arange(len(q), device=self.device, dtype=torch.float32)
+        loss = (-(self.cfg.entropy_coef * entropy + q / self.scale.value).mean(dim=(1, 2)) * rho).mean()
         self.pi_optim.zero_grad(set_to_none=True)
         loss.backward()
-        grad_norm = nn.utils.clip_grad_norm_(
-            self.model.pi.parameters(), self.cfg.grad_clip
-        )
+        grad_norm = nn.utils.clip_grad_norm_(self.model.pi.parameters(), self.cfg.grad_clip)
         self.check_finite({"policy loss": loss, "policy gradient": grad_norm})
         self.pi_optim.step()
         return loss.detach(), entropy.detach().mean()
@@ -555,21 +474,14 @@ class TDMPC2:
         modules = [
             name
             for name, module in self.model.named_children()
-            if any(
-                p.grad is not None and not torch.isfinite(p.grad).all()
-                for p in module.parameters()
-            )
+            if any(p.grad is not None and not torch.isfinite(p.grad).all() for p in module.parameters())
             or any(not torch.isfinite(p).all() for p in module.parameters())
         ]
         self.optim.zero_grad(set_to_none=True)
         self.pi_optim.zero_grad(set_to_none=True)
         raise NonFiniteError(
             f"non-finite {', '.join(bad)} at update {self.num_updates + 1}"
-            + (
-                f" (non-finite weights or gradients in: {', '.join(modules)})"
-                if modules
-                else ""
-            )
+            + (f" (non-finite weights or gradients in: {', '.join(modules)})" if modules else "")
         )
 
     # ---------------------------------------------------------------- checkpoints
@@ -607,9 +519,7 @@ class ReplayBuffer:
         max_episode_length: int,
         seed: int = 0,
     ):
-        rows = (
-            capacity + capacity // max(max_episode_length, 1) + 1
-        )  # one extra obs row per episode
+        rows = capacity + capacity // max(max_episode_length, 1) + 1  # one extra obs row per episode
         self.obs = np.zeros((rows, obs_dim), np.float32)
         self.action = np.zeros((rows, action_dim), np.float32)
         self.reward = np.zeros(rows, np.float32)
@@ -626,19 +536,12 @@ class ReplayBuffer:
 
     @property
     def nbytes(self) -> int:
-        return sum(
-            a.nbytes
-            for a in (self.obs, self.action, self.reward, self.task, self.starts)
-        )
+        return sum(a.nbytes for a in (self.obs, self.action, self.reward, self.task, self.starts))
 
-    def add(
-        self, obs: np.ndarray, action: np.ndarray, reward: np.ndarray, task: int = 0
-    ) -> None:
+    def add(self, obs: np.ndarray, action: np.ndarray, reward: np.ndarray, task: int = 0) -> None:
         length = len(action)
         if self.num_rows + length + 1 > len(self.obs):
-            raise RuntimeError(
-                f"replay buffer full ({self.num_steps} steps): raise --buffer-size"
-            )
+            raise RuntimeError(f"replay buffer full ({self.num_steps} steps): raise --buffer-size")
         r = slice(self.num_rows, self.num_rows + length + 1)
         self.obs[r], self.task[r] = obs, task
         (
@@ -664,10 +567,7 @@ class ReplayBuffer:
             self.action[rows[:-1]],
             self.reward[rows[:-1], None],
         )
-        return tuple(
-            torch.from_numpy(x).to(device, non_blocking=True)
-            for x in (obs, action, reward, self.task[start])
-        )
+        return tuple(torch.from_numpy(x).to(device, non_blocking=True) for x in (obs, action, reward, self.task[start]))
 
     def state_dict(self) -> dict:
         n = self.num_rows
@@ -698,9 +598,7 @@ class ReplayBuffer:
             state["reward"].numpy(),
         )
         self.task[:n], self.starts[:s] = state["task"].numpy(), state["starts"].numpy()
-        self.num_rows, self.num_starts, self.num_steps, self.num_episodes = state[
-            "counts"
-        ]
+        self.num_rows, self.num_starts, self.num_steps, self.num_episodes = state["counts"]
         self.rng.bit_generator.state = state["rng"]
 
 
@@ -744,18 +642,10 @@ def load_checkpoint(path: Path, config: dict | None = None, keys=("agent",)) -> 
         raise CheckpointError(
             f"{path} is not a readable checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:120]})"
         ) from None
-    if (
-        not isinstance(state, dict)
-        or "version" not in state
-        or any(k not in state for k in keys)
-    ):
-        raise CheckpointError(
-            f"{path} is not a PRISM-WM checkpoint (written by train.py)"
-        )
+    if not isinstance(state, dict) or "version" not in state or any(k not in state for k in keys):
+        raise CheckpointError(f"{path} is not a PRISM-WM checkpoint (written by train.py)")
     if state["version"] != CHECKPOINT_VERSION:
-        raise CheckpointError(
-            f"{path} has checkpoint version {state['version']}, this code reads {CHECKPOINT_VERSION}"
-        )
+        raise CheckpointError(f"{path} has checkpoint version {state['version']}, this code reads {CHECKPOINT_VERSION}")
     if config is not None:
         saved = state.get("config", {})
         for name in ["task", "tasks"] + [f.name for f in dataclasses.fields(AgentConfig)]:

@@ -468,8 +468,13 @@ def test_random_kills_never_break_the_checkpoint(tmp_path):
     ckpt = run_dir / "checkpoint.pt"
     for i in range(3):
         args = [*ROBUST, "--steps", 5000, "--run-dir", run_dir] if i == 0 else ["--resume", run_dir]
-        proc = subprocess.Popen([sys.executable, str(ROOT / "train.py"), *map(str, args)], env=ENV, cwd=ROOT,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        proc = subprocess.Popen(
+            [sys.executable, str(ROOT / "train.py"), *map(str, args)],
+            env=ENV,
+            cwd=ROOT,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
         wait_for(ckpt.exists)
         time.sleep(rng.uniform(0.0, 3.0))
         proc.kill()
@@ -496,8 +501,14 @@ def test_half_written_checkpoint_is_ignored(tmp_path, tiny_run):
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_interrupt_saves_a_checkpoint(tmp_path, sig):
     run_dir = tmp_path / "r"
-    proc = subprocess.Popen([sys.executable, str(ROOT / "train.py"), *map(str, [*ROBUST, "--steps", 4000, "--run-dir", run_dir])],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "train.py"), *map(str, [*ROBUST, "--steps", 4000, "--run-dir", run_dir])],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=ENV,
+        cwd=ROOT,
+    )
     for line in proc.stdout:
         if "train step     2000" in line:  # episode 2 saved; interrupt during episode 3
             time.sleep(1.0)
@@ -706,8 +717,19 @@ def checkpoints(tmp_path_factory):
 
     env, paths = envs.make_env("walker-walk", 0), {}
     for dynamics in ("prism", "mlp"):
-        cfg = tdmpc.AgentConfig(dynamics=dynamics, model_size=1, mlp_dim=32, expert_dim=16, enc_dim=32, latent_dim=16,
-                                num_samples=16, iterations=1, num_elites=4, num_pi_trajs=2, batch_size=16)
+        cfg = tdmpc.AgentConfig(
+            dynamics=dynamics,
+            model_size=1,
+            mlp_dim=32,
+            expert_dim=16,
+            enc_dim=32,
+            latent_dim=16,
+            num_samples=16,
+            iterations=1,
+            num_elites=4,
+            num_pi_trajs=2,
+            batch_size=16,
+        )
         torch.manual_seed(0)
         agent = tdmpc.TDMPC2(cfg, env.obs_dim, env.action_dim)
         paths[dynamics] = tmp_path_factory.mktemp("runs") / f"{dynamics}.pt"
@@ -717,8 +739,19 @@ def checkpoints(tmp_path_factory):
 
 
 def test_fidelity(checkpoints, tmp_path):
-    proc = run("eval.py", "fidelity", "--checkpoints", checkpoints["prism"], checkpoints["mlp"], "--episodes", 1,
-               "--max-horizon", 5, "--out", tmp_path)
+    proc = run(
+        "eval.py",
+        "fidelity",
+        "--checkpoints",
+        checkpoints["prism"],
+        checkpoints["mlp"],
+        "--episodes",
+        1,
+        "--max-horizon",
+        5,
+        "--out",
+        tmp_path,
+    )
     assert "prism K=4" in proc.stdout and "mlp" in proc.stdout
     rows = read_csv(tmp_path / "fidelity.csv")
     assert len(rows) == 2 * 5 and [int(r["H"]) for r in rows[:5]] == [1, 2, 3, 4, 5]
@@ -731,8 +764,23 @@ def test_fidelity(checkpoints, tmp_path):
 
 
 def test_gating_push_and_mutual_information(checkpoints, tmp_path):
-    proc = run("eval.py", "gating", "--checkpoints", checkpoints["prism"], checkpoints["mlp"], "--push-at", 20,
-               "--push-steps", 5, "--window", 10, "--permutations", 20, "--out", tmp_path)
+    proc = run(
+        "eval.py",
+        "gating",
+        "--checkpoints",
+        checkpoints["prism"],
+        checkpoints["mlp"],
+        "--push-at",
+        20,
+        "--push-steps",
+        5,
+        "--window",
+        10,
+        "--permutations",
+        20,
+        "--out",
+        tmp_path,
+    )
     assert "mlp dynamics have no gate; skipped" in proc.stdout
     (result,) = json.loads((tmp_path / "gating.json").read_text())  # the mlp checkpoint is skipped
     K = 4
@@ -757,8 +805,21 @@ def test_gating_push_and_mutual_information(checkpoints, tmp_path):
 
 
 def test_transfer(checkpoints, tmp_path):
-    run("eval.py", "transfer", "--checkpoints", checkpoints["mlp"], "--episodes", 1, "--friction-scale", 0.5,
-        "--mass-scale", "--solref", "None", "--out", tmp_path)
+    run(
+        "eval.py",
+        "transfer",
+        "--checkpoints",
+        checkpoints["mlp"],
+        "--episodes",
+        1,
+        "--friction-scale",
+        0.5,
+        "--mass-scale",
+        "--solref",
+        "None",
+        "--out",
+        tmp_path,
+    )
     rows = {r["shift"]: r for r in read_csv(tmp_path / "transfer.csv")}
     assert set(rows) == {"source", "friction x0.5"}
     source = rows["source"]
@@ -775,8 +836,28 @@ def test_speed_table_ii(tmp_path):
     import tdmpc
 
     out = tmp_path / "speed.csv"
-    run("eval.py", "speed", "--sizes", 1, "--dynamics", "mlp", "--match-k", 4, "--mlp-dim", 32, "--num-samples", 16,
-        "--iterations", 1, "--repeats", 2, "--threads", 1, "--out", out)
+    run(
+        "eval.py",
+        "speed",
+        "--sizes",
+        1,
+        "--dynamics",
+        "mlp",
+        "--match-k",
+        4,
+        "--mlp-dim",
+        32,
+        "--num-samples",
+        16,
+        "--iterations",
+        1,
+        "--repeats",
+        2,
+        "--threads",
+        1,
+        "--out",
+        out,
+    )
     rows = {r["model"]: r for r in read_csv(out)}
     assert list(rows) == ["mlp", "mlp matched to prism K=4"]
     for r in rows.values():
@@ -797,8 +878,8 @@ def test_analysis_helpers():
     w = np.concatenate([c + rng.normal(0, 0.01, (40, 4)) for c in centres])
     points, method = ev.embed_2d(w)
     assert points.shape == (120, 2) and np.isfinite(points).all() and ("t-SNE" in method or "PCA" in method)
-    means = np.array([points[i * 40:(i + 1) * 40].mean(0) for i in range(3)])
-    spread = max(points[i * 40:(i + 1) * 40].std(0).max() for i in range(3))
+    means = np.array([points[i * 40 : (i + 1) * 40].mean(0) for i in range(3)])
+    spread = max(points[i * 40 : (i + 1) * 40].std(0).max() for i in range(3))
     assert min(np.linalg.norm(means[i] - means[j]) for i in range(3) for j in range(i)) > 5 * spread
     # mutual information: I(x; x) = H(x); independent labels give about 0, below the shuffled 95th percentile
     x = rng.integers(0, 4, 2000)
@@ -816,11 +897,14 @@ def test_analysis_helpers():
         ev.run_transfer(ev.Transfer(checkpoints=[Path("unused.pt")], solimp=(0.9, 0.95)))
 
 
-@pytest.mark.parametrize("args,message", [
-    (["fidelity", "--checkpoints", "/nonexistent/checkpoint.pt"], "no such checkpoint"),
-    (["fidelity", "--checkpoints", "/nonexistent/checkpoint.pt", "--episodes", "0"], "--episodes must be positive"),
-    (["fidelity", "--checkpoints", "/nonexistent/checkpoint.pt", "--max-horizon", "0"], "--max-horizon must be positive"),
-])
+@pytest.mark.parametrize(
+    "args,message",
+    [
+        (["fidelity", "--checkpoints", "/nonexistent/checkpoint.pt"], "no such checkpoint"),
+        (["fidelity", "--checkpoints", "/nonexistent/checkpoint.pt", "--episodes", "0"], "--episodes must be positive"),
+        (["fidelity", "--checkpoints", "/nonexistent/checkpoint.pt", "--max-horizon", "0"], "--max-horizon must be positive"),
+    ],
+)
 def test_eval_analysis_errors(args, message):
     proc = run("eval.py", *args, check=False)
     assert proc.returncode == 2 and message in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr

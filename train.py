@@ -107,7 +107,11 @@ class NumericalFault(Exception):
 
 def rss_mb() -> float:
     """Resident memory of this process in MB (logged in train.csv; flat over a run unless something leaks)."""
-    return int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20 if sys.platform == "linux" else 0.0
+    return (
+        int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+        if sys.platform == "linux"
+        else 0.0
+    )
 
 
 def expand_tasks(tasks: list[str] | None) -> list[str] | None:
@@ -460,8 +464,10 @@ def main(args: Args) -> None:
                             metrics = agent.update(*(batch if multitask else batch[:3]))
                         except tdmpc.NonFiniteError as e:
                             if not args.skip_nonfinite:
-                                raise NumericalFault(f"{e} (env step {step * ACTION_REPEAT}); the last good checkpoint "
-                                                     f"{run_dir / 'checkpoint.pt'} is kept (or rerun with --skip-nonfinite)")
+                                raise NumericalFault(
+                                    f"{e} (env step {step * ACTION_REPEAT}); the last good checkpoint "
+                                    f"{run_dir / 'checkpoint.pt'} is kept (or rerun with --skip-nonfinite)"
+                                )
                             skipped += 1
                             print(f"skipped update at env step {step * ACTION_REPEAT}: {e}", flush=True)
                             continue
@@ -521,8 +527,10 @@ def main(args: Args) -> None:
             save()
             stop["saved"] = True
         kept = "checkpoint saved" if stop.get("saved") else "stopped at once, the last checkpoint is kept"
-        print(f"interrupted at env step {step * ACTION_REPEAT}, {kept}; continue with: python train.py --resume {run_dir}",
-              file=sys.stderr)
+        print(
+            f"interrupted at env step {step * ACTION_REPEAT}, {kept}; continue with: python train.py --resume {run_dir}",
+            file=sys.stderr,
+        )
         sys.exit(130)
     finally:
         if wandb:
@@ -861,7 +869,10 @@ if __name__ == "__main__":
         sys.exit(3)
     except OSError as e:
         if e.errno == errno.ENOSPC:
-            print(f"error: disk full while writing the checkpoint or logs ({e.strerror}); the previous checkpoint is intact: "
-                  "free space and continue with --resume", file=sys.stderr)
+            print(
+                f"error: disk full while writing the checkpoint or logs ({e.strerror}); the previous checkpoint is intact: "
+                "free space and continue with --resume",
+                file=sys.stderr,
+            )
             sys.exit(2)
         raise
