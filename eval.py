@@ -102,13 +102,18 @@ def config_tasks(config: dict) -> list[str]:
     return config.get("tasks") or [config["task"]]
 
 
-def make_eval_envs(config: dict, seed: int = 0, **physics) -> list:
-    """Every task of a checkpoint's config with an evaluation seed (config seed + 20000 + seed: held out from training's
-    seed and seed + 10000), optionally with shifted physics; in multi-task checkpoints padded to the largest sizes."""
-    made = [envs.make_env(task, config["seed"] + 20_000 + seed, **physics) for task in config_tasks(config)]
+def make_envs(tasks: list[str], seed: int, **physics) -> list:
+    """One env per task; with several, padded to the largest observation and action sizes (PaddedEnv, TD-MPC2's)."""
+    made = [envs.make_env(task, seed, **physics) for task in tasks]
     if len(made) == 1:
         return made
     return [PaddedEnv(e, max(e.obs_dim for e in made), max(e.action_dim for e in made)) for e in made]
+
+
+def make_eval_envs(config: dict, seed: int = 0, **physics) -> list:
+    """Every task of a checkpoint's config with an evaluation seed (config seed + 20000 + seed: held out from training's
+    seed and seed + 10000), optionally with shifted physics."""
+    return make_envs(config_tasks(config), config["seed"] + 20_000 + seed, **physics)
 
 
 def load_agent(checkpoint: Path, device: str = "cpu", seed: int = 0) -> tuple[tdmpc.TDMPC2, dict, list]:

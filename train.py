@@ -40,7 +40,7 @@ import tyro
 import envs
 import prism
 import tdmpc
-from eval import PaddedEnv, evaluate, print_table, pyplot, read_curve, save_figure, write_csv
+from eval import evaluate, make_envs, print_table, pyplot, read_curve, save_figure, write_csv
 
 TRAIN_PY = Path(__file__).resolve()
 EVAL_PY = TRAIN_PY.with_name("eval.py")
@@ -227,14 +227,6 @@ def resolve_resume(args: Args) -> Args:
     top = {k: v for k, v in merged.items() if k in default and k not in dataclasses.asdict(tdmpc.AgentConfig())}
     agent = tdmpc.AgentConfig(**{k: merged[k] for k in dataclasses.asdict(tdmpc.AgentConfig())})
     return dataclasses.replace(Args(**{**top, "agent": agent}), resume=str(run_dir), run_dir=str(run_dir))
-
-
-def make_envs(tasks: list[str], seed: int) -> list:
-    """One env per task; with several, padded to the largest observation and action sizes (eval.PaddedEnv, TD-MPC2's)."""
-    made = [envs.make_env(task, seed) for task in tasks]
-    if len(made) == 1:
-        return made
-    return [PaddedEnv(e, max(e.obs_dim for e in made), max(e.action_dim for e in made)) for e in made]
 
 
 def truncate_csv(path: Path, max_step: int) -> None:
