@@ -296,10 +296,12 @@ def _shift_physics(physics, friction_scale: float, mass_scale: float, solref, so
 class DMCEnv:
     """One DMC task: action repeat, flat float32 observations, done at the time limit, contacts and pushes."""
 
-    def __init__(self, task: str, env: control.Environment, domain: str, action_repeat: int):
+    def __init__(
+        self, task: str, env: control.Environment, domain: str, action_repeat: int, episode_length: int | None = None
+    ):
         self.task = task
         self.action_repeat = action_repeat
-        self.episode_length = EPISODE_ENV_STEPS // action_repeat
+        self.episode_length = episode_length or EPISODE_ENV_STEPS // action_repeat
         self._env = env
         spec = env.action_spec()
         self._action_low, self._action_high = spec.minimum.astype(np.float32), spec.maximum.astype(np.float32)
@@ -386,11 +388,15 @@ def make_env(
     mass_scale: float = 1.0,
     solref: tuple[float, float] | None = None,
     solimp: tuple[float, ...] | None = None,
+    episode_length: int | None = None,
 ) -> DMCEnv:
-    """Build a task by name (see TASKS), seeded through dm_control's task random state, optionally with shifted physics."""
+    """Build a task by name (see TASKS), seeded through dm_control's task random state, optionally with shifted physics.
+    episode_length (agent steps) cuts episodes short of DMC's 1000 env steps, for smoke tests."""
     check_task(task)
     if action_repeat < 1:
         raise ValueError(f"action_repeat must be >= 1, got {action_repeat}")
+    if episode_length is not None and not 1 <= episode_length <= EPISODE_ENV_STEPS // action_repeat:
+        raise ValueError(f"episode_length must be between 1 and {EPISODE_ENV_STEPS // action_repeat}, got {episode_length}")
     if friction_scale <= 0 or mass_scale <= 0:
         raise ValueError(f"friction_scale and mass_scale must be > 0, got {friction_scale}, {mass_scale}")
     if task in _CUSTOM:
@@ -400,4 +406,4 @@ def make_env(
         domain, name = _STOCK[task]
         env = suite.load(domain, name, task_kwargs={"random": seed})
     _shift_physics(env.physics, friction_scale, mass_scale, solref, solimp)
-    return DMCEnv(task, env, domain, action_repeat)
+    return DMCEnv(task, env, domain, action_repeat, episode_length)

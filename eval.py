@@ -102,9 +102,9 @@ def config_tasks(config: dict) -> list[str]:
     return config.get("tasks") or [config["task"]]
 
 
-def make_envs(tasks: list[str], seed: int, **physics) -> list:
+def make_envs(tasks: list[str], seed: int, episode_length: int | None = None, **physics) -> list:
     """One env per task; with several, padded to the largest observation and action sizes (PaddedEnv, TD-MPC2's)."""
-    made = [envs.make_env(task, seed, **physics) for task in tasks]
+    made = [envs.make_env(task, seed, episode_length=episode_length, **physics) for task in tasks]
     if len(made) == 1:
         return made
     return [PaddedEnv(e, max(e.obs_dim for e in made), max(e.action_dim for e in made)) for e in made]
@@ -113,7 +113,7 @@ def make_envs(tasks: list[str], seed: int, **physics) -> list:
 def make_eval_envs(config: dict, seed: int = 0, **physics) -> list:
     """Every task of a checkpoint's config with an evaluation seed (config seed + 20000 + seed: held out from training's
     seed and seed + 10000), optionally with shifted physics."""
-    return make_envs(config_tasks(config), config["seed"] + 20_000 + seed, **physics)
+    return make_envs(config_tasks(config), config["seed"] + 20_000 + seed, config.get("episode_length"), **physics)
 
 
 def load_agent(checkpoint: Path, device: str = "cpu", seed: int = 0) -> tuple[tdmpc.TDMPC2, dict, list]:
@@ -976,10 +976,17 @@ COMMANDS = {
     "memory": (Memory, run_memory),
 }
 
-if __name__ == "__main__":
-    cmd = tyro.extras.subcommand_cli_from_dict({name: cls for name, (cls, _) in COMMANDS.items()})
+
+def cli(argv: list[str]) -> int:
+    """The command line: run one subcommand; errors a user can fix become one line and exit code 2."""
+    cmd = tyro.extras.subcommand_cli_from_dict({name: cls for name, (cls, _) in COMMANDS.items()}, args=argv, prog="eval.py")
     try:
         COMMANDS[{cls: name for name, (cls, _) in COMMANDS.items()}[type(cmd)]][1](cmd)
+        return 0
     except (UsageError, tdmpc.CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(cli(sys.argv[1:]))

@@ -24,8 +24,10 @@ import train
 
 ROOT = Path(__file__).resolve().parent
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-# a model small enough that a 2-episode run takes seconds on one core
+# a model small enough, and episodes short enough (100 agent steps = 200 env steps), that a run takes seconds on one core
 TINY = [
+    "--episode-length",
+    "100",
     "--model-size",
     "1",
     "--mlp-dim",
@@ -65,6 +67,16 @@ def run(script, *args, check=True, timeout=300):
     if check and proc.returncode != 0:
         raise AssertionError(f"{script} {args} failed ({proc.returncode}):\n{proc.stdout[-2000:]}\n{proc.stderr[-3000:]}")
     return proc
+
+
+def in_process(module, *args, capsys):
+    """module.cli(args) in this process (a subprocess costs seconds of imports): (exit code, stderr)."""
+    capsys.readouterr()
+    try:
+        code = module.cli([str(a) for a in args])
+    except SystemExit as e:  # tyro's own usage errors
+        code = e.code
+    return code, capsys.readouterr().err
 
 
 def tiny_agent(dynamics="prism", obs_dim=5, action_dim=2, **kw):
@@ -311,35 +323,31 @@ def test_checkpoint_round_trip(tmp_path):
         (["--dynamics", "transformer"], "--dynamics"),
         (["--resume", "/nonexistent/run"], "no config.json and checkpoint.pt"),
         (["--run-dir", "/proc/forbidden"], "cannot write to run directory"),
+        (["--episode-length", "3", "--horizon", "3"], "--episode-length 3 must be between --horizon + 1 (4) and 500"),
     ],
 )
-def test_train_cli_errors(args, message):
-    proc = run("train.py", *args, check=False)
-    assert proc.returncode == 2, proc.stderr
-    lines = proc.stderr.strip().splitlines()
-    assert message in proc.stderr and (len(lines) == 1 or "usage" in proc.stderr.lower()), proc.stderr
+def test_train_cli_errors(args, message, capsys):
+    code, err = in_process(train, *args, capsys=capsys)
+    lines = err.strip().splitlines()
+    assert code == 2 and message in err and (len(lines) == 1 or "usage" in err.lower()), err
+
+
+def test_cli_error_exit_code():
+    """The same errors through the real command line: one line on stderr, exit code 2."""
+    proc = run("train.py", "--task", "walker-rn", check=False)
+    assert proc.returncode == 2 and proc.stderr.strip().count("\n") == 0 and "did you mean: walker-run" in proc.stderr
+
+
+# 6 episodes of 200 env steps: 2 random, then learning (200 pretraining updates, then one per agent step)
+TINY_RUN = ["--task", "cartpole-swingup", "--steps", 1200, "--seed-steps", 400, "--eval-freq", 400, "--checkpoint-freq", 400,
+            "--log-freq", 400, *TINY]  # fmt: skip
 
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
-    """A 2-episode PRISM run (1 random episode, then learning), shared by the tests below."""
+    """A 6-episode PRISM run, shared by the tests below (and the uninterrupted reference of the kill test)."""
     run_dir = tmp_path_factory.mktemp("run") / "cartpole"
-    run(
-        "train.py",
-        "--task",
-        "cartpole-swingup",
-        "--steps",
-        2000,
-        "--seed-steps",
-        1000,
-        "--eval-freq",
-        1000,
-        "--checkpoint-freq",
-        1000,
-        "--run-dir",
-        run_dir,
-        *TINY,
-    )
+    run("train.py", *TINY_RUN, "--run-dir", run_dir)
     return run_dir
 
 
@@ -347,18 +355,19 @@ def test_train_outputs(tiny_run):
     config = json.loads((tiny_run / "config.json").read_text())
     assert config["task"] == "cartpole-swingup" and config["agent"]["num_experts"] == 4
     evals = (tiny_run / "eval.csv").read_text().splitlines()
-    assert evals[0] == "step,reward,seed" and [ln.split(",")[0] for ln in evals[1:]] == ["0", "1000", "2000"]
+    assert evals[0] == "step,reward,seed" and [ln.split(",")[0] for ln in evals[1:]] == ["0", "400", "800", "1200"]
     rows = (tiny_run / "train.csv").read_text().splitlines()
     header = rows[0].split(",")
     last = dict(zip(header, rows[-1].split(",")))
-    assert last["step"] == "2000" and float(last["gate_entropy"]) > 0 and 0 < float(last["tau"]) <= 1
+    assert [r.split(",")[0] for r in rows[1:]] == ["400", "800", "1200"]
+    assert last["step"] == "1200" and float(last["gate_entropy"]) > 0 and 0 < float(last["tau"]) <= 1
     state = torch.load(tiny_run / "checkpoint.pt", weights_only=True)
-    assert state["step"] == 1000 and state["buffer"]["counts"][2] == 1000
+    assert state["step"] == 600 and state["buffer"]["counts"][2] == 600 and state["agent"]["num_updates"] == 600
 
 
-def test_resume_refuses_another_config(tiny_run):
-    proc = run("train.py", "--resume", tiny_run, "--dynamics", "mlp", check=False)
-    assert proc.returncode == 2 and "--dynamics prism" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+def test_resume_refuses_another_config(tiny_run, capsys):
+    code, err = in_process(train, "--resume", tiny_run, "--dynamics", "mlp", capsys=capsys)
+    assert code == 2 and "--dynamics prism" in err and len(err.strip().splitlines()) == 1
 
 
 def test_resume_continues_the_run(tiny_run, tmp_path):
@@ -366,55 +375,58 @@ def test_resume_continues_the_run(tiny_run, tmp_path):
 
     run_dir = tmp_path / "cont"
     shutil.copytree(tiny_run, run_dir)
-    proc = run("train.py", "--resume", run_dir, "--steps", 3000)
-    assert "resumed at env step 2000" in proc.stdout
+    proc = run("train.py", "--resume", run_dir, "--steps", 1600)
+    assert "resumed at env step 1200" in proc.stdout
     state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
-    assert state["step"] == 1500 and state["buffer"]["counts"][2] == 1500 and state["agent"]["num_updates"] == 1500
+    assert state["step"] == 800 and state["buffer"]["counts"][2] == 800 and state["agent"]["num_updates"] == 800
     steps = [ln.split(",")[0] for ln in (run_dir / "eval.csv").read_text().splitlines()[1:]]
-    assert steps == ["0", "1000", "2000", "3000"]
+    assert steps == ["0", "400", "800", "1200", "1600"]
 
 
-def test_kill_and_resume_matches_uninterrupted(tmp_path):
-    """kill -9 in the middle of episode 3, resume: same buffer and step count as an uninterrupted run, same curve."""
-    common = [
-        "--task",
-        "cartpole-swingup",
-        "--steps",
-        3000,
-        "--seed-steps",
-        1000,
-        "--eval-freq",
-        1000,
-        "--checkpoint-freq",
-        1000,
-        "--log-freq",
-        1000,
-        *TINY,
+def test_csv_log_upgrades_an_older_header(tmp_path):
+    """A run directory from an older version (fewer train.csv columns) is rewritten under the current header on resume,
+    so every row parses with the header and no value moves to another column."""
+    path = tmp_path / "train.csv"
+    path.write_text("step,sps,loss\n1000,2.5,0.3\n")
+    log = train.CSVLog(path, ["step", "sps", "rss_mb", "loss"])
+    log.write({"step": 2000, "sps": 3.0, "rss_mb": 700.0, "loss": 0.2})
+    assert read_csv(path) == [
+        {"step": "1000", "sps": "2.5", "rss_mb": "", "loss": "0.3"},
+        {"step": "2000", "sps": "3.0", "rss_mb": "700.0", "loss": "0.2"},
     ]
-    run("train.py", *common, "--run-dir", tmp_path / "full")
+    train.CSVLog(path, ["step", "sps", "rss_mb", "loss"]).write({"step": 3000})  # same header: appended, not rewritten
+    assert [r["step"] for r in read_csv(path)] == ["1000", "2000", "3000"]
+
+
+def test_kill_and_resume_matches_uninterrupted(tiny_run, tmp_path):
+    """kill -9 in the middle of episode 5, resume: same buffer and step count as the uninterrupted run, same curve."""
     killed = tmp_path / "killed"
     proc = subprocess.Popen(
-        [sys.executable, str(ROOT / "train.py"), *map(str, common), "--run-dir", str(killed)],
+        [sys.executable, str(ROOT / "train.py"), *map(str, TINY_RUN), "--run-dir", str(killed)],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
         env=ENV,
         cwd=ROOT,
     )
-    for line in proc.stdout:  # kill once episode 2 has been checkpointed and episode 3 is under way
-        if "train step     2000" in line:
-            time.sleep(1.0)
+    for line in proc.stdout:  # kill once episode 4 has been checkpointed and episode 5 is under way
+        if "(agent 400)" in line:
+            time.sleep(0.3)
             proc.send_signal(signal.SIGKILL)
             break
     proc.wait()
     assert proc.returncode == -signal.SIGKILL
     run("train.py", "--resume", killed)
-    full = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=True)
+    full = torch.load(tiny_run / "checkpoint.pt", weights_only=True)
     resumed = torch.load(killed / "checkpoint.pt", weights_only=True)
-    assert resumed["step"] == full["step"] == 1500
+    assert resumed["step"] == full["step"] == 600
     assert resumed["buffer"]["counts"] == full["buffer"]["counts"]
     assert torch.equal(resumed["buffer"]["obs"], full["buffer"]["obs"])  # identical data: RNG states came back too
-    assert (killed / "eval.csv").read_text() == (tmp_path / "full" / "eval.csv").read_text()
+    for name in ("eval.csv", "train.csv"):  # the same curve and the same losses (timing columns aside)
+        a, b = read_csv(killed / name), read_csv(tiny_run / name)
+        assert [{k: v for k, v in r.items() if k not in ("sps", "rss_mb")} for r in a] == [
+            {k: v for k, v in r.items() if k not in ("sps", "rss_mb")} for r in b
+        ]
 
 
 def test_eval_returns_and_video(tiny_run, tmp_path):
@@ -436,12 +448,12 @@ def test_eval_returns_and_video(tiny_run, tmp_path):
     assert (tmp_path / "ep.mp4").stat().st_size > 1000
 
 
-def test_eval_errors(tmp_path):
-    proc = run("eval.py", "returns", "--checkpoint", tmp_path / "missing.pt", check=False)
-    assert proc.returncode == 2 and "no such checkpoint" in proc.stderr
+def test_eval_errors(tmp_path, capsys):
+    code, err = in_process(ev, "returns", "--checkpoint", tmp_path / "missing.pt", capsys=capsys)
+    assert code == 2 and "no such checkpoint" in err
     (tmp_path / "junk.pt").write_text("junk")
-    proc = run("eval.py", "returns", "--checkpoint", tmp_path / "junk.pt", check=False)
-    assert proc.returncode == 2 and "not a readable checkpoint" in proc.stderr
+    code, err = in_process(ev, "returns", "--checkpoint", tmp_path / "junk.pt", capsys=capsys)
+    assert code == 2 and "not a readable checkpoint" in err and len(err.strip().splitlines()) == 1
 
 
 def test_curves_plot(tiny_run, tmp_path):
@@ -450,7 +462,7 @@ def test_curves_plot(tiny_run, tmp_path):
 
 
 # -------------------------------------------------------------------- robustness: crashes, signals, faults, disk
-ROBUST = ["--task", "cartpole-swingup", "--seed-steps", 1000, "--eval-freq", 100_000, "--checkpoint-freq", 1000, *TINY]
+ROBUST = ["--task", "cartpole-swingup", "--seed-steps", 400, "--eval-freq", 100_000, "--checkpoint-freq", 200, *TINY]
 
 
 def wait_for(predicate, timeout=120.0):
@@ -467,7 +479,7 @@ def test_random_kills_never_break_the_checkpoint(tmp_path):
     rng, run_dir = random.Random(0), tmp_path / "r"
     ckpt = run_dir / "checkpoint.pt"
     for i in range(3):
-        args = [*ROBUST, "--steps", 5000, "--run-dir", run_dir] if i == 0 else ["--resume", run_dir]
+        args = [*ROBUST, "--steps", 1000, "--run-dir", run_dir] if i == 0 else ["--resume", run_dir]
         proc = subprocess.Popen(
             [sys.executable, str(ROOT / "train.py"), *map(str, args)],
             env=ENV,
@@ -476,13 +488,13 @@ def test_random_kills_never_break_the_checkpoint(tmp_path):
             stderr=subprocess.DEVNULL,
         )
         wait_for(ckpt.exists)
-        time.sleep(rng.uniform(0.0, 3.0))
+        time.sleep(rng.uniform(0.0, 1.5))
         proc.kill()
         proc.wait()
         state = torch.load(ckpt, weights_only=True)  # whatever the moment, the file on disk is a whole checkpoint
         assert state["buffer"]["counts"][2] == state["step"]
     run("train.py", "--resume", run_dir)
-    assert torch.load(ckpt, weights_only=True)["step"] == 2500
+    assert torch.load(ckpt, weights_only=True)["step"] == 500
 
 
 def test_half_written_checkpoint_is_ignored(tmp_path, tiny_run):
@@ -493,16 +505,16 @@ def test_half_written_checkpoint_is_ignored(tmp_path, tiny_run):
     shutil.copytree(tiny_run, run_dir)
     good = (run_dir / "checkpoint.pt").read_bytes()
     (run_dir / "checkpoint.pt.tmp").write_bytes(good[: len(good) // 2])  # what a kill during the write leaves
-    assert tdmpc.load_checkpoint(run_dir / "checkpoint.pt")["step"] == 1000
-    run("train.py", "--resume", run_dir, "--steps", 3000)
-    assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["step"] == 1500
+    assert tdmpc.load_checkpoint(run_dir / "checkpoint.pt")["step"] == 600
+    run("train.py", "--resume", run_dir, "--steps", 1600)
+    assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["step"] == 800
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_interrupt_saves_a_checkpoint(tmp_path, sig):
     run_dir = tmp_path / "r"
     proc = subprocess.Popen(
-        [sys.executable, str(ROOT / "train.py"), *map(str, [*ROBUST, "--steps", 4000, "--run-dir", run_dir])],
+        [sys.executable, str(ROOT / "train.py"), *map(str, [*ROBUST, "--steps", 1000, "--run-dir", run_dir])],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -510,23 +522,23 @@ def test_interrupt_saves_a_checkpoint(tmp_path, sig):
         cwd=ROOT,
     )
     for line in proc.stdout:
-        if "train step     2000" in line:  # episode 2 saved; interrupt during episode 3
-            time.sleep(1.0)
+        if "(agent 300)" in line:  # episode 3 (the first with learning) saved; interrupt during episode 4
+            time.sleep(0.3)
             proc.send_signal(sig)
             break
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130 and "--resume" in err, err
     state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
-    assert 1000 < state["step"] < 1500 and state["buffer"]["counts"][2] == state["step"]  # the partial episode was kept
+    assert 300 < state["step"] < 400 and state["buffer"]["counts"][2] == state["step"]  # the partial episode was kept
     run("train.py", "--resume", run_dir)
-    assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["step"] == 2000
+    assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["step"] == 500
 
 
 def test_disk_full_on_save(tmp_path):
     run_dir = tmp_path / "r"
     run_dir.mkdir()
     (run_dir / "checkpoint.pt.tmp").symlink_to("/dev/full")  # every write there fails with ENOSPC
-    proc = run("train.py", *ROBUST, "--steps", 2000, "--run-dir", run_dir, check=False)
+    proc = run("train.py", *ROBUST, "--steps", 800, "--run-dir", run_dir, check=False)
     assert proc.returncode == 2 and "disk full" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
 
 
@@ -543,9 +555,9 @@ def test_nan_stops_the_run_and_keeps_the_checkpoint(tmp_path, tiny_run):
     shutil.copytree(tiny_run, run_dir)
     corrupt(run_dir, lambda s: s["agent"]["model"]["dynamics.head.expert1.weight"].view(-1)[0].fill_(float("nan")))
     before = (run_dir / "checkpoint.pt").read_bytes()
-    proc = run("train.py", "--resume", run_dir, "--steps", 3000, check=False)
+    proc = run("train.py", "--resume", run_dir, "--steps", 1600, check=False)
     assert proc.returncode == 3, proc.stderr
-    assert "non-finite consistency loss" in proc.stderr and "dynamics" in proc.stderr and "env step 2002" in proc.stderr
+    assert "non-finite consistency loss" in proc.stderr and "dynamics" in proc.stderr and "env step 1202" in proc.stderr
     assert (run_dir / "checkpoint.pt").read_bytes() == before
 
 
@@ -554,8 +566,8 @@ def test_nan_batches_can_be_skipped(tmp_path, tiny_run):
 
     run_dir = tmp_path / "r"
     shutil.copytree(tiny_run, run_dir)
-    corrupt(run_dir, lambda s: s["buffer"]["obs"][700].fill_(float("nan")))  # one bad transition in the replay buffer
-    proc = run("train.py", "--resume", run_dir, "--steps", 3000, "--skip-nonfinite")
+    corrupt(run_dir, lambda s: s["buffer"]["obs"][300].fill_(float("nan")))  # one bad transition in the replay buffer
+    proc = run("train.py", "--resume", run_dir, "--steps", 1600, "--skip-nonfinite")
     assert "skipped" in proc.stdout
     rows = (run_dir / "train.csv").read_text().splitlines()
     last = dict(zip(rows[0].split(","), rows[-1].split(",")))
@@ -571,9 +583,9 @@ def test_memory_command(tmp_path):
 
 # -------------------------------------------------------------------- sweeps (train.py sweep)
 SWEEP = [sys.executable, str(ROOT / "train.py"), "sweep"]
-# 2 episodes of random actions (--seed-steps beyond --steps: no updates, the cheapest run that checkpoints part-way),
-# evaluated at 0, 1000 (after the first checkpoint) and 2000 env steps
-CELL = ["--steps", "2000", "--seed-steps", "4000", "--eval-freq", "1000", "--checkpoint-freq", "1000", *TINY]
+# 4 episodes of random actions (--seed-steps beyond --steps: no updates, the cheapest run that checkpoints part-way),
+# evaluated at 0, 400 (after the first checkpoint) and 800 env steps
+CELL = ["--steps", "800", "--seed-steps", "1600", "--eval-freq", "400", "--checkpoint-freq", "400", *TINY]
 
 
 def sweep(*args, check=True):
@@ -645,15 +657,15 @@ def test_sweep_pool_kill_resume_skip(tmp_path):
     assert "(final)" not in log and proc.returncode == 1, out
     assert f"FAILED {prism.name}: killed by signal 9; log {prism / 'sweep.log'}" in out
     assert f"finished {mlp.name}" in out and "1 of 2 cells failed" in out
-    assert int(read_csv(prism / "eval.csv")[-1]["step"]) < 2000 and read_csv(mlp / "eval.csv")[-1]["step"] == "2000"
+    assert int(read_csv(prism / "eval.csv")[-1]["step"]) < 800 and read_csv(mlp / "eval.csv")[-1]["step"] == "800"
 
     out = sweep(*args).stdout
     assert "2 cells" in out and "0 to start, 1 to resume, 1 finished" in out
     log = (prism / "sweep.log").read_text()
-    assert "resume " in log and "--resume" in log and "resumed at env step 1000" in log and "(final)" in log
+    assert "resume " in log and "--resume" in log and "resumed at env step 400" in log and "(final)" in log
     assert (mlp / "sweep.log").read_text().count("# sweep 20") == 1  # skipped: never started again
     steps = [int(r["step"]) for r in read_csv(prism / "eval.csv")]
-    assert steps == [0, 1000, 2000]  # the killed attempt's rows after its checkpoint were dropped, none repeated
+    assert steps == [0, 400, 800]  # the killed attempt's rows after its checkpoint were dropped, none repeated
     rows = read_csv(tmp_path / "sweep.csv")
     assert [r["dynamics"] for r in rows] == ["mlp", "prism"]
     assert {"mean", "mean_lo", "mean_hi", "iqm", "iqm_lo", "iqm_hi", "runs"} <= set(rows[0])
@@ -671,7 +683,7 @@ def test_sweep_submitit_local_executor_and_failing_cell(tmp_path):
     (bad / "checkpoint.pt").write_bytes(b"not a checkpoint")
     args = ["--task", "cartpole-swingup", "--num-experts", "2", "3", "--sweep-dir", tmp_path, "--slurm",
             "--executor", "local", "--cpus-per-task", "1", "--gpus-per-task", "0", "--time", "10",
-            "--", *CELL[:2], "--seed-steps", "4000", *TINY]  # fmt: skip
+            "--", *CELL[:2], "--seed-steps", "1600", *TINY]  # fmt: skip
     proc = sweep(*args, check=False)
     assert proc.returncode == 1, proc.stdout + proc.stderr
     assert "submitted 2 jobs (local" in proc.stdout
@@ -679,7 +691,7 @@ def test_sweep_submitit_local_executor_and_failing_cell(tmp_path):
     assert "error: --resume" in (bad / "sweep.log").read_text()  # a damaged run directory
     good = tmp_path / "cartpole-swingup__prism-k2__h3__s1"
     assert f"finished {good.name}" in proc.stdout and "--threads 1" in (good / "sweep.log").read_text()
-    assert read_csv(good / "eval.csv")[-1]["step"] == "2000"
+    assert read_csv(good / "eval.csv")[-1]["step"] == "800"
     rows = read_csv(tmp_path / "sweep.csv")
     assert len(rows) == 1 and rows[0]["num_experts"] == "2" and rows[0]["runs"] == "1"
 
@@ -733,7 +745,7 @@ def checkpoints(tmp_path_factory):
         torch.manual_seed(0)
         agent = tdmpc.TDMPC2(cfg, env.obs_dim, env.action_dim)
         paths[dynamics] = tmp_path_factory.mktemp("runs") / f"{dynamics}.pt"
-        config = dataclasses.asdict(train.Args(task="walker-walk", steps=1000, agent=cfg))
+        config = dataclasses.asdict(train.Args(task="walker-walk", steps=1000, episode_length=100, agent=cfg))
         tdmpc.save_checkpoint({"config": config, "agent": agent.state_dict()}, paths[dynamics])
     return paths
 
@@ -756,7 +768,7 @@ def test_fidelity(checkpoints, tmp_path):
     rows = read_csv(tmp_path / "fidelity.csv")
     assert len(rows) == 2 * 5 and [int(r["H"]) for r in rows[:5]] == [1, 2, 3, 4, 5]
     for r in rows:
-        assert int(r["starts"]) == 500 - 5 + 1  # every step of the episode that has 5 steps after it
+        assert int(r["starts"]) == 100 - 5 + 1  # every step of the episode that has 5 steps after it
         for k in ("cosine", "mse", "reward_fidelity"):
             assert float(r[f"{k}_lo"]) <= float(r[k]) <= float(r[f"{k}_hi"]), (k, r)
         assert -1 <= float(r["cosine"]) <= 1 and float(r["mse"]) >= 0 and 0 < float(r["reward_fidelity"]) <= 1
@@ -797,7 +809,7 @@ def test_gating_push_and_mutual_information(checkpoints, tmp_path):
         assert mi["mi_bits"] >= 0 and 0 <= mi["shuffled_mean"] <= mi["shuffled_p95"] and 0 < mi["p_value"] <= 1
     steps = result["per_step"]
     w = np.array(steps["pushed"]["w"])
-    assert w.shape == (500, K) and np.allclose(w.sum(1), 1, atol=1e-5)
+    assert w.shape == (100, K) and np.allclose(w.sum(1), 1, atol=1e-5)
     pushed, unpushed = np.array(steps["pushed"]["reward"]), np.array(steps["unpushed"]["reward"])
     np.testing.assert_array_equal(pushed[:20], unpushed[:20])  # same seed: identical until the push
     assert not np.array_equal(pushed[20:40], unpushed[20:40])  # the 60 N push changes what follows
@@ -905,9 +917,9 @@ def test_analysis_helpers():
         (["fidelity", "--checkpoints", "/nonexistent/checkpoint.pt", "--max-horizon", "0"], "--max-horizon must be positive"),
     ],
 )
-def test_eval_analysis_errors(args, message):
-    proc = run("eval.py", *args, check=False)
-    assert proc.returncode == 2 and message in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+def test_eval_analysis_errors(args, message, capsys):
+    code, err = in_process(ev, *args, capsys=capsys)
+    assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
 
 
 def test_gating_needs_a_gate_and_tsne_needs_tasks(checkpoints, tmp_path):
@@ -1162,18 +1174,19 @@ def test_nonfinite_update_is_detected_and_not_applied():
 MT_TASKS = ["cartpole-swingup", "reacher-easy", "walker-stand"]  # obs 5 / 6 / 24, action 1 / 2 / 6: both get padded
 
 
-def _one_line_error(proc, message):
-    lines = proc.stderr.strip().splitlines()
-    assert proc.returncode == 2 and len(lines) == 1 and message in lines[0], proc.stderr
+def _one_line_error(result, message):
+    code, err = result
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and message in lines[0], err
 
 
-# 4 random episodes (no learning: --seed-steps > --steps, which keeps the run to about 30 s), evaluations at 0 and 4000
-MT_ARGS = ["--steps", 4000, "--seed-steps", 10_000, "--eval-freq", 4000, "--checkpoint-freq", 1000, "--horizon", 1, *TINY]
+# 4 random episodes (no learning: --seed-steps > --steps, which keeps the run short), evaluations at 0 and 800
+MT_ARGS = ["--steps", 800, "--seed-steps", 2000, "--eval-freq", 800, "--checkpoint-freq", 200, "--horizon", 1, *TINY]
 
 
 @pytest.fixture(scope="module")
 def mt_run(tmp_path_factory):
-    """A 3-task run cycling cartpole, reacher, walker, cartpole; evaluations of every task at env steps 0 and 4000."""
+    """A 3-task run cycling cartpole, reacher, walker, cartpole; evaluations of every task at env steps 0 and 800."""
     run_dir = tmp_path_factory.mktemp("mt") / "mt3"
     proc = run("train.py", "--tasks", *MT_TASKS, *MT_ARGS, "--run-dir", run_dir)
     return run_dir, proc.stdout
@@ -1185,9 +1198,9 @@ def test_multitask_outputs(mt_run):
     assert config["tasks"] == MT_TASKS and config["task"] is None and config["agent"]["task_dim"] == 96
     evals = [ln.split(",") for ln in (run_dir / "eval.csv").read_text().splitlines()]
     assert evals[0] == ["step", "reward", "seed", "task"]
-    assert [(r[0], r[3]) for r in evals[1:]] == [(s, t) for s in ("0", "4000") for t in MT_TASKS]
+    assert [(r[0], r[3]) for r in evals[1:]] == [(s, t) for s in ("0", "800") for t in MT_TASKS]
     summary = [ln.split(",") for ln in (run_dir / "eval_summary.csv").read_text().splitlines()]
-    assert summary[0] == ["step", "score", "seed", *MT_TASKS] and [r[0] for r in summary[1:]] == ["0", "4000"]
+    assert summary[0] == ["step", "score", "seed", *MT_TASKS] and [r[0] for r in summary[1:]] == ["0", "800"]
     for row in summary[1:]:
         returns = [float(r[1]) for r in evals[1:] if r[0] == row[0]]
         assert [float(x) for x in row[3:]] == returns and float(row[1]) == pytest.approx(np.mean(returns) / 1000, abs=1e-4)
@@ -1203,8 +1216,8 @@ def test_multitask_cycles_tasks_and_masks_actions(mt_run):
         assert f"| episode {episode} ({task}) |" in stdout
     buffer = torch.load(run_dir / "checkpoint.pt", weights_only=True)["buffer"]
     assert buffer["counts"][3] == 4
-    # 500 steps + the final observation per episode, in collection order
-    task, obs, action = (buffer[k].numpy().reshape(4, 501, -1) for k in ("task", "obs", "action"))
+    # 100 steps + the final observation per episode, in collection order
+    task, obs, action = (buffer[k].numpy().reshape(4, 101, -1) for k in ("task", "obs", "action"))
     assert (task[..., 0] == np.array([0, 1, 2, 0])[:, None]).all()  # round-robin, episode by episode
     for e, (obs_dim, action_dim) in enumerate([(5, 1), (6, 2), (24, 6), (5, 1)]):
         assert (obs[e, :, obs_dim:] == 0).all() and (action[e, :, action_dim:] == 0).all()  # padded dimensions stay 0
@@ -1256,11 +1269,11 @@ def test_multitask_agent_on_mt30():
         (["--task", "walker-walk", "--tasks", "cartpole"], "not both"),
     ],
 )
-def test_multitask_cli_errors(args, message):
-    _one_line_error(run("train.py", *args, check=False), message)
+def test_multitask_cli_errors(args, message, capsys):
+    _one_line_error(in_process(train, *args, capsys=capsys), message)
 
 
-def test_multitask_resume_mismatch(tmp_path):
+def test_multitask_resume_mismatch(tmp_path, capsys):
     for name, config, args, message in [
         ("single", {"task": "cartpole-swingup", "agent": {}}, ["--tasks", "cartpole"], "holds a single-task run"),
         ("multi", {"task": None, "tasks": MT_TASKS, "agent": {}}, ["--task", "walker-run"], "holds a multi-task run on mt3"),
@@ -1268,7 +1281,7 @@ def test_multitask_resume_mismatch(tmp_path):
         (tmp_path / name).mkdir()
         (tmp_path / name / "config.json").write_text(json.dumps(config))
         (tmp_path / name / "checkpoint.pt").write_bytes(b"")
-        _one_line_error(run("train.py", "--resume", tmp_path / name, *args, check=False), message)
+        _one_line_error(in_process(train, "--resume", tmp_path / name, *args, capsys=capsys), message)
 
 
 def test_multitask_kill_and_resume_matches_uninterrupted(mt_run, tmp_path):
@@ -1284,7 +1297,7 @@ def test_multitask_kill_and_resume_matches_uninterrupted(mt_run, tmp_path):
         cwd=ROOT,
     )
     for line in proc.stdout:  # printed after episode 2's checkpoint: kill during episode 3 (or just after it)
-        if "train step     2000" in line:
+        if "(agent 200)" in line:
             proc.send_signal(signal.SIGKILL)
             break
     proc.wait()
@@ -1292,7 +1305,7 @@ def test_multitask_kill_and_resume_matches_uninterrupted(mt_run, tmp_path):
     assert "resumed at env step" in run("train.py", "--resume", killed).stdout
     reference = torch.load(full / "checkpoint.pt", weights_only=True)
     resumed = torch.load(killed / "checkpoint.pt", weights_only=True)
-    assert resumed["step"] == reference["step"] == 2000 and resumed["episode"] == 4
+    assert resumed["step"] == reference["step"] == 400 and resumed["episode"] == 4
     for key in ("obs", "action", "reward", "task"):
         assert torch.equal(resumed["buffer"][key], reference["buffer"][key])  # RNG states of every task's env came back
     assert resumed["rng"]["eval_env"] == reference["rng"]["eval_env"] and len(resumed["rng"]["env"]) == 3

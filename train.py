@@ -47,7 +47,7 @@ EVAL_PY = TRAIN_PY.with_name("eval.py")
 
 ACTION_REPEAT = 2
 # flags that define the experiment: a resumed run must keep them
-STRUCTURAL = ("task", "tasks", "seed", "buffer_size", "seed_steps") + tuple(
+STRUCTURAL = ("task", "tasks", "seed", "buffer_size", "seed_steps", "episode_length") + tuple(
     f.name for f in dataclasses.fields(tdmpc.AgentConfig)
 )
 
@@ -90,6 +90,9 @@ class Args:
     """environment steps of random actions before learning (default max(1000, 5 x episode length) agent steps, in
     multi-task runs rounded up to whole rounds of the task cycle: every task gets the same number, at least 1, of random
     episodes)"""
+    episode_length: int = 500
+    """agent steps per episode: 500 is DMC's 1000 env steps at action repeat 2, as in every published curve; shorter
+    episodes are for smoke tests"""
     skip_nonfinite: bool = False
     """skip an update whose loss, gradient or gate weights are NaN/inf (and count it) instead of stopping the run"""
     buffer_size: int | None = None
@@ -190,6 +193,11 @@ def check_args(args: Args) -> None:
             f"need 0 <= --num-pi-trajs and --num-elites <= --num-samples - --num-pi-trajs (got {a.num_elites}, "
             f"{a.num_samples}, {a.num_pi_trajs})"
         )
+    if not a.horizon < args.episode_length <= envs.EPISODE_ENV_STEPS // ACTION_REPEAT:
+        raise UsageError(
+            f"--episode-length {args.episode_length} must be between --horizon + 1 ({a.horizon + 1}) and "
+            f"{envs.EPISODE_ENV_STEPS // ACTION_REPEAT}"
+        )
     if args.seed_steps is not None and args.seed_steps < 0:
         raise UsageError(f"--seed-steps must be >= 0 (got {args.seed_steps})")
     if args.buffer_size is not None and args.buffer_size < args.steps:
@@ -240,10 +248,21 @@ class CSVLog:
     """Append-only CSV with a fixed header, flushed each row so a crash loses nothing already written."""
 
     def __init__(self, path: Path, header: list[str]):
-        new = not path.exists()
+        old, rows = None, []
+        if path.exists():
+            with open(path, newline="") as f:
+                old = next(csv.reader(f), None)
+                rows = list(csv.DictReader(f, fieldnames=old))
+        if old is not None and old != header:  # written by an older version: rewrite under the current header
+            tmp = path.with_name(path.name + ".tmp")
+            with open(tmp, "w", newline="") as f:
+                writer = csv.DictWriter(f, fieldnames=header, extrasaction="ignore")
+                writer.writeheader()
+                writer.writerows(rows)
+            os.replace(tmp, path)
         self.file = open(path, "a", newline="")
         self.writer = csv.DictWriter(self.file, fieldnames=header, extrasaction="ignore")
-        if new:
+        if old is None:
             self.writer.writeheader()
 
     def write(self, row: dict) -> None:
@@ -307,7 +326,10 @@ def main(args: Args) -> None:
         raise UsageError(f"--device {device} asked for CUDA, which this torch build or machine lacks: use --device cpu")
 
     # environments (multi-task: padded to the largest observation and action), agent, replay buffer
-    train_envs, eval_envs = make_envs(task_names, args.seed), make_envs(task_names, args.seed + 10_000)
+    train_envs, eval_envs = (
+        make_envs(task_names, args.seed, args.episode_length),
+        make_envs(task_names, args.seed + 10_000, args.episode_length),
+    )
     obs_dim, action_dim = train_envs[0].obs_dim, train_envs[0].action_dim
     task_action_dims = [getattr(e, "env", e).action_dim for e in train_envs]  # each task's own action size
     action_masks = [[1.0] * d + [0.0] * (action_dim - d) for d in task_action_dims]  # (num_tasks, action_dim)
@@ -845,26 +867,29 @@ def sweep_main(sweep: Sweep) -> int:
     return 0
 
 
-if __name__ == "__main__":
+def cli(argv: list[str]) -> int:
+    """The command line: train (or `sweep ...`), and turn the errors a user can fix into one line and an exit code."""
     try:
-        if sys.argv[1:2] == ["sweep"]:  # python train.py sweep ...: a grid of runs (Sweep)
-            sys.exit(sweep_main(tyro.cli(Sweep, args=sys.argv[2:], prog="train.py sweep")))
-        main(tyro.cli(Args))
-    except UsageError as e:
+        if argv[:1] == ["sweep"]:  # python train.py sweep ...: a grid of runs (Sweep)
+            return sweep_main(tyro.cli(Sweep, args=argv[1:], prog="train.py sweep"))
+        main(tyro.cli(Args, args=argv, prog="train.py"))
+        return 0
+    except (UsageError, tdmpc.CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
-    except tdmpc.CheckpointError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
+        return 2
     except NumericalFault as e:
         print(f"error: {e}", file=sys.stderr)
-        sys.exit(3)
+        return 3
     except OSError as e:
-        if e.errno == errno.ENOSPC:
-            print(
-                f"error: disk full while writing the checkpoint or logs ({e.strerror}); the previous checkpoint is intact: "
-                "free space and continue with --resume",
-                file=sys.stderr,
-            )
-            sys.exit(2)
-        raise
+        if e.errno != errno.ENOSPC:
+            raise
+        print(
+            f"error: disk full while writing the checkpoint or logs ({e.strerror}); the previous checkpoint is intact: "
+            "free space and continue with --resume",
+            file=sys.stderr,
+        )
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(cli(sys.argv[1:]))
