@@ -162,6 +162,12 @@ class Analysis:
     """torch device (auto: CUDA if present)"""
 
 
+@dataclass
+class OneTask(Analysis):
+    task: str | None = None
+    """task of a multi-task checkpoint to analyse (default: its first task)"""
+
+
 def load_all(cmd: Analysis) -> tuple[Path, list[tuple[Path, str, tdmpc.TDMPC2, dict, list]]]:
     """The output folder and, per checkpoint, (path, unique label, agent, config, evaluation envs)."""
     device, loaded, labels = auto_device(cmd.device), [], []
@@ -174,6 +180,16 @@ def load_all(cmd: Analysis) -> tuple[Path, list[tuple[Path, str, tdmpc.TDMPC2, d
 
 def task_index(config: dict, index: int = 0) -> int | None:
     return index if len(config_tasks(config)) > 1 else None
+
+
+def chosen_task(config: dict, task: str | None) -> int:
+    """Position of --task among a checkpoint's tasks (default: its first task)."""
+    tasks = config_tasks(config)
+    if task is None:
+        return 0
+    if task not in tasks:
+        raise UsageError(f"--task {task} is not a task of this checkpoint; choose one of: {', '.join(tasks)}")
+    return tasks.index(task)
 
 
 def require_positive(**values) -> None:
@@ -286,15 +302,18 @@ class Returns:
     """torch device (auto: CUDA if present)"""
     out: Path | None = None
     """write the numbers as JSON here (default: returns.json next to the checkpoint)"""
+    task: str | None = None
+    """task of a multi-task checkpoint to evaluate (default: its first task)"""
 
 
 def run_returns(cmd: Returns) -> None:
     require_positive(episodes=cmd.episodes)
-    torch.manual_seed(cmd.seed)
     agent, config, task_envs = load_agent(cmd.checkpoint, auto_device(cmd.device), cmd.seed)
-    returns = evaluate(agent, task_envs[0], cmd.episodes, task=task_index(config), video_path=cmd.video)
+    i = chosen_task(config, cmd.task)
+    torch.manual_seed(cmd.seed)  # planner noise, as in the other analyses: after building the agent
+    returns = evaluate(agent, task_envs[i], cmd.episodes, task=task_index(config, i), video_path=cmd.video)
     result = {
-        "task": config_tasks(config)[0],
+        "task": config_tasks(config)[i],
         "dynamics": config["agent"]["dynamics"],
         "checkpoint": str(cmd.checkpoint),
         "episodes": cmd.episodes,
@@ -364,7 +383,7 @@ def run_curves(cmd: Curves) -> None:
 
 
 @dataclass
-class Fidelity(Analysis):
+class Fidelity(OneTask):
     """Paper Fig. 8 / 10: open-loop latent and reward fidelity vs horizon H, from every step of held-out episodes."""
 
     episodes: int = 3
@@ -400,16 +419,24 @@ def run_fidelity(cmd: Fidelity) -> None:
     fig, axes = pyplot().subplots(1, 2, figsize=(10, 4))
     rows, horizons = [], np.arange(1, cmd.max_horizon + 1)
     for path, name, agent, config, task_envs in loaded:
-        if cmd.max_horizon >= task_envs[0].episode_length:
-            length = task_envs[0].episode_length
+        i = chosen_task(config, cmd.task)
+        env, task = task_envs[i], task_index(config, i)
+        if cmd.max_horizon >= env.episode_length:
+            length = env.episode_length
             raise UsageError(f"--max-horizon {cmd.max_horizon} must be shorter than an episode ({length} agent steps)")
         torch.manual_seed(cmd.seed)
         trajectories = []
-        evaluate(agent, task_envs[0], cmd.episodes, task=task_index(config), record=trajectories)
-        parts = [open_loop_fidelity(agent, tr, cmd.max_horizon, task_index(config)) for tr in trajectories]
+        evaluate(agent, env, cmd.episodes, task=task, record=trajectories)
+        parts = [open_loop_fidelity(agent, tr, cmd.max_horizon, task) for tr in trajectories]
         stats = {k: bootstrap_ci(np.concatenate([p[k] for p in parts])) for k in parts[0]}  # k -> (mean, lo, hi), each (H,)
         for h in range(cmd.max_horizon):
-            row = {"model": name, "checkpoint": str(path), "H": h + 1, "starts": sum(len(p["mse"]) for p in parts)}
+            row = {
+                "model": name,
+                "checkpoint": str(path),
+                "task": config_tasks(config)[i],
+                "H": h + 1,
+                "starts": sum(len(p["mse"]) for p in parts),
+            }
             rows.append(row | {f"{k}{s}": float(v[h]) for k, vs in stats.items() for s, v in zip(("", "_lo", "_hi"), vs)})
         for ax, k in zip(axes, ("cosine", "reward_fidelity")):
             (line,) = ax.plot(horizons, stats[k][0], label=name)
@@ -420,6 +447,7 @@ def run_fidelity(cmd: Fidelity) -> None:
         ax.legend(fontsize=7)
     note = f"mean and 95% bootstrap CI over the start points of {cmd.episodes} held-out episodes"
     fig.text(0.01, 0.01, note, fontsize=6, color="gray")
+    fig.suptitle(", ".join(sorted({r["task"] for r in rows})), fontsize=9)
     save_figure(fig, out / "fidelity.png")
     write_csv(out / "fidelity.csv", rows)
     shown = [r for r in rows if r["H"] in {1, 5, 10, 20, 30, cmd.max_horizon}]
@@ -428,7 +456,7 @@ def run_fidelity(cmd: Fidelity) -> None:
 
 
 @dataclass
-class Gating(Analysis):
+class Gating(OneTask):
     """Paper Fig. 9 and §III-C: gate weights and entropy under a push, recovery times, gate-contact mutual information."""
 
     push_at: int = 200
@@ -471,13 +499,14 @@ def run_gating(cmd: Gating) -> None:
     fig, axes = pyplot().subplots(3, len(loaded), figsize=(5 * len(loaded), 7), squeeze=False, sharex=True)
     results, end = [], cmd.push_at + cmd.push_steps
     for col, (path, name, agent, config, task_envs) in enumerate(loaded):
-        env, task, runs = task_envs[0], task_index(config), {}
+        i = chosen_task(config, cmd.task)
+        env, task, runs = task_envs[i], task_index(config, i), {}
         if end + cmd.settle > env.episode_length:
             raise UsageError(f"--push-at + --push-steps + --settle must fit in an episode ({env.episode_length} agent steps)")
         for kind, push in (("unpushed", None), ("pushed", (cmd.push_at, cmd.push_steps, np.array(cmd.force)))):
             torch.manual_seed(cmd.seed)  # same env seed and planner noise: the two episodes agree until the push
             record = []
-            ret = evaluate(agent, make_eval_envs(config, cmd.seed)[0], 1, task=task, record=record, push=push)[0]
+            ret = evaluate(agent, make_eval_envs(config, cmd.seed)[i], 1, task=task, record=record, push=push)[0]
             w = gate_weights(agent, record[0]["obs"], record[0]["action"], task)  # (L, K)
             runs[kind] = {"return": ret, "w": w, "entropy": -(w * np.log(w + 1e-12)).sum(1), **record[0]}
         p, u = runs["pushed"], runs["unpushed"]
@@ -485,7 +514,7 @@ def run_gating(cmd: Gating) -> None:
         r = {
             "model": name,
             "checkpoint": str(path),
-            "task": config_tasks(config)[0],
+            "task": config_tasks(config)[i],
             "force_N": list(cmd.force),
             "push_at": cmd.push_at,
             "push_steps": cmd.push_steps,
@@ -597,7 +626,7 @@ def run_tsne(cmd: Tsne) -> None:
 
 
 @dataclass
-class Transfer(Analysis):
+class Transfer(OneTask):
     """Zero-shot transfer to shifted physics (stands in for the paper's Table I): source and target returns, drop, success."""
 
     episodes: int = 5
@@ -632,17 +661,18 @@ def run_transfer(cmd: Transfer) -> None:
     out, loaded = load_all(cmd)
     rows = []
     for path, name, agent, config, _ in loaded:
-        returns = {}
+        returns, i = {}, chosen_task(config, cmd.task)
         for shift, physics in shifts:
             torch.manual_seed(cmd.seed)
-            env = make_eval_envs(config, cmd.seed, **physics)[0]
-            returns[shift] = np.array(evaluate(agent, env, cmd.episodes, task=task_index(config)))
+            env = make_eval_envs(config, cmd.seed, **physics)[i]
+            returns[shift] = np.array(evaluate(agent, env, cmd.episodes, task=task_index(config, i)))
         source = returns["source"]
         for shift, target in returns.items():
             rows.append(
                 {
                     "model": name,
                     "checkpoint": str(path),
+                    "task": config_tasks(config)[i],
                     "shift": shift,
                     "episodes": cmd.episodes,
                     "source_mean": float(source.mean()),
@@ -661,7 +691,10 @@ def run_transfer(cmd: Transfer) -> None:
         ax.bar(x, [r["target_mean"] for r in mine], width, yerr=[r["target_std"] for r in mine], label=name)
         for xi, r in zip(x, mine):
             ax.text(xi, r["target_mean"], f"{r['success_pct']:.0f}%", ha="center", va="bottom", fontsize=6)
-    ax.set(xticks=np.arange(len(shifts)), ylabel="episode return", title="zero-shot transfer (numbers: success rate)")
+    tasks = ", ".join(sorted({r["task"] for r in rows}))
+    ax.set(
+        xticks=np.arange(len(shifts)), ylabel="episode return", title=f"zero-shot transfer, {tasks} (numbers: success rate)"
+    )
     ax.set_xticklabels([s for s, _ in shifts], fontsize=7)
     ax.legend(fontsize=7)
     rule = f"success: episode return >= {cmd.success_frac:g} x the source mean return; {cmd.episodes} episodes per condition"

@@ -1224,6 +1224,28 @@ def test_multitask_cycles_tasks_and_masks_actions(mt_run):
         assert np.abs(obs[e, :, :obs_dim]).sum() > 0 and (action[e, :-1, :action_dim] != 0).all()
 
 
+def test_tsne_and_task_choice_on_a_multitask_checkpoint(mt_run, tmp_path):
+    """tsne embeds every task's gate weights; --task picks the task of a multi-task checkpoint that the others analyse."""
+    checkpoint = mt_run[0] / "checkpoint.pt"
+    ev.run_tsne(ev.Tsne(checkpoints=[checkpoint], out=tmp_path, points_per_task=30))
+    rows = read_csv(tmp_path / "tsne.csv")
+    assert [r["task"] for r in rows] == [t for t in MT_TASKS for _ in range(30)]
+    assert all(np.isfinite([float(r["x"]), float(r["y"])]).all() for r in rows)
+    assert (tmp_path / "tsne.png").stat().st_size > 5000
+    ev.run_returns(ev.Returns(checkpoint=checkpoint, episodes=1, task="walker-stand", out=tmp_path / "returns.json"))
+    result = json.loads((tmp_path / "returns.json").read_text())
+    agent, config, task_envs = ev.load_agent(checkpoint)
+    torch.manual_seed(0)
+    assert result["task"] == "walker-stand" and result["returns"] == ev.evaluate(agent, task_envs[2], 1, task=2)
+    ev.run_gating(
+        ev.Gating(checkpoints=[checkpoint], task="walker-stand", push_at=20, window=10, permutations=5, out=tmp_path)
+    )
+    (gating,) = json.loads((tmp_path / "gating.json").read_text())
+    assert gating["task"] == "walker-stand" and gating["contact_names"] == ["left_foot", "right_foot"]
+    with pytest.raises(ev.UsageError, match="choose one of: cartpole-swingup, reacher-easy, walker-stand"):
+        ev.run_returns(ev.Returns(checkpoint=checkpoint, task="walker-run"))
+
+
 def test_multitask_agent_on_mt30():
     """All 30 MT30 envs build; the agent plans with masked actions and takes an update with per-task gate entropy."""
     import train
