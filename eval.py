@@ -331,7 +331,8 @@ def run_returns(cmd: Returns) -> None:
 
 @dataclass
 class Curves:
-    """Plot learning curves (eval.csv) of one or more runs, with the published curves of the task overlaid."""
+    """Plot learning curves (eval.csv) of one or more runs, one panel per task, with the published curves overlaid; for
+    multi-task runs also the mean normalised score (eval_summary.csv)."""
 
     runs: list[Path]
     """run directories (each with eval.csv and config.json)"""
@@ -343,28 +344,37 @@ class Curves:
     """folder of published curves (tdmpc2/, tdmpc/, sac/, dreamerv3/ with {task}.csv)"""
 
 
-def read_curve(path: Path) -> dict[int, list[float]]:
-    """step -> rewards (one per seed) from a step,reward,seed CSV."""
+def read_curve(path: Path, task: str | None = None, divide: int = 1) -> dict[int, list[float]]:
+    """step -> rewards (one per seed) from a step,reward,seed[,task] CSV: the rows of `task` if given, steps // divide."""
     curve: dict[int, list[float]] = {}
-    for line in path.read_text().splitlines()[1:]:
-        step, reward = line.split(",")[:2]
-        curve.setdefault(int(float(step)), []).append(float(reward))
+    with open(path, newline="") as f:
+        for row in csv.DictReader(f):
+            if task is None or row.get("task") == task:
+                curve.setdefault(int(float(row["step"])) // divide, []).append(float(row["reward"]))
     return dict(sorted(curve.items()))
 
 
 def run_curves(cmd: Curves) -> None:
-    fig, ax = pyplot().subplots(figsize=(6, 4))
-    tasks, longest = set(), 0
-    for run in cmd.runs:
-        if not (Path(run) / "eval.csv").is_file():
-            raise UsageError(f"{run} has no eval.csv: give run directories written by train.py")
-        config = json.loads((Path(run) / "config.json").read_text())
-        curve = read_curve(Path(run) / "eval.csv")
-        tasks.add(config["task"])
-        longest = max(longest, max(curve))
-        ax.plot(list(curve), [np.mean(v) for v in curve.values()], marker="o", ms=3, label=label(config))
-    max_step = cmd.max_step or longest
-    for task in sorted(tasks):
+    runs = []  # (label, tasks, run dir)
+    for run in map(Path, cmd.runs):
+        if not (run / "eval.csv").is_file() or not (run / "config.json").is_file():
+            raise UsageError(f"{run} has no eval.csv and config.json: give run directories written by train.py")
+        config = json.loads((run / "config.json").read_text())
+        runs.append((label(config), config_tasks(config), run))
+    tasks = list(dict.fromkeys(t for _, ts, _ in runs for t in ts))  # every task of every run, in order
+    multitask = any(len(ts) > 1 for _, ts, _ in runs)
+    panels = tasks + (["mean normalised score"] if multitask else [])
+    cols = min(len(panels), 4)
+    rows = -(-len(panels) // cols)
+    fig, axes = pyplot().subplots(rows, cols, figsize=(6 * cols, 4 * rows), squeeze=False)
+    for ax, task in zip(axes.flat, tasks):
+        longest = 0
+        for name, run_tasks, run in runs:
+            if task in run_tasks:  # a multi-task run's x axis: env steps spent on this task (total / number of tasks)
+                curve = read_curve(run / "eval.csv", task if len(run_tasks) > 1 else None, len(run_tasks))
+                longest = max(longest, max(curve))
+                ax.plot(list(curve), [np.mean(v) for v in curve.values()], marker="o", ms=3, label=name)
+        max_step = cmd.max_step or longest
         for algo in ("tdmpc2", "tdmpc", "sac", "dreamerv3"):
             path = cmd.published / algo / f"{task}.csv"
             if path.is_file():
@@ -374,9 +384,21 @@ def run_curves(cmd: Curves) -> None:
                 seeds = len(next(iter(curve.values())))
                 (line,) = ax.plot(list(curve), mean, ls="--", lw=1, label=f"{algo} (published, {seeds} seeds)")
                 ax.fill_between(list(curve), mean - std, mean + std, color=line.get_color(), alpha=0.1)
-    ax.set(xlabel="environment steps", ylabel="episode return", title=", ".join(sorted(tasks)), xlim=(0, max_step * 1.02))
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+        xlabel = "environment steps on this task" if multitask else "environment steps"
+        ax.set(xlabel=xlabel, ylabel="episode return", title=task, xlim=(0, (max_step or 100_000) * 1.02))
+    if multitask:  # the paper's 0-1 score against total env steps, from eval_summary.csv
+        ax = axes.flat[len(tasks)]
+        for name, run_tasks, run in runs:
+            if len(run_tasks) > 1 and (run / "eval_summary.csv").is_file():
+                with open(run / "eval_summary.csv", newline="") as f:
+                    summary = [(int(r["step"]), float(r["score"])) for r in csv.DictReader(f)]
+                ax.plot(*zip(*summary), marker="o", ms=3, label=f"{name}, {len(run_tasks)} tasks")
+        ax.set(xlabel="environment steps (all tasks)", ylabel="mean of return / 1000", title=panels[-1], ylim=(0, 1))
+    for ax in axes.flat[: len(panels)]:
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    for ax in axes.flat[len(panels) :]:
+        ax.axis("off")
     fig.text(0.01, 0.01, "published: TD-MPC2 repository results (nicklashansen/tdmpc2)", fontsize=6, color="gray")
     save_figure(fig, cmd.out)
     print(f"wrote {cmd.out}")

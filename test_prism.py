@@ -1246,6 +1246,24 @@ def test_tsne_and_task_choice_on_a_multitask_checkpoint(mt_run, tmp_path):
         ev.run_returns(ev.Returns(checkpoint=checkpoint, task="walker-run"))
 
 
+def test_curves_of_multitask_and_single_task_runs(mt_run, tiny_run, monkeypatch):
+    """One panel per task (a multi-task run's x axis: env steps on that task) and the normalised-score panel."""
+    figures = []
+    monkeypatch.setattr(ev, "save_figure", lambda fig, path: figures.append(fig))
+    ev.run_curves(ev.Curves(runs=[mt_run[0], tiny_run]))
+    axes = [ax for ax in figures[0].axes if ax.get_title()]
+    assert [ax.get_title() for ax in axes] == [*MT_TASKS, "mean normalised score"]
+    ours = [line for line in axes[0].get_lines() if "published" not in line.get_label()]
+    assert len(ours) == 2  # cartpole-swingup: the multi-task run and the single-task tiny run
+    assert list(ours[0].get_xdata()) == [0, 800 // 3] and list(ours[1].get_xdata()) == sorted(
+        ev.read_curve(tiny_run / "eval.csv")
+    )
+    walker = ev.read_curve(mt_run[0] / "eval.csv", "walker-stand")
+    assert list(axes[2].get_lines()[0].get_ydata()) == [v[0] for v in walker.values()]
+    (score,) = axes[3].get_lines()
+    assert list(score.get_xdata()) == [0, 800] and all(0 <= y <= 1 for y in score.get_ydata())
+
+
 def test_multitask_agent_on_mt30():
     """All 30 MT30 envs build; the agent plans with masked actions and takes an update with per-task gate entropy."""
     import train
