@@ -145,6 +145,7 @@ def label(config: dict) -> str:
     """Dynamics family and K from a stored config, e.g. 'prism K=4 (size 5, s1)'."""
     a = config["agent"]
     family = a["dynamics"] + (f" K={a['num_experts']}" if a["dynamics"] != "mlp" else "")
+    family += f", {a['residual']} residual" if a["dynamics"] != "mlp" and a.get("residual", "log") != "log" else ""
     width = f", mlp_dim {a['mlp_dim']}" if a.get("mlp_dim") else ""
     return f"{family} (size {a['model_size']}{width}, s{config['seed']})"
 

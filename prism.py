@@ -23,6 +23,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 FAMILIES = ("prism", "moe", "mlp")
+RESIDUALS = ("log", "linear", "none")
 
 
 def mish(x: torch.Tensor) -> torch.Tensor:
@@ -180,21 +181,27 @@ def make_head(
 
 
 class Dynamics(nn.Module):
-    """Latent transition z' = f(z, x). MoE families: SimNorm(log z + head(x)) (eq:prism_dynamics, residual in log
-    space: a zero update returns z exactly). mlp: SimNorm(head(x)), TD-MPC2's own dynamics."""
+    """Latent transition z' = f(z, x). MoE families, by `residual` (eq:prism_dynamics, z_{t+1} = z_t + y):
+    'log' SimNorm(log z + head(x)), the default (a zero update returns z exactly); 'linear' SimNorm(z + head(x)), the
+    equation as printed; 'none' SimNorm(head(x)), no residual (an ablation). mlp: SimNorm(head(x)), TD-MPC2's own."""
 
-    def __init__(self, head: nn.Module, simplex_dim: int = 8):
+    def __init__(self, head: nn.Module, simplex_dim: int = 8, residual: str = "log"):
         super().__init__()
+        if residual not in RESIDUALS:
+            raise ValueError(f"unknown residual {residual!r}; choose one of {', '.join(RESIDUALS)}")
         self.head, self.simnorm = head, SimNorm(simplex_dim)
-        self.residual = isinstance(head, MoE)
-        if not self.residual:  # TD-MPC2 ends its dynamics with LayerNorm before SimNorm
+        self.moe = isinstance(head, MoE)
+        self.residual = residual if self.moe else "none"
+        if not self.moe:  # TD-MPC2 ends its dynamics with LayerNorm before SimNorm
             last = self.head[-1]
             self.head[-1] = NormedLinear(last.in_features, last.out_features, act=nn.Identity())
 
     def forward(self, z: torch.Tensor, x: torch.Tensor, diagnostics: bool = False):
-        delta, info = self.head(x, diagnostics=True) if diagnostics and self.residual else (self.head(x), {})
-        if self.residual:
+        delta, info = self.head(x, diagnostics=True) if diagnostics and self.moe else (self.head(x), {})
+        if self.residual == "log":
             delta = delta + torch.log(z.clamp_min(1e-6))
+        elif self.residual == "linear":
+            delta = delta + z
         z_next = self.simnorm(delta)
         return (z_next, info) if diagnostics else z_next
 

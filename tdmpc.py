@@ -41,6 +41,9 @@ class AgentConfig:
     """expert width h (default mlp_dim // 2, which keeps PRISM K=4 near the MLP's parameter count)"""
     gs_eps: float = 1e-6
     """eps of the stabilised Gram-Schmidt, Eq. 5"""
+    residual: str = "log"
+    """residual of the prism/moe dynamics: log (SimNorm(log z + y), default), linear (SimNorm(z + y), the paper's
+    equation as printed) or none (SimNorm(y), an ablation)"""
     tau_start: float = 1.0
     """gate temperature at the first update"""
     tau_end: float = 0.5
@@ -186,7 +189,7 @@ class WorldModel(nn.Module):
             expert_dim,
             cfg.gs_eps,
         )
-        self.dynamics = prism.Dynamics(head, cfg.simnorm_dim)
+        self.dynamics = prism.Dynamics(head, cfg.simnorm_dim, cfg.residual)
         self.reward = prism.make_head(
             cfg.dynamics,
             xa_dim,

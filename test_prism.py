@@ -191,6 +191,24 @@ def test_dynamics_residual_is_identity_for_a_zero_update():
     torch.testing.assert_close(out.view(5, 2, 8).sum(-1), torch.ones(5, 2))
 
 
+def test_dynamics_residual_variants():
+    """--residual: log (softmax(log z + y) = z * e^y renormalised), linear (softmax(z + y)), none (softmax(y))."""
+    torch.manual_seed(0)
+    head = prism.MoE(18, 16, 4, 8)
+    z, x = prism.SimNorm(8)(torch.randn(5, 16) * 3), torch.randn(5, 18)
+    y = head(x).view(5, 2, 8)
+    zg = z.view(5, 2, 8)
+    expected = {
+        "log": zg * y.exp() / (zg * y.exp()).sum(-1, keepdim=True),
+        "linear": torch.softmax(zg + y, -1),
+        "none": torch.softmax(y, -1),
+    }
+    for residual, want in expected.items():
+        torch.testing.assert_close(prism.Dynamics(head, 8, residual)(z, x), want.view(5, 16), rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="unknown residual"):
+        prism.Dynamics(head, 8, "exp")
+
+
 def test_tau_schedule():
     assert prism.tau_schedule(0, 1.0, 0.5, 100) == 1.0
     assert prism.tau_schedule(50, 1.0, 0.5, 100) == 0.75
@@ -321,6 +339,7 @@ def test_checkpoint_round_trip(tmp_path):
         (["--horizon", "0"], "--horizon must be positive"),
         (["--gs-eps", "0"], "--gs-eps must be positive"),
         (["--dynamics", "transformer"], "--dynamics"),
+        (["--residual", "exp"], "--residual 'exp' is not one of log, linear, none"),
         (["--resume", "/nonexistent/run"], "no config.json and checkpoint.pt"),
         (["--run-dir", "/proc/forbidden"], "cannot write to run directory"),
         (["--episode-length", "3", "--horizon", "3"], "--episode-length 3 must be between --horizon + 1 (4) and 500"),
@@ -381,6 +400,17 @@ def test_resume_continues_the_run(tiny_run, tmp_path):
     assert state["step"] == 800 and state["buffer"]["counts"][2] == 800 and state["agent"]["num_updates"] == 800
     steps = [ln.split(",")[0] for ln in (run_dir / "eval.csv").read_text().splitlines()[1:]]
     assert steps == ["0", "400", "800", "1200", "1600"]
+
+
+def test_resume_of_a_run_from_an_older_version(tiny_run, tmp_path):
+    """Settings added since a run was saved (here --residual and --episode-length) take their defaults on resume."""
+    config = json.loads((tiny_run / "config.json").read_text())
+    del config["agent"]["residual"], config["episode_length"]
+    (tmp_path / "config.json").write_text(json.dumps(config))
+    (tmp_path / "checkpoint.pt").write_bytes(b"")  # resolve_resume only checks that it is there
+    args = train.resolve_resume(train.Args(resume=str(tmp_path)))
+    assert args.agent.residual == "log" and args.episode_length == 500
+    assert args.agent.mlp_dim == config["agent"]["mlp_dim"] and args.steps == config["steps"]
 
 
 def test_csv_log_upgrades_an_older_header(tmp_path):

@@ -156,6 +156,8 @@ def check_args(args: Args) -> None:
         raise UsageError(str(e)) from None
     if a.dynamics not in ("prism", "moe", "mlp"):
         raise UsageError(f"--dynamics {a.dynamics!r} is not one of prism, moe, mlp")
+    if a.residual not in prism.RESIDUALS:
+        raise UsageError(f"--residual {a.residual!r} is not one of {', '.join(prism.RESIDUALS)}")
     if a.model_size not in tdmpc.MODEL_SIZES:
         raise UsageError(f"--model-size {a.model_size} is not one of {', '.join(map(str, tdmpc.MODEL_SIZES))}")
     mlp_dim = a.mlp_dim or tdmpc.MODEL_SIZES[a.model_size][1]
@@ -216,7 +218,8 @@ def resolve_resume(args: Args) -> Args:
     saved = json.loads((run_dir / "config.json").read_text())
     default, given = dataclasses.asdict(Args()), dataclasses.asdict(args)
     flat = lambda d: {**{k: v for k, v in d.items() if k != "agent"}, **d["agent"]}  # noqa: E731
-    default, given, merged = flat(default), flat(given), flat(saved)
+    default, given = flat(default), flat(given)
+    merged = {**default, **flat(saved)}  # a setting newer than the saved run takes its default
     if given["tasks"] is not None and merged.get("tasks") is None:
         raise UsageError(f"--resume {run_dir} holds a single-task run ({merged['task']}), not a multi-task one: drop --tasks")
     if given["task"] is not None and merged.get("tasks") is not None:
@@ -305,6 +308,7 @@ def main(args: Args) -> None:
     cfg, multitask = args.agent, args.tasks is not None
     task_names = args.tasks or [args.task]
     family_name = cfg.dynamics + (f"-k{cfg.num_experts}" if cfg.dynamics != "mlp" else "")
+    family_name += f"-{cfg.residual}-residual" if cfg.dynamics != "mlp" and cfg.residual != "log" else ""
     run_name = f"{set_name(task_names) if multitask else args.task}__{family_name}__s{args.seed}"
     run_dir = Path(args.run_dir or f"runs/{run_name}")
     if not args.resume and (run_dir / "checkpoint.pt").exists():
@@ -351,6 +355,7 @@ def main(args: Args) -> None:
     counts = {"encoder": m.encoder, "dynamics": m.dynamics, "reward": m.reward, "policy": m.pi, "Q ensemble": m.qs}
     family = cfg.dynamics + (
         f" K={cfg.num_experts}, h={cfg.expert_dim or (cfg.mlp_dim or tdmpc.MODEL_SIZES[cfg.model_size][1]) // 2}"
+        + (f", {cfg.residual} residual" if cfg.residual != "log" else "")
         if cfg.dynamics != "mlp"
         else ""
     )
