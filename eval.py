@@ -413,6 +413,9 @@ class Fidelity(OneTask):
     """held-out episodes collected by the agent (planner in eval mode, evaluation seed; not the training buffer)"""
     max_horizon: int = 30
     """longest open-loop horizon H (agent steps)"""
+    shared_episodes: bool = False
+    """score every model on the episodes of the first checkpoint's agent, so that all see the same states (default: each
+    model on its own agent's episodes)"""
 
 
 @torch.no_grad()
@@ -440,16 +443,20 @@ def run_fidelity(cmd: Fidelity) -> None:
     require_positive(episodes=cmd.episodes, max_horizon=cmd.max_horizon)
     out, loaded = load_all(cmd)
     fig, axes = pyplot().subplots(1, 2, figsize=(10, 4))
-    rows, horizons = [], np.arange(1, cmd.max_horizon + 1)
+    rows, horizons, trajectories = [], np.arange(1, cmd.max_horizon + 1), []
     for path, name, agent, config, task_envs in loaded:
         i = chosen_task(config, cmd.task)
         env, task = task_envs[i], task_index(config, i)
         if cmd.max_horizon >= env.episode_length:
             length = env.episode_length
             raise UsageError(f"--max-horizon {cmd.max_horizon} must be shorter than an episode ({length} agent steps)")
-        torch.manual_seed(cmd.seed)
-        trajectories = []
-        evaluate(agent, env, cmd.episodes, task=task, record=trajectories)
+        if cmd.shared_episodes and trajectories:  # the first agent's episodes
+            if trajectories[0]["obs"].shape[-1] != env.obs_dim or trajectories[0]["action"].shape[-1] != env.action_dim:
+                raise UsageError(f"--shared-episodes: {path} has other observation or action sizes than the first checkpoint")
+        else:
+            torch.manual_seed(cmd.seed)
+            trajectories = []
+            evaluate(agent, env, cmd.episodes, task=task, record=trajectories)
         parts = [open_loop_fidelity(agent, tr, cmd.max_horizon, task) for tr in trajectories]
         stats = {k: bootstrap_ci(np.concatenate([p[k] for p in parts])) for k in parts[0]}  # k -> (mean, lo, hi), each (H,)
         for h in range(cmd.max_horizon):
@@ -469,6 +476,7 @@ def run_fidelity(cmd: Fidelity) -> None:
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     note = f"mean and 95% bootstrap CI over the start points of {cmd.episodes} held-out episodes"
+    note += " of the first model's agent, shared by all" if cmd.shared_episodes else " of each model's own agent"
     fig.text(0.01, 0.01, note, fontsize=6, color="gray")
     fig.suptitle(", ".join(sorted({r["task"] for r in rows})), fontsize=9)
     save_figure(fig, out / "fidelity.png")

@@ -805,6 +805,26 @@ def test_fidelity(checkpoints, tmp_path):
     assert (tmp_path / "fidelity.png").stat().st_size > 5000
 
 
+def test_fidelity_on_shared_episodes(checkpoints, tmp_path, monkeypatch):
+    """--shared-episodes: only the prism agent collects, and the mlp is scored on its episode as open_loop_fidelity
+    scores it directly. (Untrained agents with zero-initialised reward and Q plan the same actions, so the episodes
+    alone cannot tell the agents apart: the collecting calls are counted.)"""
+    paths, collectors, evaluate = [checkpoints["prism"], checkpoints["mlp"]], [], ev.evaluate
+    monkeypatch.setattr(
+        ev, "evaluate", lambda agent, *a, **k: collectors.append(agent.cfg.dynamics) or evaluate(agent, *a, **k)
+    )
+    ev.run_fidelity(ev.Fidelity(checkpoints=paths, episodes=1, max_horizon=3, shared_episodes=True, out=tmp_path))
+    assert collectors == ["prism"]
+    rows = [r for r in read_csv(tmp_path / "fidelity.csv") if r["model"].startswith("mlp")]
+    (prism_agent, _, prism_envs), (mlp_agent, _, _) = ev.load_agent(paths[0]), ev.load_agent(paths[1])
+    torch.manual_seed(0)
+    record = []
+    evaluate(prism_agent, prism_envs[0], 1, record=record)
+    want = ev.open_loop_fidelity(mlp_agent, record[0], 3, None)
+    for k in ("mse", "cosine", "reward_fidelity"):
+        np.testing.assert_allclose([float(r[k]) for r in rows], want[k].mean(0), rtol=1e-4)
+
+
 def test_gating_push_and_mutual_information(checkpoints, tmp_path):
     proc = run(
         "eval.py",
