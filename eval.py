@@ -373,6 +373,8 @@ def run_curves(cmd: Curves) -> None:
         for name, run_tasks, run in runs:
             if task in run_tasks:  # a multi-task run's x axis: env steps spent on this task (total / number of tasks)
                 curve = read_curve(run / "eval.csv", task if len(run_tasks) > 1 else None, len(run_tasks))
+                if not curve:  # started, not evaluated yet
+                    continue
                 longest = max(longest, max(curve))
                 ax.plot(list(curve), [np.mean(v) for v in curve.values()], marker="o", ms=3, label=name)
         max_step = cmd.max_step or longest
@@ -393,11 +395,13 @@ def run_curves(cmd: Curves) -> None:
             if len(run_tasks) > 1 and (run / "eval_summary.csv").is_file():
                 with open(run / "eval_summary.csv", newline="") as f:
                     summary = [(int(r["step"]), float(r["score"])) for r in csv.DictReader(f)]
-                ax.plot(*zip(*summary), marker="o", ms=3, label=f"{name}, {len(run_tasks)} tasks")
+                if summary:
+                    ax.plot(*zip(*summary), marker="o", ms=3, label=f"{name}, {len(run_tasks)} tasks")
         ax.set(xlabel="environment steps (all tasks)", ylabel="mean of return / 1000", title=panels[-1], ylim=(0, 1))
     for ax in axes.flat[: len(panels)]:
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        if ax.get_lines():
+            ax.legend(fontsize=7)
     for ax in axes.flat[len(panels) :]:
         ax.axis("off")
     fig.text(0.01, 0.01, "published: TD-MPC2 repository results (nicklashansen/tdmpc2)", fontsize=6, color="gray")

@@ -1314,6 +1314,23 @@ def test_curves_of_multitask_and_single_task_runs(mt_run, tiny_run, monkeypatch)
     assert list(score.get_xdata()) == [0, 800] and all(0 <= y <= 1 for y in score.get_ydata())
 
 
+def test_curves_of_a_run_not_evaluated_yet(mt_run, tiny_run, tmp_path, monkeypatch):
+    """A run that has started but written no evaluation yet (header-only CSVs) is drawn as nothing, not a crash."""
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    (fresh / "config.json").write_text((mt_run[0] / "config.json").read_text())
+    for name in ("eval.csv", "eval_summary.csv"):
+        (fresh / name).write_text((mt_run[0] / name).read_text().splitlines()[0] + "\n")
+    figures = []
+    monkeypatch.setattr(ev, "save_figure", lambda fig, path: figures.append(fig))
+    ev.run_curves(ev.Curves(runs=[fresh, tiny_run]))
+    axes = {ax.get_title(): ax for ax in figures[0].axes if ax.get_title()}
+    assert set(axes) == {*MT_TASKS, "mean normalised score"} and not axes["mean normalised score"].get_lines()
+    assert [line.get_label() for line in axes["cartpole-swingup"].get_lines() if "published" not in line.get_label()] == [
+        ev.label(json.loads((tiny_run / "config.json").read_text()))
+    ]
+
+
 def test_multitask_agent_on_mt30():
     """All 30 MT30 envs build; the agent plans with masked actions and takes an update with per-task gate entropy."""
     import train
