@@ -384,8 +384,9 @@ def run_curves(cmd: Curves) -> None:
                 curve = {s: v for s, v in read_curve(path).items() if s <= max(max_step, 100_000)}
                 mean = np.array([np.mean(v) for v in curve.values()])
                 std = np.array([np.std(v) for v in curve.values()])
-                seeds = len(next(iter(curve.values())))
-                (line,) = ax.plot(list(curve), mean, ls="--", lw=1, label=f"{algo} (published, {seeds} seeds)")
+                seeds = max(len(v) for v in curve.values())  # a point may lack some seeds (dreamerv3 at step 0)
+                legend = f"{algo} (published, {seeds} seed{'s' if seeds > 1 else ''})"
+                (line,) = ax.plot(list(curve), mean, ls="--", lw=1, label=legend)
                 ax.fill_between(list(curve), mean - std, mean + std, color=line.get_color(), alpha=0.1)
         xlabel = "environment steps on this task" if multitask else "environment steps"
         ax.set(xlabel=xlabel, ylabel="episode return", title=task, xlim=(0, (max_step or 100_000) * 1.02))
