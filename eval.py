@@ -34,7 +34,7 @@ import envs
 import prism
 import tdmpc
 
-PUBLISHED = Path(__file__).resolve().parent.parent / "shared" / "reference" / "published"
+PUBLISHED = Path(__file__).resolve().parent / "published"  # shipped with the repository (published/README.md)
 
 
 def evaluate(
@@ -45,12 +45,14 @@ def evaluate(
     video_path: Path | None = None,
     record: list | None = None,
     push: tuple[int, int, np.ndarray] | None = None,
+    log=None,
 ) -> list[float]:
     """Returns of `episodes` episodes with the planner in eval mode (no exploration noise); optionally an MP4 of the first.
 
     record: a list that receives one dict per episode: obs (L+1, O), action (L, A), reward (L,) and contacts (L, C) (the
-    contacts at obs_t). push: (first agent step, agent steps, world-frame force (3,) in N) on the root body, every episode."""
-    returns = []
+    contacts at obs_t). push: (first agent step, agent steps, world-frame force (3,) in N) on the root body, every episode.
+    log: called with a line as each episode ends (train.py prints them: an evaluation at size 5 on a CPU takes minutes)."""
+    returns, start = [], time.perf_counter()
     for i in range(episodes):
         obs, done, t, ret, frames = env.reset(), False, 0, 0.0, []
         trajectory = {"obs": [obs], "action": [], "reward": [], "contacts": []}
@@ -67,6 +69,8 @@ def evaluate(
             for key, value in zip(("obs", "action", "reward"), (obs, action, reward)):
                 trajectory[key].append(value)
         returns.append(ret)
+        if log is not None:
+            log(f"  eval episode {i + 1}/{episodes}: return {ret:7.1f} ({time.perf_counter() - start:.0f} s)")
         if record is not None:
             record.append({k: np.array(v, dtype=bool if k == "contacts" else np.float32) for k, v in trajectory.items()})
         if frames:
@@ -121,8 +125,7 @@ def load_agent(checkpoint: Path, device: str = "cpu", seed: int = 0) -> tuple[td
     returns the evaluation envs of its tasks (make_eval_envs: one for a single-task checkpoint)."""
     state = tdmpc.load_checkpoint(checkpoint)
     config = state["config"]
-    fields = {f.name for f in dataclasses.fields(tdmpc.AgentConfig)}
-    cfg = tdmpc.AgentConfig(**{k: v for k, v in config["agent"].items() if k in fields})
+    cfg = tdmpc.agent_config(config["agent"])
     task_envs = make_eval_envs(config, seed)
     obs_dim, action_dim = task_envs[0].obs_dim, task_envs[0].action_dim
     masks = None  # multi-task: 1 on each task's own action dimensions, 0 on the padding
@@ -145,7 +148,11 @@ def label(config: dict) -> str:
     """Dynamics family and K from a stored config, e.g. 'prism K=4 (size 5, s1)'."""
     a = config["agent"]
     family = a["dynamics"] + (f" K={a['num_experts']}" if a["dynamics"] != "mlp" else "")
-    family += f", {a['residual']} residual" if a["dynamics"] != "mlp" and a.get("residual", "log") != "log" else ""
+    if a["dynamics"] != "mlp":
+        legacy = tdmpc.LEGACY_DEFAULTS
+        residual, mixture = a.get("residual", legacy["residual"]), a.get("mixture", legacy["mixture"])
+        family += f", {residual} residual" if residual != "none" else ""
+        family += f", {mixture} mixture" if mixture != "layernorm" else ""
     width = f", mlp_dim {a['mlp_dim']}" if a.get("mlp_dim") else ""
     return f"{family} (size {a['model_size']}{width}, s{config['seed']})"
 
@@ -489,6 +496,98 @@ def run_fidelity(cmd: Fidelity) -> None:
     shown = [r for r in rows if r["H"] in {1, 5, 10, 20, 30, cmd.max_horizon}]
     print_table(shown, ["model", "H", "cosine", "cosine_lo", "cosine_hi", "mse", "reward_fidelity", "reward_fidelity_lo"])
     print(f"wrote {out / 'fidelity.png'}, {out / 'fidelity.csv'}")
+
+
+@dataclass
+class Gradients(OneTask):
+    """Paper §III-D: along imagined policy rollouts, the singular values of the dynamics Jacobian dz_j+1/dz_j (actions
+    held) and of their product, and the norm and across-minibatch variance of Algorithm 1's policy gradient."""
+
+    episodes: int = 1
+    """episodes collected by the agent (planner, eval mode) whose encoded observations are the start states"""
+    horizon: int = 10
+    """imagined rollout length H (agent steps)"""
+    starts: int = 128
+    """start states for the Jacobians, evenly spaced over the episodes' steps"""
+    minibatches: int = 16
+    """minibatches of start states for the policy-gradient variance"""
+    batch_size: int = 32
+
+
+def dynamics_jacobians(agent: tdmpc.TDMPC2, z: torch.Tensor, horizon: int, task: int | None) -> torch.Tensor:
+    """Roll pi's mean action through the model from z (N, L); returns dz_j+1/dz_j at fixed a_j, (H, N, L, L)."""
+    m, jacobians = agent.model, []
+    task_t = None if task is None else torch.tensor([task], device=z.device)
+    step = lambda z1, a1: m.next(z1[None], a1[None], task_t)[0]  # noqa: E731  (L,), (A,) -> (L,)
+    for _ in range(horizon):
+        with torch.no_grad():
+            a = m.policy(z, None if task is None else task_t.expand(len(z)))[1]  # tanh(mean), (N, A)
+        jacobians.append(torch.func.vmap(torch.func.jacrev(step))(z, a))
+        with torch.no_grad():
+            z = m.next(z, a, None if task is None else task_t.expand(len(z)))
+    return torch.stack(jacobians).detach()
+
+
+def policy_gradients(agent: tdmpc.TDMPC2, z: torch.Tensor, minibatches: int, batch_size: int, task: int | None):
+    """Algorithm 1's policy gradient (imagined rollout of agent.cfg.horizon steps) on random minibatches of the start
+    states z (N, L): (minibatches, number of policy parameters)."""
+    params, grads = list(agent.model.pi.parameters()), []
+    generator = torch.Generator().manual_seed(0)
+    for _ in range(minibatches):
+        z0 = z[torch.randint(len(z), (batch_size,), generator=generator)]
+        task_t = None if task is None else torch.full((batch_size,), task, device=z.device)
+        q, entropy, _ = agent.imagine(z0, task_t)
+        loss = -(q / agent.scale.value + agent.cfg.entropy_coef * entropy).mean()
+        grads.append(torch.cat([g.flatten() for g in torch.autograd.grad(loss, params)]))
+    return torch.stack(grads)
+
+
+def run_gradients(cmd: Gradients) -> None:
+    require_positive(episodes=cmd.episodes, horizon=cmd.horizon, starts=cmd.starts, minibatches=cmd.minibatches)
+    require_positive(batch_size=cmd.batch_size)
+    out, loaded = load_all(cmd)
+    fig, axes = pyplot().subplots(1, 2, figsize=(10, 4))
+    rows, summary = [], []
+    for path, name, agent, config, task_envs in loaded:
+        i = chosen_task(config, cmd.task)
+        task = task_index(config, i)
+        torch.manual_seed(cmd.seed)
+        trajectories = []
+        evaluate(agent, task_envs[i], cmd.episodes, task=task, record=trajectories)
+        obs = torch.as_tensor(np.concatenate([tr["obs"] for tr in trajectories]), device=agent.device)
+        with torch.no_grad():
+            z = agent.model.encode(obs, None if task is None else torch.full((len(obs),), task, device=agent.device))
+        jac = dynamics_jacobians(agent, z[torch.linspace(0, len(z) - 1, cmd.starts).long()], cmd.horizon, task)
+        rank = z.shape[-1] - z.shape[-1] // agent.cfg.simnorm_dim  # SimNorm: one null direction per simplex
+        s = torch.linalg.svdvals(jac)[..., :rank]  # (H, N, rank)
+        product = jac[0]
+        for j in range(1, cmd.horizon):
+            product = jac[j] @ product  # dz_j+1/dz_0 at fixed actions, (N, L, L)
+        product = torch.linalg.matrix_norm(product, ord=2)  # (N,)
+        for j in range(cmd.horizon):
+            cond = (s[j, :, 0] / s[j, :, -1].clamp_min(1e-12)).log10()
+            row = {"model": name, "checkpoint": str(path), "j": j, "sigma_max": float(s[j, :, 0].median())}
+            rows.append(row | {"sigma_min": float(s[j, :, -1].median()), "log10_condition": float(cond.median())})
+        agent.cfg = dataclasses.replace(agent.cfg, horizon=cmd.horizon)
+        g = policy_gradients(agent, z, cmd.minibatches, cmd.batch_size, task)
+        mean = g.mean(0)
+        relative_variance = float((g - mean).pow(2).sum(-1).mean() / mean.pow(2).sum().clamp_min(1e-30))
+        summary.append({"model": name, "checkpoint": str(path), "H": cmd.horizon, "grad_norm": float(g.norm(dim=-1).mean())})
+        summary[-1] |= {"grad_relative_variance": relative_variance, "product_sigma_max": float(product.median())}
+        conditions = [r["log10_condition"] for r in rows if r["checkpoint"] == str(path)]
+        summary[-1] |= {"log10_condition": float(np.median(conditions))}
+        axes[0].plot(range(cmd.horizon), [r["log10_condition"] for r in rows[-cmd.horizon :]], marker="o", label=name)
+    axes[0].set(xlabel="imagined step j", ylabel="log10 condition number of dz_j+1/dz_j (median)")
+    axes[1].bar(range(len(summary)), [r["grad_relative_variance"] for r in summary])
+    axes[1].set_xticks(range(len(summary)), [r["model"] for r in summary], rotation=20, fontsize=6)
+    axes[1].set(ylabel=f"policy-gradient variance / squared mean norm (H={cmd.horizon})")
+    axes[0].legend(fontsize=7), axes[0].grid(alpha=0.3)
+    fig.text(0.01, 0.01, f"{cmd.starts} start states, {cmd.minibatches} minibatches of {cmd.batch_size}", fontsize=6)
+    save_figure(fig, out / "gradients.png")
+    write_csv(out / "gradients.csv", rows)
+    write_csv(out / "gradients_summary.csv", summary)
+    print_table(summary, ["model", "H", "log10_condition", "product_sigma_max", "grad_norm", "grad_relative_variance"])
+    print(f"wrote {out / 'gradients.png'}, {out / 'gradients.csv'}, {out / 'gradients_summary.csv'}")
 
 
 @dataclass
@@ -1022,6 +1121,105 @@ def run_memory(cmd: Memory) -> None:
     )
 
 
+# ---------------------------------------------------------------------------------------------------- probe (issue 12)
+PROBE_VARIANTS = {  # name -> AgentConfig overrides of the small settings below
+    "mlp": {"dynamics": "mlp"},
+    "prism": {},
+    "prism-earlier": {"mixture": "unit", "residual": "log"},  # the block before the fix
+    "prism-unit-mixture": {"mixture": "unit"},
+    "prism-log-residual": {"residual": "log"},
+    "prism-linear-residual": {"residual": "linear"},
+    "prism-full-width": {"expert_dim": 128},
+    "prism-tau2": {"tau_start": 2.0},
+    "moe": {"dynamics": "moe"},
+}
+PROBE_SETTINGS = {"model_size": 1, "mlp_dim": 128, "enc_dim": 128, "latent_dim": 64, "batch_size": 64}
+PROBE_METRICS = (
+    "reward_loss",
+    "consistency_loss",
+    "identity_ratio",
+    "gate_entropy",
+    "expert_load_max",
+    "reward_gate_entropy",
+    "reward_expert_load_max",
+)
+
+
+@dataclass
+class Probe:
+    """Offline probe of the world-model blocks: every variant trains on the same random-action episodes and the same
+    batches; prints and writes reward loss, latent health (on a held-out episode) and both gates' entropy."""
+
+    variants: list[str] = field(default_factory=lambda: list(PROBE_VARIANTS))
+    """variants to train (names of eval.PROBE_VARIANTS)"""
+    task: str = "walker-run"
+    episodes: int = 5
+    """random-action episodes: all but the last train, the last is held out"""
+    updates: int = 2000
+    every: int = 250
+    """write a row every this many updates (training metrics averaged over them)"""
+    seed: int = 0
+    out: Path = Path("results/probe.csv")
+
+
+def random_episodes(task: str, episodes: int, seed: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Episodes of uniform random actions: (obs (L+1, O), action (L, A), reward (L,)) each."""
+    env, rng, out = envs.make_env(task, seed), np.random.default_rng(seed), []
+    for _ in range(episodes):
+        obs, done = [env.reset()], False
+        actions, rewards = [], []
+        while not done:
+            actions.append(rng.uniform(-1, 1, env.action_dim).astype(np.float32))
+            o, r, done, _ = env.step(actions[-1])
+            obs.append(o), rewards.append(r)
+        out.append((np.stack(obs), np.stack(actions), np.array(rewards, np.float32)))
+    return out
+
+
+def probe_variant(cfg: tdmpc.AgentConfig, episodes: list, updates: int, every: int, seed: int = 0) -> list[dict]:
+    """Train one agent on episodes[:-1] (the same batches for any cfg with the same seed); every `every` updates a row of
+    training metrics averaged since the last row, and the latent variance and effective rank of the held-out episode."""
+    torch.manual_seed(seed)
+    obs_dim, action_dim, length = episodes[0][0].shape[1], episodes[0][1].shape[1], len(episodes[0][1])
+    agent = tdmpc.TDMPC2(cfg, obs_dim, action_dim, episode_lengths=(length,))
+    buffer = tdmpc.ReplayBuffer(len(episodes) * length, obs_dim, action_dim, cfg.horizon, length, seed=seed)
+    for episode in episodes[:-1]:
+        buffer.add(*episode)
+    held_out = torch.as_tensor(episodes[-1][0])
+    rows, sums = [], {}
+    for i in range(1, updates + 1):
+        metrics = agent.update(*buffer.sample(cfg.batch_size, agent.device)[:3])
+        for k in PROBE_METRICS:
+            sums[k] = sums.get(k, 0.0) + float(metrics.get(k, float("nan")))
+        if i % every == 0:
+            with torch.no_grad():
+                z = agent.model.encode(held_out)  # (L+1, latent)
+            row = {"update": i, **{k: v / every for k, v in sums.items()}}
+            rows.append({**row, "latent_var": float(z.var(0).mean()), "latent_rank": float(tdmpc.effective_rank(z))})
+            sums = {}
+    return rows
+
+
+def run_probe(cmd: Probe) -> None:
+    require_positive(updates=cmd.updates, every=cmd.every)
+    unknown = [v for v in cmd.variants if v not in PROBE_VARIANTS]
+    if unknown:
+        raise UsageError(f"unknown probe variant {', '.join(unknown)}; choose from {', '.join(PROBE_VARIANTS)}")
+    if cmd.episodes < 2:
+        raise UsageError(f"--episodes must be at least 2 (one is held out), got {cmd.episodes}")
+    episodes = random_episodes(cmd.task, cmd.episodes, cmd.seed)
+    rows = []
+    for name in cmd.variants:
+        cfg = tdmpc.AgentConfig(**{**PROBE_SETTINGS, **PROBE_VARIANTS[name]})
+        start = time.perf_counter()
+        rows += [{"variant": name, **row} for row in probe_variant(cfg, episodes, cmd.updates, cmd.every, cmd.seed)]
+        print(f"{name}: {cmd.updates} updates in {time.perf_counter() - start:.0f} s", flush=True)
+    columns = ["variant", "update", "reward_loss", "latent_var", "latent_rank", "identity_ratio", "gate_entropy"]
+    print_table(rows, columns + ["reward_gate_entropy", "reward_expert_load_max"])
+    write_csv(cmd.out, rows)
+    print(f"-> {cmd.out}")
+
+
 class UsageError(Exception):
     """A mistake on the command line: one line, exit code 2."""
 
@@ -1043,6 +1241,8 @@ COMMANDS = {
     "transfer": (Transfer, run_transfer),
     "speed": (Speed, run_speed),
     "memory": (Memory, run_memory),
+    "probe": (Probe, run_probe),
+    "gradients": (Gradients, run_gradients),
 }
 
 

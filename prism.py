@@ -6,12 +6,16 @@ Implements, for a batch of inputs x = [z, a] (or [z, a, e_task]) and gate contex
     v~_k = u_k - sum_{i<k} <v_i, u_k> v_i          Eq. 5: stabilised classical Gram-Schmidt over the K axis
     v_k = v~_k / (||v~_k||_2 + eps)
     w = softmax(G(c) / tau_t)                      gate, temperature tau_t on a schedule (a saved buffer)
-    m = sum_k w_k v_k                              the mixture, in R^h
-    y = W m + b                                    shared output head
+    m = sum_k w_k v_k                              the mixture, in R^h, ||m|| <= 1
+    y = W LayerNorm(m) + b                         shared output head on the mixture rescaled to norm ~sqrt(h)
 
-`Dynamics` wraps a head into TD-MPC2's latent transition: z' = SimNorm(log z + y), the residual of
-eq:prism_dynamics (z_{t+1} = z_t + sum_k w_k v_k) taken in log space so that the prediction stays on the
-simplices of SimNorm (see the README, "Implementation details"). Three families share one interface:
+The LayerNorm gives the head an input of the scale a TD-MPC2 hidden layer has (the v_k are unit vectors, so
+||m|| <= 1 against ~sqrt(h)); without it (`mixture="unit"`) the head learns ~sqrt(h) times slower under Adam
+and the gate goes one-hot to make its output larger. `Dynamics` wraps a head into TD-MPC2's latent transition:
+by default z' = SimNorm(LayerNorm(y)), TD-MPC2's own ending; the residual forms of eq:prism_dynamics
+(z_{t+1} = z_t + sum_k w_k v_k) are options, because one that is an identity at initialisation lets the
+consistency loss be met by an encoder that stops moving (see the README, "Implementation details"). Three
+families share one interface:
 `prism` (orthogonal MoE), `moe` (the same without Gram-Schmidt) and `mlp` (TD-MPC2's monolithic net).
 Only torch is needed: copy this file into another project as it is.
 
@@ -23,7 +27,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 FAMILIES = ("prism", "moe", "mlp")
-RESIDUALS = ("log", "linear", "none")
+RESIDUALS = ("none", "log", "linear")
+MIXTURES = ("layernorm", "unit")
 
 
 def mish(x: torch.Tensor) -> torch.Tensor:
@@ -131,9 +136,18 @@ class MoE(nn.Module):
     """
 
     def __init__(
-        self, in_dim: int, out_dim: int, num_experts: int, expert_dim: int, orthogonal: bool = True, eps: float = 1e-6
+        self,
+        in_dim: int,
+        out_dim: int,
+        num_experts: int,
+        expert_dim: int,
+        orthogonal: bool = True,
+        eps: float = 1e-6,
+        mixture: str = "layernorm",
     ):
         super().__init__()
+        if mixture not in MIXTURES:
+            raise ValueError(f"unknown mixture {mixture!r}; choose one of {', '.join(MIXTURES)}")
         if not 1 <= num_experts <= expert_dim:
             raise ValueError(
                 f"num_experts={num_experts} must be in [1, expert_dim={expert_dim}]: K orthonormal vectors need K <= h"
@@ -142,6 +156,8 @@ class MoE(nn.Module):
         self.expert1 = StackedLinear(num_experts, in_dim, expert_dim)  # Linear -> LayerNorm -> Mish, per expert
         self.expert2 = StackedLinear(num_experts, expert_dim, expert_dim)
         self.gate = nn.Linear(in_dim, num_experts)
+        # LayerNorm(m): the head's input gets norm ~sqrt(h) whatever the gate does ("unit": the raw mixture, ||m|| <= 1)
+        self.mixture_norm = nn.LayerNorm(expert_dim) if mixture == "layernorm" else nn.Identity()
         self.head = nn.Linear(expert_dim, out_dim)
         self.register_buffer("tau", torch.ones(()))
 
@@ -152,8 +168,13 @@ class MoE(nn.Module):
         v = gram_schmidt(u, self.eps) if self.orthogonal else u  # (N, K, h)
         w = F.softmax(self.gate(x) / self.tau, dim=-1)  # (N, K)
         m = (w.unsqueeze(-1) * v).sum(-2)  # (N, h), sum_k w_k v_k
-        y = self.head(m).view(*lead, -1)
+        y = self.head(self.mixture_norm(m)).view(*lead, -1)
         return (y, moe_diagnostics(w, v)) if diagnostics else y
+
+
+def gate_entropy(w: torch.Tensor) -> torch.Tensor:
+    """H(w) in nats over the last axis (K experts): log K for a uniform gate, 0 for a one-hot one."""
+    return -(w * torch.log(w + 1e-12)).sum(-1)
 
 
 @torch.no_grad()
@@ -162,42 +183,54 @@ def moe_diagnostics(w: torch.Tensor, v: torch.Tensor) -> dict[str, torch.Tensor]
     eye = torch.eye(v.shape[-2], device=v.device)
     gram = v @ v.transpose(-1, -2)  # (N, K, K)
     return {
-        "w": w,
-        "entropy": -(w * torch.log(w + 1e-12)).sum(-1).mean(),
+        "w": w.detach(),  # no_grad does not detach an input: an undetached w would keep the update's graph alive
+        "entropy": gate_entropy(w).mean(),
         "ortho_error": torch.linalg.matrix_norm(gram - eye).mean(),
         "load": w.mean(0),
     }
 
 
 def make_head(
-    family: str, in_dim: int, out_dim: int, mlp_dim: int, num_experts: int, expert_dim: int, eps: float
+    family: str,
+    in_dim: int,
+    out_dim: int,
+    mlp_dim: int,
+    num_experts: int,
+    expert_dim: int,
+    eps: float,
+    mixture: str = "layernorm",
 ) -> nn.Module:
     """The dynamics or reward network of one family: `mlp` is TD-MPC2's 2-hidden-layer MLP of width mlp_dim."""
     if family == "mlp":
         return mlp(in_dim, [mlp_dim, mlp_dim], out_dim)
     if family in ("prism", "moe"):
-        return MoE(in_dim, out_dim, num_experts, expert_dim, orthogonal=family == "prism", eps=eps)
+        return MoE(in_dim, out_dim, num_experts, expert_dim, orthogonal=family == "prism", eps=eps, mixture=mixture)
     raise ValueError(f"unknown dynamics family {family!r}; choose one of {', '.join(FAMILIES)}")
 
 
 class Dynamics(nn.Module):
-    """Latent transition z' = f(z, x). MoE families, by `residual` (eq:prism_dynamics, z_{t+1} = z_t + y):
-    'log' SimNorm(log z + head(x)), the default (a zero update returns z exactly); 'linear' SimNorm(z + head(x)), the
-    equation as printed; 'none' SimNorm(head(x)), no residual (an ablation). mlp: SimNorm(head(x)), TD-MPC2's own."""
+    """Latent transition z' = f(z, x). MoE families, by `residual`: 'none' SimNorm(LayerNorm(head(x))), the default:
+    TD-MPC2's ending, and the authors' structure; 'log' SimNorm(log z + head(x)) (a zero update returns z exactly, so
+    an encoder that stops moving meets the consistency loss: the earlier default); 'linear' SimNorm(z + head(x)),
+    eq:prism_dynamics as printed (z_{t+1} = z_t + y). mlp: SimNorm(LayerNorm(head(x))), TD-MPC2's own."""
 
-    def __init__(self, head: nn.Module, simplex_dim: int = 8, residual: str = "log"):
+    def __init__(self, head: nn.Module, simplex_dim: int = 8, residual: str = "none"):
         super().__init__()
         if residual not in RESIDUALS:
             raise ValueError(f"unknown residual {residual!r}; choose one of {', '.join(RESIDUALS)}")
         self.head, self.simnorm = head, SimNorm(simplex_dim)
         self.moe = isinstance(head, MoE)
         self.residual = residual if self.moe else "none"
-        if not self.moe:  # TD-MPC2 ends its dynamics with LayerNorm before SimNorm
+        self.out_norm = nn.Identity()  # TD-MPC2 ends its dynamics with LayerNorm before SimNorm
+        if not self.moe:
             last = self.head[-1]
             self.head[-1] = NormedLinear(last.in_features, last.out_features, act=nn.Identity())
+        elif residual == "none":
+            self.out_norm = nn.LayerNorm(head.head.out_features)
 
     def forward(self, z: torch.Tensor, x: torch.Tensor, diagnostics: bool = False):
         delta, info = self.head(x, diagnostics=True) if diagnostics and self.moe else (self.head(x), {})
+        delta = self.out_norm(delta)
         if self.residual == "log":
             delta = delta + torch.log(z.clamp_min(1e-6))
         elif self.residual == "linear":

@@ -27,6 +27,10 @@ MODEL_SIZES = {
     19: (1024, 1024, 768, 5),
     48: (1792, 1792, 768, 5),
 }
+ENCODER_LAYERS = {1: 1, 5: 1, 19: 2, 48: 3}  # hidden layers of the encoder (TD-MPC2: max(num_enc_layers - 1, 1))
+POLICY_UPDATES = ("tdmpc2", "imagined", "imagined-return")
+# values of settings added since the first runs, for a saved config that lacks them: the block those runs trained
+LEGACY_DEFAULTS = {"residual": "log", "mixture": "unit"}
 
 
 @dataclass
@@ -41,9 +45,12 @@ class AgentConfig:
     """expert width h (default mlp_dim // 2, which keeps PRISM K=4 near the MLP's parameter count)"""
     gs_eps: float = 1e-6
     """eps of the stabilised Gram-Schmidt, Eq. 5"""
-    residual: str = "log"
-    """residual of the prism/moe dynamics: log (SimNorm(log z + y), default), linear (SimNorm(z + y), the paper's
-    equation as printed) or none (SimNorm(y), an ablation)"""
+    residual: str = "none"
+    """residual of the prism/moe dynamics: none (SimNorm(LayerNorm(y)), TD-MPC2's ending, default), log (SimNorm(log z +
+    y), an identity at initialisation) or linear (SimNorm(z + y), the paper's equation as printed)"""
+    mixture: str = "layernorm"
+    """what the prism/moe output head reads: layernorm (LayerNorm(m), norm ~sqrt(h), default) or unit (m itself, ||m||
+    <= 1: the earlier block)"""
     tau_start: float = 1.0
     """gate temperature at the first update"""
     tau_end: float = 0.5
@@ -96,6 +103,13 @@ class AgentConfig:
     """task embedding size in multi-task training (default 96; train.py uses 64 for mt30 at model sizes 5-48)"""
     dropout: float = 0.01
     """dropout on the first Q layer"""
+    policy_update: str = "tdmpc2"
+    """how the policy prior learns: tdmpc2 (TD-MPC2's: pi on the latents of the data's actions, no gradient through the
+    dynamics), imagined (the paper's Algorithm 1: an H-step rollout of pi through the model, -(1/H) sum_j Q/scale +
+    entropy, backpropagated through the dynamics) or imagined-return (PWM-style: discounted model rewards plus a
+    terminal Q along the same rollout)"""
+    mpc: bool = True
+    """plan with MPPI (--no-mpc: act from the policy prior alone, the PWM setting)"""
 
 
 def symlog(x):
@@ -139,7 +153,14 @@ class RunningScale(nn.Module):
     @torch.no_grad()
     def update(self, q):
         lo, hi = torch.quantile(q.detach().float().flatten(), torch.tensor([0.05, 0.95], device=q.device))
-        self.value.lerp_(hi - lo, self.tau).clamp_(min=1.0)
+        self.value.lerp_((hi - lo).clamp(min=1.0), self.tau)  # the floor applies to the new range, before the Polyak step
+
+
+def agent_config(saved: dict) -> AgentConfig:
+    """The AgentConfig of a saved run (config.json's "agent"): a setting it lacks takes its LEGACY_DEFAULTS value if it
+    has one (the run predates it and trained that block), else the current default; unknown keys are dropped."""
+    fields = {f.name for f in dataclasses.fields(AgentConfig)}
+    return AgentConfig(**{**LEGACY_DEFAULTS, **{k: v for k, v in saved.items() if k in fields}})
 
 
 class WorldModel(nn.Module):
@@ -175,7 +196,7 @@ class WorldModel(nn.Module):
 
         self.encoder = prism.mlp(
             obs_dim + task_dim,
-            [enc_dim],
+            [enc_dim] * ENCODER_LAYERS[cfg.model_size],
             latent_dim,
             act=prism.SimNorm(cfg.simnorm_dim),
         )
@@ -188,6 +209,7 @@ class WorldModel(nn.Module):
             cfg.num_experts,
             expert_dim,
             cfg.gs_eps,
+            cfg.mixture,
         )
         self.dynamics = prism.Dynamics(head, cfg.simnorm_dim, cfg.residual)
         self.reward = prism.make_head(
@@ -198,6 +220,7 @@ class WorldModel(nn.Module):
             cfg.num_experts,
             expert_dim,
             cfg.gs_eps,
+            cfg.mixture,
         )
         self.pi = prism.mlp(latent_dim + task_dim, [mlp_dim, mlp_dim], 2 * action_dim)
         self.qs = nn.ModuleList(  # the Q ensemble as stacked weights: num_q members in each layer
@@ -208,6 +231,8 @@ class WorldModel(nn.Module):
             ]
         )
         self.apply(prism.init_weights)
+        if self.multitask:  # TD-MPC2: task embeddings start uniform in +-0.02
+            nn.init.uniform_(self.task_emb.weight, -0.02, 0.02)
         prism.zero_last_layer(self.reward)
         nn.init.zeros_(self.qs[-1].weight)
         self.target_qs = copy.deepcopy(self.qs).requires_grad_(False)
@@ -228,11 +253,16 @@ class WorldModel(nn.Module):
     def next(self, z, a, task=None, diagnostics=False):
         return self.dynamics(z, self.with_task(torch.cat([z, a], -1), task), diagnostics=diagnostics)
 
-    def reward_logits(self, z, a, task=None):
-        return self.reward(self.with_task(torch.cat([z, a], -1), task))
+    def reward_logits(self, z, a, task=None, diagnostics=False):
+        x = self.with_task(torch.cat([z, a], -1), task)
+        if diagnostics:  # (logits, the MoE's diagnostics or {} for the mlp)
+            return self.reward(x, diagnostics=True) if isinstance(self.reward, prism.MoE) else (self.reward(x), {})
+        return self.reward(x)
 
     def policy(self, z, task=None):
-        """Tanh-Gaussian prior: returns (action, mean action, entropy estimate -log pi(a|z)), masked per task."""
+        """Tanh-Gaussian prior: returns (action, mean action, entropy), masked per task. The entropy is TD-MPC2's
+        scaled one, -(action_dim x log N(pre-tanh sample; mean, std)), without the tanh correction; action_dim is the
+        task's own."""
         mean, log_std = self.pi(self.with_task(z, task)).chunk(2, dim=-1)
         log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (torch.tanh(log_std) + 1)
         eps = torch.randn_like(mean)
@@ -242,10 +272,9 @@ class WorldModel(nn.Module):
         else:
             mask = torch.ones_like(mean)
         action = mean + eps * log_std.exp()
-        log_prob = ((-0.5 * eps.pow(2) - log_std - 0.5 * np.log(2 * np.pi)) * mask).sum(-1, keepdim=True)
-        mean, action = torch.tanh(mean), torch.tanh(action)
-        log_prob = log_prob - (torch.log(F.relu(1 - action.pow(2)) + 1e-6) * mask).sum(-1, keepdim=True)
-        return action, mean, -log_prob
+        log_prob = ((-0.5 * eps.pow(2) - log_std - 0.5 * np.log(2 * np.pi)) * mask).sum(-1, keepdim=True)  # (..., 1)
+        entropy = -log_prob * mask.sum(-1, keepdim=True)
+        return torch.tanh(action), torch.tanh(mean), entropy
 
     def q(self, z, a, task=None, kind="all", target=False, detach=False):
         """Q ensemble. kind='all': logits (num_q, ..., num_bins); 'min' / 'avg': of 2 random members, as a scalar (..., 1)."""
@@ -260,6 +289,30 @@ class WorldModel(nn.Module):
             return logits
         q1, q2 = two_hot_inv(logits, *self.bins).unbind(0)
         return torch.min(q1, q2) if kind == "min" else (q1 + q2) / 2
+
+
+@torch.no_grad()
+def effective_rank(z: torch.Tensor) -> torch.Tensor:
+    """exp(H(p)) of a batch z (B, L) centred over B, p its normalised singular values: 1 for a line, L for a ball."""
+    s = torch.linalg.svdvals(z - z.mean(0))
+    p = s / (s.sum() + 1e-12)
+    return torch.exp(-(p * torch.log(p + 1e-12)).sum())
+
+
+@torch.no_grad()
+def latent_health(z: torch.Tensor, next_z: torch.Tensor, consistency: torch.Tensor, rho: torch.Tensor) -> dict:
+    """Latent statistics of one batch: z (B, L) the encoded first observations, next_z (H, B, L) the consistency targets.
+
+    latent_var: variance over the batch, mean over features; latent_rank: its effective_rank; identity_ratio: the
+    consistency loss over that of predicting z_t+1 = z_t (rho weighted the same way), below 1 when the dynamics beats
+    "no change", near 1 when the latent barely moves."""
+    prev = torch.cat([z.unsqueeze(0), next_z[:-1]])  # (H, B, L): z_t for each target z_t+1
+    identity = (rho * (next_z - prev).pow(2).mean(dim=(1, 2))).sum() / len(rho)
+    return {
+        "latent_var": z.var(0).mean(),
+        "latent_rank": effective_rank(z),
+        "identity_ratio": consistency / (identity + 1e-12),
+    }
 
 
 class NonFiniteError(RuntimeError):
@@ -322,9 +375,13 @@ class TDMPC2:
         eval_mode: bool = False,
         task: int | None = None,
     ) -> np.ndarray:
-        """Plan from one observation; t0 marks the first step of an episode (no warm start)."""
+        """Plan from one observation; t0 marks the first step of an episode (no warm start). Without MPC: the policy
+        prior's action, its mean in eval mode, a sample in training."""
         obs = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
         task_t = None if task is None else torch.tensor([task], device=self.device)
+        if not self.cfg.mpc:
+            action, mean, _ = self.model.policy(self.model.encode(obs, task_t), task_t)
+            return (mean if eval_mode else action)[0].cpu().numpy()
         return self.plan(obs, task_t, t0, eval_mode).cpu().numpy()
 
     def value(self, z, actions, task):
@@ -387,7 +444,9 @@ class TDMPC2:
         """One gradient step on (obs (H+1, B, O), action (H, B, A), reward (H, B, 1), task (B,) or None).
 
         Returns detached scalar tensors (no host sync here; the caller decides when to read them); with a task and a gated
-        dynamics also (num_tasks,) sums of the per-sample gate entropy and sample counts per task."""
+        dynamics also (num_tasks,) sums of the per-sample gate entropy and sample counts per task. Besides the losses:
+        gate entropy and largest expert load of each MoE block, and the latent's health (variance over the batch,
+        effective rank, consistency loss / loss of predicting z_t+1 = z_t), which show a collapse as it happens."""
         cfg, m, H = self.cfg, self.model, self.cfg.horizon
         tau = m.moe_blocks()[0].tau.clone() if m.moe_blocks() else torch.ones(())  # schedule(num_updates), set below
         with torch.no_grad():
@@ -403,7 +462,8 @@ class TDMPC2:
             zs.append(z)
             infos.append(info)
         zs = torch.stack(zs)  # (H+1, B, L)
-        reward_loss = soft_ce(m.reward_logits(zs[:-1], action, task), reward, *m.bins).mean(dim=(1, 2))  # (H,)
+        reward_logits, reward_info = m.reward_logits(zs[:-1], action, task, diagnostics=True)
+        reward_loss = soft_ce(reward_logits, reward, *m.bins).mean(dim=(1, 2))  # (H,)
         q_logits = m.q(zs[:-1], action, task)  # (num_q, H, B, bins)
         value_loss = soft_ce(q_logits, td_target.unsqueeze(0).expand(m.num_q, -1, -1, -1), *m.bins).mean(dim=(0, 2, 3))
         consistency = consistency / H
@@ -441,31 +501,69 @@ class TDMPC2:
             "q_scale": self.scale.value.clone(),
             "tau": tau,
         }
+        out.update(latent_health(zs[0].detach(), next_z, consistency.detach(), rho))
         if infos and infos[0]:
             out["gate_entropy"] = torch.stack([i["entropy"] for i in infos]).mean()
             out["ortho_error"] = torch.stack([i["ortho_error"] for i in infos]).mean()
             out["expert_load_max"] = torch.stack([i["load"] for i in infos]).mean(0).max()
+            out["reward_gate_entropy"] = reward_info["entropy"]
+            out["reward_expert_load_max"] = reward_info["load"].max()
             if task is not None:  # per-task sums over the batch (index_add: no host sync); the caller divides
                 w = torch.stack([i["w"] for i in infos])  # (H, B, K)
-                entropy = -(w * torch.log(w + 1e-12)).sum(-1).mean(0)  # (B,)
+                entropy = prism.gate_entropy(w).mean(0)  # (B,)
                 zeros = torch.zeros(m.action_masks.shape[0], device=self.device)  # (num_tasks,)
                 out["task_gate_entropy_sum"] = zeros.index_add(0, task, entropy)
                 out["task_samples"] = zeros.index_add(0, task, torch.ones_like(entropy))
         return out
 
     def update_pi(self, zs, task):
-        """Policy prior: maximise rho-weighted Q/scale + entropy; Q parameters are detached, the Q gradient wrt a is not."""
-        action, _, entropy = self.model.policy(zs, task)  # (H+1, B, A), (H+1, B, 1)
-        q = self.model.q(zs, action, task, kind="avg", detach=True)  # (H+1, B, 1)
-        self.scale.update(q[0])
-        rho = self.cfg.rho ** torch.arange(len(q), device=self.device, dtype=torch.float32)
-        loss = (-(self.cfg.entropy_coef * entropy + q / self.scale.value).mean(dim=(1, 2)) * rho).mean()
-        self.pi_optim.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = nn.utils.clip_grad_norm_(self.model.pi.parameters(), self.cfg.grad_clip)
+        """One step of the policy prior on the latents zs (H+1, B, L) of the world-model update (detached); returns
+        (loss, mean entropy). Only the policy's parameters get gradients: Q's are detached, and with an imagined
+        rollout the gradient crosses the dynamics without reaching its parameters."""
+        loss, entropy = self.policy_loss(zs, task)
+        params = list(self.model.pi.parameters())
+        for p, g in zip(params, torch.autograd.grad(loss, params)):
+            p.grad = g
+        grad_norm = nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
         self.check_finite({"policy loss": loss, "policy gradient": grad_norm})
         self.pi_optim.step()
-        return loss.detach(), entropy.detach().mean()
+        self.pi_optim.zero_grad(set_to_none=True)
+        return loss.detach(), entropy.detach()
+
+    def policy_loss(self, zs, task):
+        """-(Q/scale + entropy_coef x entropy): TD-MPC2's on zs (rho-weighted over the H+1 latents), or along an
+        imagined rollout from zs[0] (--policy-update imagined / imagined-return). The Q scale is updated first."""
+        cfg, m = self.cfg, self.model
+        if cfg.policy_update == "tdmpc2":
+            action, _, entropy = m.policy(zs, task)  # (H+1, B, A), (H+1, B, 1)
+            q = m.q(zs, action, task, kind="avg", detach=True)  # (H+1, B, 1)
+            self.scale.update(q[0])
+            rho = cfg.rho ** torch.arange(len(q), device=self.device, dtype=torch.float32)
+            loss = (-(cfg.entropy_coef * entropy + q / self.scale.value).mean(dim=(1, 2)) * rho).mean()
+            return loss, entropy.mean()
+        q, entropy, ret = self.imagine(zs[0].detach(), task)  # (H, B, 1) each, ret (B, 1)
+        self.scale.update(q[0])
+        value = q if cfg.policy_update == "imagined" else ret.unsqueeze(0)  # Algorithm 1's Q_j, or the model return
+        loss = -(value / self.scale.value + cfg.entropy_coef * entropy).mean()  # -(1/H) sum_j [...], mean over the batch
+        return loss, entropy.mean()
+
+    def imagine(self, z, task):
+        """Roll the policy through the model for H steps from z (B, L): a_j ~ pi(z_j) (reparameterised), z_j+1 =
+        M(z_j, a_j). Returns Q(z_j, a_j) and the entropy at j = 0..H-1 (H, B, 1) and the PWM-style return sum_j
+        gamma^j r_j + gamma^H Q(z_H, pi(z_H)) (B, 1). Differentiable wrt the actions and so the policy; Q's parameters
+        are detached, the dynamics' and reward's are not (the caller takes gradients of the policy's only)."""
+        m = self.model
+        discount = self.discounts[0] if task is None else self.discounts[task].unsqueeze(-1)
+        qs, entropies, ret, gamma = [], [], 0.0, 1.0
+        for _ in range(self.cfg.horizon):
+            action, _, entropy = m.policy(z, task)
+            qs.append(m.q(z, action, task, kind="avg", detach=True))
+            entropies.append(entropy)
+            ret = ret + gamma * two_hot_inv(m.reward_logits(z, action, task), *m.bins)
+            z, gamma = m.next(z, action, task), gamma * discount
+        action, _, _ = m.policy(z, task)
+        ret = ret + gamma * m.q(z, action, task, kind="avg", detach=True)
+        return torch.stack(qs), torch.stack(entropies), ret
 
     def check_finite(self, values: dict[str, torch.Tensor]) -> None:
         """Raise NonFiniteError, before the optimiser step, if any value is NaN/inf (one host sync per call, which the
@@ -497,10 +595,16 @@ class TDMPC2:
             "num_updates": self.num_updates,
         }
 
+    def weights(self) -> dict:
+        """What analyses need (model.pt, a few MB): no optimiser state, so training cannot resume from it."""
+        return {k: v for k, v in self.state_dict().items() if k not in ("optim", "pi_optim")}
+
     def load_state_dict(self, state: dict) -> None:
+        """Load a state_dict() or weights() (then the optimisers keep their fresh state)."""
         self.model.load_state_dict(state["model"])
-        self.optim.load_state_dict(state["optim"])
-        self.pi_optim.load_state_dict(state["pi_optim"])
+        if "optim" in state:
+            self.optim.load_state_dict(state["optim"])
+            self.pi_optim.load_state_dict(state["pi_optim"])
         self.scale.load_state_dict(state["scale"])
         self.num_updates = int(state["num_updates"])
         self.set_tau()
@@ -631,6 +735,14 @@ def save_checkpoint(state: dict, path: Path) -> None:
         os.fsync(dir_fd)  # make the rename itself durable
     finally:
         os.close(dir_fd)
+
+
+def export_weights(checkpoint: Path, out: Path) -> None:
+    """Write the weights-only model file (model.pt: config, step and TDMPC2.weights(), a few MB) of a checkpoint.pt,
+    for a run that stopped before train.py wrote its own."""
+    state = load_checkpoint(checkpoint)
+    agent = {k: v for k, v in state["agent"].items() if k not in ("optim", "pi_optim")}
+    save_checkpoint({"config": state["config"], "agent": agent, "step": state["step"]}, out)
 
 
 def load_checkpoint(path: Path, config: dict | None = None, keys=("agent",)) -> dict:

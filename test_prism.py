@@ -156,7 +156,10 @@ def test_batched_experts_match_a_loop():
         r = u[:, k] - ((v * u[:, k : k + 1]).sum(-1, keepdim=True) * v).sum(1)
         v = torch.cat([v, (r / (r.norm(dim=-1, keepdim=True) + 1e-6)).unsqueeze(1)], 1)
     w = torch.softmax(block.gate(x) / 0.7, -1)
-    expected = block.head((w.unsqueeze(-1) * v).sum(1))
+    m = (w.unsqueeze(-1) * v).sum(1)  # (N, h), the mixture; the head reads its LayerNorm (affine included)
+    ln = block.mixture_norm
+    m_normed = (m - m.mean(-1, keepdim=True)) / (m.var(-1, unbiased=False, keepdim=True) + ln.eps).sqrt()
+    expected = block.head(m_normed * ln.weight + ln.bias)
     y, info = block(x, diagnostics=True)
     torch.testing.assert_close(y, expected, rtol=1e-4, atol=1e-5)
     torch.testing.assert_close(info["w"], w)
@@ -164,7 +167,28 @@ def test_batched_experts_match_a_loop():
     assert 0 <= info["entropy"] <= np.log(K) + 1e-6
     vanilla = prism.MoE(d_in, d_out, K, h, orthogonal=False)
     vanilla.load_state_dict(block.state_dict())
-    torch.testing.assert_close(vanilla(x), block.head((w.unsqueeze(-1) * u).sum(1)), rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(vanilla(x), block.head(ln((w.unsqueeze(-1) * u).sum(1))), rtol=1e-4, atol=1e-5)
+    unit = prism.MoE(d_in, d_out, K, h, mixture="unit")  # the earlier block: the head reads m itself
+    unit.load_state_dict({k: t for k, t in block.state_dict().items() if not k.startswith("mixture_norm.")})
+    torch.testing.assert_close(unit(x), block.head(m), rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="unknown mixture"):
+        prism.MoE(d_in, d_out, K, h, mixture="sqrt")
+
+
+def test_mixture_layernorm_gives_the_head_a_hidden_layers_scale():
+    """||m|| <= 1 (unit vectors mixed by a softmax), whatever the gate; LayerNorm(m) has norm sqrt(h), as a hidden layer."""
+    torch.manual_seed(0)
+    h = 64
+    block = prism.MoE(10, 3, 4, h)
+    x = torch.randn(32, 10)
+    seen = {}
+    block.head.register_forward_hook(lambda mod, inp, out: seen.update(inp=inp[0]))
+    block(x)
+    torch.testing.assert_close(seen["inp"].norm(dim=-1), torch.full((32,), math.sqrt(h)), rtol=1e-2, atol=0)  # LN eps
+    unit = prism.MoE(10, 3, 4, h, mixture="unit")
+    unit.head.register_forward_hook(lambda mod, inp, out: seen.update(inp=inp[0]))
+    unit(x)
+    assert (seen["inp"].norm(dim=-1) <= 1 + 1e-5).all()
 
 
 def test_mish_matches_torch():
@@ -183,7 +207,7 @@ def test_moe_rejects_more_experts_than_width():
 def test_dynamics_residual_is_identity_for_a_zero_update():
     head = prism.MoE(16 + 2, 16, 4, 8)
     torch.nn.init.zeros_(head.head.weight), torch.nn.init.zeros_(head.head.bias)
-    dyn = prism.Dynamics(head, simplex_dim=8)
+    dyn = prism.Dynamics(head, simplex_dim=8, residual="log")
     z = prism.SimNorm(8)(torch.randn(5, 16) * 3)
     torch.testing.assert_close(dyn(z, torch.randn(5, 18)), z, rtol=1e-5, atol=1e-6)
     mlp_dyn = prism.Dynamics(prism.make_head("mlp", 18, 16, 32, 4, 8, 1e-6))
@@ -192,7 +216,8 @@ def test_dynamics_residual_is_identity_for_a_zero_update():
 
 
 def test_dynamics_residual_variants():
-    """--residual: log (softmax(log z + y) = z * e^y renormalised), linear (softmax(z + y)), none (softmax(y))."""
+    """--residual: none (softmax(LayerNorm(y)), TD-MPC2's ending), log (softmax(log z + y) = z * e^y renormalised), linear
+    (softmax(z + y))."""
     torch.manual_seed(0)
     head = prism.MoE(18, 16, 4, 8)
     z, x = prism.SimNorm(8)(torch.randn(5, 16) * 3), torch.randn(5, 18)
@@ -201,10 +226,11 @@ def test_dynamics_residual_variants():
     expected = {
         "log": zg * y.exp() / (zg * y.exp()).sum(-1, keepdim=True),
         "linear": torch.softmax(zg + y, -1),
-        "none": torch.softmax(y, -1),
+        "none": torch.softmax((y - y.mean((1, 2), keepdim=True)) / (y.var((1, 2), False, keepdim=True) + 1e-5).sqrt(), -1),
     }
     for residual, want in expected.items():
         torch.testing.assert_close(prism.Dynamics(head, 8, residual)(z, x), want.view(5, 16), rtol=1e-5, atol=1e-6)
+    assert prism.Dynamics(head, 8).residual == "none"  # the default
     with pytest.raises(ValueError, match="unknown residual"):
         prism.Dynamics(head, 8, "exp")
 
@@ -283,6 +309,162 @@ def test_update_and_plan(dynamics):
     assert np.all(np.abs(a2) <= 1)
 
 
+def test_policy_entropy_is_tdmpc2s_scaled_gaussian_entropy():
+    """TD-MPC2's entropy: -(action_dim x log N(pre-tanh sample; mean, std)), no tanh correction; a task's own action_dim."""
+    cfg = tdmpc.AgentConfig(model_size=1, mlp_dim=32, enc_dim=32, latent_dim=16, task_dim=4)
+    m = tdmpc.WorldModel(cfg, 5, 3, num_tasks=2, action_masks=[[1, 1, 1], [1, 0, 0]])
+    z, task = prism.SimNorm(8)(torch.randn(6, 16)), torch.tensor([0, 0, 0, 1, 1, 1])
+    torch.manual_seed(1)
+    action, mean, entropy = m.policy(z, task)
+    mu, log_std = m.pi(m.with_task(z, task)).chunk(2, -1)
+    log_std = -10 + 0.5 * 12 * (torch.tanh(log_std) + 1)
+    torch.manual_seed(1)
+    eps = torch.randn_like(mu)
+    mask = torch.tensor([[1.0, 1, 1]] * 3 + [[1.0, 0, 0]] * 3)
+    log_prob = ((-0.5 * eps**2 - log_std - 0.5 * math.log(2 * math.pi)) * mask).sum(-1, keepdim=True)
+    torch.testing.assert_close(entropy, -log_prob * torch.tensor([[3.0]] * 3 + [[1.0]] * 3))
+    torch.testing.assert_close(action, torch.tanh((mu + eps * log_std.exp()) * mask))
+    torch.testing.assert_close(mean, torch.tanh(mu * mask))
+
+
+def test_running_scale_floors_the_range_before_the_polyak_step():
+    scale = tdmpc.RunningScale()
+    scale.value.fill_(5.0)
+    scale.update(torch.zeros(100))  # range 0, floored to 1, then 5 + 0.01 * (1 - 5)
+    assert float(scale.value) == pytest.approx(4.96)
+    scale.update(torch.linspace(0, 100, 101))  # 5-95 percentile range 90
+    assert float(scale.value) == pytest.approx(4.96 + 0.01 * (90 - 4.96), rel=1e-5)
+
+
+def test_encoder_depth_and_task_embedding_init():
+    """TD-MPC2: 1, 1, 2, 3 hidden encoder layers at model sizes 1, 5, 19, 48; task embeddings uniform in +-0.02."""
+    for size, hidden in tdmpc.ENCODER_LAYERS.items():
+        cfg = tdmpc.AgentConfig(model_size=size, mlp_dim=16, enc_dim=16, latent_dim=16, task_dim=8)
+        m = tdmpc.WorldModel(cfg, 5, 2, num_tasks=3)
+        assert sum(isinstance(x, torch.nn.Linear) for x in m.encoder.modules()) == hidden + 1
+        weight = m.task_emb.weight
+        assert weight.abs().max() <= 0.02 and weight.std() > 0.005
+
+
+def test_update_returns_nothing_that_holds_a_graph():
+    """Metrics kept until the next log row must not hold the update's graph (a multi-task run once leaked ~500 MB)."""
+    torch.manual_seed(0)
+    cfg = tdmpc.AgentConfig(model_size=1, mlp_dim=32, expert_dim=16, enc_dim=32, latent_dim=16, batch_size=8, task_dim=4)
+    agent = tdmpc.TDMPC2(cfg, 5, 2, num_tasks=2, episode_lengths=(20, 20))
+    obs, action, reward, _ = filled_buffer().sample(8, "cpu")
+    out = agent.update(obs, action, reward, torch.tensor([0, 1] * 4))
+    assert {"task_gate_entropy_sum", "reward_gate_entropy", "latent_rank", "identity_ratio"} <= set(out)
+    assert all(v.grad_fn is None and not v.requires_grad for v in out.values())
+    x = torch.randn(4, 10, requires_grad=True)
+    assert prism.MoE(10, 3, 2, 8)(x, diagnostics=True)[1]["w"].grad_fn is None
+
+
+def test_latent_health_against_hand_computation():
+    torch.manual_seed(0)
+    z, next_z, rho = torch.randn(32, 8), torch.randn(3, 32, 8), 0.5 ** torch.arange(3.0)
+    identity = F.mse_loss(next_z[0], z) + 0.5 * F.mse_loss(next_z[1], next_z[0]) + 0.25 * F.mse_loss(next_z[2], next_z[1])
+    identity = identity / 3
+    health = tdmpc.latent_health(z, next_z, torch.tensor(0.7), rho)
+    torch.testing.assert_close(health["identity_ratio"], 0.7 / identity)
+    torch.testing.assert_close(health["latent_var"], z.var(0).mean())
+    square = torch.tensor([[1.0, 0], [-1, 0], [0, 1], [0, -1]])  # two equal singular values: effective rank 2
+    torch.testing.assert_close(tdmpc.effective_rank(square), torch.tensor(2.0))
+    line = torch.randn(16, 1) * torch.ones(1, 8)  # one direction: effective rank 1
+    torch.testing.assert_close(tdmpc.effective_rank(line), torch.tensor(1.0), atol=1e-3, rtol=0)
+
+
+def test_world_model_blocks_learn_as_fast_as_the_mlp():
+    """Regression (the issue "PRISM must learn at least as fast as the MLP"): 200 updates on the same random-action
+    walker episodes and batches. The PRISM block keeps the latent's variance and learns the reward about as fast as the
+    mlp; the earlier block (unit-norm mixture, identity-at-init residual) fails both, so the test can tell them apart."""
+    torch.set_num_threads(1)
+    episodes = ev.random_episodes("walker-run", 3, seed=0)
+    small = dict(model_size=1, mlp_dim=64, enc_dim=64, latent_dim=32, batch_size=32)
+    final = {}
+    for name, kw in {"mlp": {"dynamics": "mlp"}, "prism": {}, "earlier": {"mixture": "unit", "residual": "log"}}.items():
+        final[name] = ev.probe_variant(tdmpc.AgentConfig(**small, **kw), episodes, updates=200, every=100)[-1]
+    mlp, new, old = final["mlp"], final["prism"], final["earlier"]
+    assert new["latent_var"] > 0.5 * mlp["latent_var"] and new["reward_loss"] < 1.5 * mlp["reward_loss"], (new, mlp)
+    assert new["reward_gate_entropy"] > 0.9 * math.log(4)  # the reward gate stays spread over the experts
+    assert old["latent_var"] < 0.5 * mlp["latent_var"] and old["reward_loss"] > 1.5 * mlp["reward_loss"], (old, mlp)
+
+
+def perturbed(agent):
+    with torch.no_grad():
+        for p in agent.model.parameters():
+            p.add_(0.2 * torch.randn_like(p))
+    return agent
+
+
+def policy_grads(agent, zs):
+    torch.manual_seed(3)
+    loss, _ = agent.policy_loss(zs, None)
+    return torch.cat([g.flatten() for g in torch.autograd.grad(loss, list(agent.model.pi.parameters()))])
+
+
+@pytest.mark.parametrize("policy_update", tdmpc.POLICY_UPDATES)
+def test_policy_gradient_crosses_the_dynamics_only_when_imagined(policy_update):
+    """Algorithm 1: the policy's gradient depends on the dynamics' weights (it is backpropagated through the rollout);
+    TD-MPC2's does not (pi is evaluated on given latents). Changing the dynamics tells the two apart."""
+    torch.manual_seed(0)
+    agent = perturbed(tiny_agent(policy_update=policy_update))
+    zs = prism.SimNorm(8)(torch.randn(4, 8, 16))
+    before = policy_grads(agent, zs)
+    with torch.no_grad():
+        for p in agent.model.dynamics.parameters():
+            p.add_(0.5 * torch.randn_like(p))
+    changed = not torch.allclose(before, policy_grads(agent, zs))
+    assert changed == (policy_update != "tdmpc2")
+
+
+@pytest.mark.parametrize("policy_update", ["imagined", "imagined-return"])
+def test_imagined_policy_step_moves_only_the_policy(policy_update):
+    torch.manual_seed(0)
+    agent = perturbed(tiny_agent(policy_update=policy_update))
+    zs = prism.SimNorm(8)(torch.randn(4, 8, 16))
+    before = {n: p.clone() for n, p in agent.model.named_parameters()}
+    agent.update_pi(zs, None)
+    for name, p in agent.model.named_parameters():
+        assert torch.equal(p, before[name]) != name.startswith("pi."), name
+        assert p.grad is None, name
+
+
+def test_imagined_loss_matches_a_hand_rollout():
+    """-(1/H) sum_j mean_B [Q(z_j, a_j) / scale + 1e-4 entropy_j], a_j ~ pi(z_j), z_j+1 = M(z_j, a_j), scale updated
+    with Q at j = 0 first; and the PWM-style return sum_j gamma^j r_j + gamma^H Q(z_H, pi(z_H))."""
+    torch.manual_seed(0)
+    agent = perturbed(tiny_agent(policy_update="imagined"))
+    m, z0 = agent.model, prism.SimNorm(8)(torch.randn(4, 8, 16))[0]
+    torch.manual_seed(5)
+    q, entropy, ret = [], [], 0.0
+    z = z0
+    for j in range(3):
+        a, _, e = m.policy(z)
+        q.append(m.q(z, a, kind="avg", detach=True)), entropy.append(e)
+        ret = ret + 0.99**j * tdmpc.two_hot_inv(m.reward_logits(z, a), -10, 10, 101)
+        z = m.next(z, a)
+    ret = ret + 0.99**3 * m.q(z, m.policy(z)[0], kind="avg", detach=True)
+    lo, hi = torch.quantile(q[0].detach().flatten(), torch.tensor([0.05, 0.95]))
+    scale = 1 + 0.01 * ((hi - lo).clamp(min=1) - 1)
+    want = -torch.stack([qj / scale + 1e-4 * ej for qj, ej in zip(q, entropy)]).mean()
+    torch.manual_seed(5)
+    loss, _ = agent.policy_loss(z0.unsqueeze(0), None)
+    torch.testing.assert_close(loss, want)
+    torch.manual_seed(5)
+    torch.testing.assert_close(agent.imagine(z0, None)[2], ret)
+
+
+def test_no_mpc_acts_from_the_policy_prior():
+    torch.manual_seed(0)
+    agent = perturbed(tiny_agent(mpc=False))
+    obs = np.ones(5, np.float32)
+    with torch.no_grad():
+        mean = agent.model.policy(agent.model.encode(torch.as_tensor(obs)[None]))[1][0].numpy()
+    np.testing.assert_allclose(agent.act(obs, t0=True, eval_mode=True), mean, rtol=1e-6)
+    assert not np.allclose(agent.act(obs, t0=True), mean)  # training: a sample of the prior
+    assert not agent.prev_mean.any()  # MPPI never ran
+
+
 def test_planner_prefers_rewarded_actions():
     """With a world model whose reward is +a[0], MPPI must pick a[0] near +1."""
     torch.manual_seed(0)
@@ -339,7 +521,10 @@ def test_checkpoint_round_trip(tmp_path):
         (["--horizon", "0"], "--horizon must be positive"),
         (["--gs-eps", "0"], "--gs-eps must be positive"),
         (["--dynamics", "transformer"], "--dynamics"),
-        (["--residual", "exp"], "--residual 'exp' is not one of log, linear, none"),
+        (["--residual", "exp"], "--residual 'exp' is not one of none, log, linear"),
+        (["--mixture", "sqrt"], "--mixture 'sqrt' is not one of layernorm, unit"),
+        (["--preset", "tiny"], "--preset 'tiny' is not one of small"),
+        (["--policy-update", "pwm"], "--policy-update 'pwm' is not one of tdmpc2, imagined, imagined-return"),
         (["--resume", "/nonexistent/run"], "no config.json and checkpoint.pt"),
         (["--run-dir", "/proc/forbidden"], "cannot write to run directory"),
         (["--episode-length", "3", "--horizon", "3"], "--episode-length 3 must be between --horizon + 1 (4) and 500"),
@@ -370,7 +555,7 @@ def tiny_run(tmp_path_factory):
     return run_dir
 
 
-def test_train_outputs(tiny_run):
+def test_train_outputs(tiny_run, tmp_path):
     config = json.loads((tiny_run / "config.json").read_text())
     assert config["task"] == "cartpole-swingup" and config["agent"]["num_experts"] == 4
     evals = (tiny_run / "eval.csv").read_text().splitlines()
@@ -382,6 +567,18 @@ def test_train_outputs(tiny_run):
     assert last["step"] == "1200" and float(last["gate_entropy"]) > 0 and 0 < float(last["tau"]) <= 1
     state = torch.load(tiny_run / "checkpoint.pt", weights_only=True)
     assert state["step"] == 600 and state["buffer"]["counts"][2] == 600 and state["agent"]["num_updates"] == 600
+    for name in ("latent_var", "latent_rank", "identity_ratio", "reward_gate_entropy", "reward_expert_load_max"):
+        assert float(last[name]) > 0, name
+    # model.pt: weights only (no optimiser, no buffer), and the agent eval.py builds from it is the checkpoint's
+    weights = torch.load(tiny_run / "model.pt", weights_only=True)
+    assert set(weights["agent"]) == {"model", "scale", "num_updates"} and "buffer" not in weights
+    assert (tiny_run / "model.pt").stat().st_size < (tiny_run / "checkpoint.pt").stat().st_size / 2
+    tdmpc.export_weights(tiny_run / "checkpoint.pt", tmp_path / "exported.pt")  # the same file, from the checkpoint
+    exported = torch.load(tmp_path / "exported.pt", weights_only=True)
+    assert exported["step"] == weights["step"] and set(exported["agent"]) == set(weights["agent"])
+    from_weights, from_checkpoint = ev.load_agent(tiny_run / "model.pt")[0], ev.load_agent(tiny_run / "checkpoint.pt")[0]
+    for (name, a), b in zip(from_weights.model.state_dict().items(), from_checkpoint.model.state_dict().values()):
+        assert torch.equal(a, b), name
 
 
 def test_resume_refuses_another_config(tiny_run, capsys):
@@ -403,14 +600,23 @@ def test_resume_continues_the_run(tiny_run, tmp_path):
 
 
 def test_resume_of_a_run_from_an_older_version(tiny_run, tmp_path):
-    """Settings added since a run was saved (here --residual and --episode-length) take their defaults on resume."""
+    """Settings added since a run was saved take their defaults on resume (--episode-length), or the value the run trained
+    with where the default changed since (--residual log and --mixture unit: tdmpc.LEGACY_DEFAULTS)."""
     config = json.loads((tiny_run / "config.json").read_text())
-    del config["agent"]["residual"], config["episode_length"]
+    del config["agent"]["residual"], config["agent"]["mixture"], config["episode_length"]
     (tmp_path / "config.json").write_text(json.dumps(config))
     (tmp_path / "checkpoint.pt").write_bytes(b"")  # resolve_resume only checks that it is there
     args = train.resolve_resume(train.Args(resume=str(tmp_path)))
-    assert args.agent.residual == "log" and args.episode_length == 500
+    assert args.agent.residual == "log" and args.agent.mixture == "unit" and args.episode_length == 500
+    assert tdmpc.agent_config(config["agent"]) == args.agent  # what eval.py builds for the same run
     assert args.agent.mlp_dim == config["agent"]["mlp_dim"] and args.steps == config["steps"]
+
+
+def test_small_preset():
+    args = train.apply_preset(train.Args(preset="small", agent=tdmpc.AgentConfig(num_samples=128)))
+    assert args.agent.mlp_dim == 128 and args.agent.latent_dim == 64 and args.agent.batch_size == 64
+    assert args.agent.num_samples == 128  # given on the command line: kept
+    assert train.apply_preset(train.Args()) == train.Args()
 
 
 def test_csv_log_upgrades_an_older_header(tmp_path):
@@ -491,6 +697,15 @@ def test_curves_plot(tiny_run, tmp_path):
     assert (tmp_path / "c.png").stat().st_size > 5000
 
 
+def test_published_curves_ship_with_the_repository():
+    """eval.py curves overlays published/ of this checkout (a fresh clone plots them), e.g. TD-MPC2 walker-run at 100k."""
+    assert ev.PUBLISHED == ROOT / "published"
+    for algo in ("tdmpc2", "tdmpc", "sac", "dreamerv3"):
+        for task in ("walker-run", "walker-walk", "cartpole-swingup"):
+            assert len(ev.read_curve(ev.PUBLISHED / algo / f"{task}.csv")) >= 10, (algo, task)
+    assert np.mean(ev.read_curve(ev.PUBLISHED / "tdmpc2" / "walker-run.csv")[100_000]) == pytest.approx(723, abs=1)
+
+
 # -------------------------------------------------------------------- robustness: crashes, signals, faults, disk
 ROBUST = ["--task", "cartpole-swingup", "--seed-steps", 400, "--eval-freq", 100_000, "--checkpoint-freq", 200, *TINY]
 
@@ -562,6 +777,46 @@ def test_interrupt_saves_a_checkpoint(tmp_path, sig):
     assert 300 < state["step"] < 400 and state["buffer"]["counts"][2] == state["step"]  # the partial episode was kept
     run("train.py", "--resume", run_dir)
     assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["step"] == 500
+
+
+def test_a_second_train_py_on_a_run_directory_is_refused(tmp_path, capsys):
+    """One writer per run directory: a flock that the kernel drops when its holder dies, kill -9 included."""
+    run_dir = tmp_path / "r"
+    run_dir.mkdir()
+    holder = subprocess.Popen(
+        [sys.executable, "-c", f"import time, pathlib, train; f = train.lock_run_dir(pathlib.Path({str(run_dir)!r})); "
+         "print('locked', flush=True); time.sleep(120)"],
+        stdout=subprocess.PIPE, text=True, env=ENV, cwd=ROOT,
+    )  # fmt: skip
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        code, err = in_process(train, *TINY_RUN, "--run-dir", run_dir, capsys=capsys)
+        assert code == 2 and "in use by a running train.py (pid" in err and len(err.strip().splitlines()) == 1, err
+    finally:
+        holder.kill()  # SIGKILL: no clean-up runs in the holder
+        holder.wait()
+    train.lock_run_dir(run_dir).close()  # free again
+
+
+def test_interrupt_during_the_pretraining_burst(tmp_path):
+    """Ctrl-C inside the burst of seed-step updates stops within an update; the resumed run does the rest of the burst,
+    so it ends with exactly one update per agent step, as an uninterrupted run."""
+    run_dir = tmp_path / "r"
+    args = [*ROBUST, "--seed-steps", 2000, "--batch-size", 64, "--steps", 2400, "--run-dir", run_dir]
+    proc = subprocess.Popen([sys.executable, str(ROOT / "train.py"), *map(str, args)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)  # fmt: skip
+    for line in proc.stdout:
+        if "(agent 900)" in line:  # the last seed episode (agent steps 900-1000) is a fraction of a second away
+            time.sleep(0.5)
+            proc.send_signal(signal.SIGINT)
+            break
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    assert state["step"] == 1000 and 0 < state["agent"]["num_updates"] < 1000, state["agent"]["num_updates"]
+    run("train.py", "--resume", run_dir)
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    assert state["step"] == 1200 and state["agent"]["num_updates"] == 1200
 
 
 def test_disk_full_on_save(tmp_path):
@@ -778,6 +1033,33 @@ def checkpoints(tmp_path_factory):
         config = dataclasses.asdict(train.Args(task="walker-walk", steps=1000, episode_length=100, agent=cfg))
         tdmpc.save_checkpoint({"config": config, "agent": agent.state_dict()}, paths[dynamics])
     return paths
+
+
+def test_dynamics_jacobians_match_autograd():
+    torch.manual_seed(0)
+    agent = perturbed(tiny_agent())
+    z = prism.SimNorm(8)(torch.randn(3, 16))
+    jac = ev.dynamics_jacobians(agent, z, horizon=2, task=None)  # (2, 3, 16, 16)
+    a = agent.model.policy(z)[1].detach()
+    want = torch.autograd.functional.jacobian(lambda z1: agent.model.next(z1[None], a[1:2])[0], z[1])
+    torch.testing.assert_close(jac[0, 1], want)
+    z_next = agent.model.next(z, a).detach()
+    a_next = agent.model.policy(z_next)[1].detach()
+    want = torch.autograd.functional.jacobian(lambda z1: agent.model.next(z1[None], a_next[2:3])[0], z_next[2])
+    torch.testing.assert_close(jac[1, 2], want)
+
+
+def test_gradients_analysis(checkpoints, tmp_path, capsys):
+    args = ["--horizon", 3, "--starts", 8, "--minibatches", 3, "--batch-size", 4, "--out", tmp_path]
+    code, err = in_process(ev, "gradients", "--checkpoints", checkpoints["prism"], checkpoints["mlp"], *args, capsys=capsys)
+    assert code == 0, err
+    summary = list(csv.DictReader(open(tmp_path / "gradients_summary.csv")))
+    assert [r["model"].split()[0] for r in summary] == ["prism", "mlp"]
+    for row in summary:
+        assert float(row["log10_condition"]) >= 0 and float(row["product_sigma_max"]) > 0
+        assert float(row["grad_norm"]) > 0 and float(row["grad_relative_variance"]) >= 0
+    assert len(list(csv.DictReader(open(tmp_path / "gradients.csv")))) == 2 * 3
+    assert (tmp_path / "gradients.png").stat().st_size > 5000
 
 
 def test_fidelity(checkpoints, tmp_path):

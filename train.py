@@ -20,6 +20,7 @@ import concurrent.futures
 import csv
 import dataclasses
 import errno
+import fcntl
 import itertools
 import json
 import os
@@ -97,7 +98,37 @@ class Args:
     """skip an update whose loss, gradient or gate weights are NaN/inf (and count it) instead of stopping the run"""
     buffer_size: int | None = None
     """replay capacity in environment steps (default: --steps, so nothing is overwritten)"""
+    preset: str | None = None
+    """small: the CPU settings of the committed results (width 128, latent 64, MPPI 64 samples x 2 iterations, 16 elites,
+    8 policy trajectories, batch 64: walker-run learns in about 1 h per 100k env steps on one core); agent flags given
+    with other values than their defaults win"""
     agent: Annotated[tdmpc.AgentConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=tdmpc.AgentConfig)
+
+
+PRESETS = {
+    "small": dict(
+        model_size=1,
+        mlp_dim=128,
+        enc_dim=128,
+        latent_dim=64,
+        num_samples=64,
+        iterations=2,
+        num_elites=16,
+        num_pi_trajs=8,
+        batch_size=64,
+    )
+}
+
+
+def apply_preset(args: "Args") -> "Args":
+    """Set the preset's agent settings wherever the command line left the default."""
+    if args.preset is None:
+        return args
+    if args.preset not in PRESETS:
+        raise UsageError(f"--preset {args.preset!r} is not one of {', '.join(PRESETS)}")
+    default = tdmpc.AgentConfig()
+    changes = {k: v for k, v in PRESETS[args.preset].items() if getattr(args.agent, k) == getattr(default, k)}
+    return dataclasses.replace(args, agent=dataclasses.replace(args.agent, **changes))
 
 
 class UsageError(Exception):
@@ -158,6 +189,10 @@ def check_args(args: Args) -> None:
         raise UsageError(f"--dynamics {a.dynamics!r} is not one of prism, moe, mlp")
     if a.residual not in prism.RESIDUALS:
         raise UsageError(f"--residual {a.residual!r} is not one of {', '.join(prism.RESIDUALS)}")
+    if a.policy_update not in tdmpc.POLICY_UPDATES:
+        raise UsageError(f"--policy-update {a.policy_update!r} is not one of {', '.join(tdmpc.POLICY_UPDATES)}")
+    if a.mixture not in prism.MIXTURES:
+        raise UsageError(f"--mixture {a.mixture!r} is not one of {', '.join(prism.MIXTURES)}")
     if a.model_size not in tdmpc.MODEL_SIZES:
         raise UsageError(f"--model-size {a.model_size} is not one of {', '.join(map(str, tdmpc.MODEL_SIZES))}")
     mlp_dim = a.mlp_dim or tdmpc.MODEL_SIZES[a.model_size][1]
@@ -208,6 +243,30 @@ def check_args(args: Args) -> None:
         )
 
 
+def block_suffix(cfg: tdmpc.AgentConfig) -> str:
+    """Run-name suffix for a prism/moe block other than the default: '-log-residual', '-unit-mixture', ..."""
+    if cfg.dynamics == "mlp":
+        return ""
+    return (f"-{cfg.residual}-residual" if cfg.residual != "none" else "") + (
+        f"-{cfg.mixture}-mixture" if cfg.mixture != "layernorm" else ""
+    )
+
+
+def lock_run_dir(run_dir: Path):
+    """An exclusive flock on run_dir/.lock, so that two train.py processes never write one run; the kernel releases it
+    when the process exits, kill -9 included. Returns the open file, which must stay referenced."""
+    f = open(run_dir / ".lock", "a+")
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        owner = f.read().strip() or "another process"
+        f.close()
+        raise UsageError(f"{run_dir} is in use by a running train.py ({owner}): wait for it to end or stop it") from None
+    f.seek(0), f.truncate(), f.write(f"pid {os.getpid()} on {socket.gethostname()}"), f.flush()
+    return f
+
+
 def resolve_resume(args: Args) -> Args:
     """Effective config of a resumed run: its config.json, with flags given on this command line that are not structural."""
     run_dir = Path(args.resume)
@@ -219,7 +278,7 @@ def resolve_resume(args: Args) -> Args:
     default, given = dataclasses.asdict(Args()), dataclasses.asdict(args)
     flat = lambda d: {**{k: v for k, v in d.items() if k != "agent"}, **d["agent"]}  # noqa: E731
     default, given = flat(default), flat(given)
-    merged = {**default, **flat(saved)}  # a setting newer than the saved run takes its default
+    merged = {**default, **tdmpc.LEGACY_DEFAULTS, **flat(saved)}  # a setting newer than the saved run: see LEGACY_DEFAULTS
     if given["tasks"] is not None and merged.get("tasks") is None:
         raise UsageError(f"--resume {run_dir} holds a single-task run ({merged['task']}), not a multi-task one: drop --tasks")
     if given["task"] is not None and merged.get("tasks") is not None:
@@ -289,9 +348,14 @@ TRAIN_FIELDS = [
     "grad_norm",
     "q_scale",
     "tau",
+    "latent_var",
+    "latent_rank",
+    "identity_ratio",
     "gate_entropy",
     "ortho_error",
     "expert_load_max",
+    "reward_gate_entropy",
+    "reward_expert_load_max",
 ]
 
 
@@ -301,6 +365,7 @@ def main(args: Args) -> None:
         args = resolve_resume(args)
     if args.tasks is None and args.task is None:
         args = dataclasses.replace(args, task="walker-run")  # the default task
+    args = apply_preset(args)
     check_args(args)
     if args.tasks and args.agent.task_dim is None:  # DESIGN.md: 96, and 64 for mt30 at model sizes 5-48 (TD-MPC2)
         mt30 = sorted(args.tasks) == sorted(envs.MT30) and args.agent.model_size >= 5
@@ -308,7 +373,7 @@ def main(args: Args) -> None:
     cfg, multitask = args.agent, args.tasks is not None
     task_names = args.tasks or [args.task]
     family_name = cfg.dynamics + (f"-k{cfg.num_experts}" if cfg.dynamics != "mlp" else "")
-    family_name += f"-{cfg.residual}-residual" if cfg.dynamics != "mlp" and cfg.residual != "log" else ""
+    family_name += block_suffix(cfg)
     run_name = f"{set_name(task_names) if multitask else args.task}__{family_name}__s{args.seed}"
     run_dir = Path(args.run_dir or f"runs/{run_name}")
     if not args.resume and (run_dir / "checkpoint.pt").exists():
@@ -319,6 +384,7 @@ def main(args: Args) -> None:
         (run_dir / ".write_test").unlink()
     except OSError as e:
         raise UsageError(f"cannot write to run directory {run_dir} ({e.strerror}): choose another --run-dir") from None
+    lock = lock_run_dir(run_dir)  # held until this process ends, however it ends  # noqa: F841
 
     # seeding, device
     np_rng = np.random.default_rng(args.seed)
@@ -355,7 +421,8 @@ def main(args: Args) -> None:
     counts = {"encoder": m.encoder, "dynamics": m.dynamics, "reward": m.reward, "policy": m.pi, "Q ensemble": m.qs}
     family = cfg.dynamics + (
         f" K={cfg.num_experts}, h={cfg.expert_dim or (cfg.mlp_dim or tdmpc.MODEL_SIZES[cfg.model_size][1]) // 2}"
-        + (f", {cfg.residual} residual" if cfg.residual != "log" else "")
+        + (f", {cfg.residual} residual" if cfg.residual != "none" else "")
+        + (f", {cfg.mixture} mixture" if cfg.mixture != "layernorm" else "")
         if cfg.dynamics != "mlp"
         else ""
     )
@@ -371,12 +438,13 @@ def main(args: Args) -> None:
         f"({buffer.nbytes / capacity:.0f} MB per 1M transitions = 2M env steps); {seed_steps * ACTION_REPEAT} seed env steps"
     )
 
-    step, episode = 0, 0
+    step, episode, skipped = 0, 0, 0
     if args.resume:
         ckpt = tdmpc.load_checkpoint(run_dir / "checkpoint.pt", config=dataclasses.asdict(args))
         agent.load_state_dict(ckpt["agent"])
         buffer.load_state_dict(ckpt["buffer"])
         step, episode = ckpt["step"], ckpt["episode"]  # the episode counter is also the round-robin position
+        skipped = ckpt.get("skipped_updates", 0)
         np_rng.bit_generator.state = ckpt["rng"]["numpy"]
         torch.set_rng_state(ckpt["rng"]["torch"])
         for key, task_envs in (("env", train_envs), ("eval_env", eval_envs)):
@@ -408,6 +476,7 @@ def main(args: Args) -> None:
             "buffer": buffer.state_dict(),
             "step": step,
             "episode": episode,
+            "skipped_updates": skipped,
             "rng": {
                 "numpy": np_rng.bit_generator.state,
                 "torch": torch.get_rng_state(),
@@ -424,7 +493,8 @@ def main(args: Args) -> None:
             video = None
             if args.save_video and not final:
                 video = run_dir / "videos" / (f"step{env_step}_{name}.mp4" if multitask else f"step{env_step}.mp4")
-            returns = evaluate(agent, env, args.eval_episodes, task=i if multitask else None, video_path=video)
+            log = lambda line: print(line, flush=True)  # noqa: E731
+            returns = evaluate(agent, env, args.eval_episodes, task=i if multitask else None, video_path=video, log=log)
             means.append(float(np.mean(returns)))
             eval_log.write({"step": env_step, "reward": f"{means[-1]:.2f}", "seed": args.seed, "task": name})
         returns_text = {t: f"{r:.2f}" for t, r in zip(task_names, means)}
@@ -451,7 +521,6 @@ def main(args: Args) -> None:
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)
-    skipped = 0
     sums, num_logged, last_log_step, last_time = {}, 0, step, time.time()
     start_time, start_step = time.time(), step
     try:
@@ -476,8 +545,11 @@ def main(args: Args) -> None:
                 if done:  # store the episode before this step's updates (pretraining then sees every seed episode)
                     buffer.add(np.stack(ep_obs), np.stack(ep_action), np.array(ep_reward, np.float32), task=i)
                 if step >= seed_steps and buffer.num_starts > 0:
-                    # pretrain with as many updates as seed steps collected, then one update per agent step
-                    for _ in range(step if agent.num_updates == 0 else 1):
+                    # the updates owed: all seed steps at once (pretraining), then one per agent step. Ctrl-C stops the
+                    # pretraining burst within an update; the resumed run then owes (and does) the rest of it
+                    for _ in range(step - agent.num_updates - skipped):
+                        if stop["requested"]:
+                            break
                         batch = buffer.sample(cfg.batch_size, agent.device)  # obs, action, reward, task
                         try:
                             metrics = agent.update(*(batch if multitask else batch[:3]))
@@ -541,6 +613,8 @@ def main(args: Args) -> None:
             stop["saved"] = True
             raise KeyboardInterrupt
         run_evaluation(final=True)
+        weights = {"config": dataclasses.asdict(args), "agent": agent.weights(), "step": step}
+        tdmpc.save_checkpoint(weights, run_dir / "model.pt")  # weights only: what eval.py's analyses load
     except KeyboardInterrupt:
         if stop["in_eval"] and not stop["requested"]:  # abandoned evaluation: the agent is as at the last episode end
             save()
