@@ -407,3 +407,28 @@ def make_env(
         env = suite.load(domain, name, task_kwargs={"random": seed})
     _shift_physics(env.physics, friction_scale, mass_scale, solref, solimp)
     return DMCEnv(task, env, domain, action_repeat, episode_length)
+
+
+class PaddedEnv:
+    """One task of a multi-task agent: observations zero-padded to the agent's size, actions cut to the task's (TD-MPC2)."""
+
+    def __init__(self, env: DMCEnv, obs_dim: int, action_dim: int):
+        self.env, self.obs_dim, self.action_dim = env, obs_dim, action_dim
+
+    def __getattr__(self, name):  # contacts, push, render, episode_length, ... of the task's own env
+        return getattr(self.env, name)
+
+    def reset(self):
+        return pad(self.env.reset(), self.obs_dim)
+
+    def step(self, action):
+        obs, reward, done, info = self.env.step(action[: self.env.action_dim])
+        return pad(obs, self.obs_dim), reward, done, info
+
+
+def make_envs(tasks: list[str], seed: int, episode_length: int | None = None, **physics) -> list:
+    """One env per task; with several, padded to the largest observation and action sizes (PaddedEnv, TD-MPC2's)."""
+    made = [make_env(task, seed, episode_length=episode_length, **physics) for task in tasks]
+    if len(made) == 1:
+        return made
+    return [PaddedEnv(e, max(e.obs_dim for e in made), max(e.action_dim for e in made)) for e in made]

@@ -7,8 +7,10 @@
     python eval.py tsne --checkpoints runs/mt30__prism-k4__s1/checkpoint.pt          # Fig. 3: gate weights by task
     python eval.py transfer --checkpoints runs/a/checkpoint.pt runs/b/checkpoint.pt  # Table I stand-in: shifted physics
     python eval.py speed --sizes 5 --dynamics mlp prism --num-experts 2 4 6          # Table II: latency, throughput, memory
+    python eval.py gradients --checkpoints runs/a/model.pt runs/b/model.pt          # §III-D: rollout Jacobians, policy grads
+    python eval.py probe --updates 1000                                            # world-model blocks on fixed offline data
 
-The analyses take several checkpoints (prism, moe and mlp runs compared in one figure) and write a PNG and the numbers
+The analyses take several checkpoints or model.pt files (prism, moe and mlp runs compared in one figure) and write a PNG and the numbers
 behind it (CSV or JSON) into --out (default: analysis/ next to the first checkpoint). `evaluate()` is the one evaluation
 loop; train.py calls it too, so training and offline numbers cannot drift apart.
 """
@@ -85,39 +87,14 @@ def write_video(frames: list[np.ndarray], path: Path, fps: int = 30) -> None:
     imageio.mimsave(path, frames, fps=fps, macro_block_size=1)
 
 
-class PaddedEnv:
-    """One task of a multi-task agent: observations zero-padded to the agent's size, actions cut to the task's (TD-MPC2)."""
-
-    def __init__(self, env: envs.DMCEnv, obs_dim: int, action_dim: int):
-        self.env, self.obs_dim, self.action_dim = env, obs_dim, action_dim
-
-    def __getattr__(self, name):  # contacts, push, render, episode_length, ... of the task's own env
-        return getattr(self.env, name)
-
-    def reset(self):
-        return envs.pad(self.env.reset(), self.obs_dim)
-
-    def step(self, action):
-        obs, reward, done, info = self.env.step(action[: self.env.action_dim])
-        return envs.pad(obs, self.obs_dim), reward, done, info
-
-
 def config_tasks(config: dict) -> list[str]:
     return config.get("tasks") or [config["task"]]
-
-
-def make_envs(tasks: list[str], seed: int, episode_length: int | None = None, **physics) -> list:
-    """One env per task; with several, padded to the largest observation and action sizes (PaddedEnv, TD-MPC2's)."""
-    made = [envs.make_env(task, seed, episode_length=episode_length, **physics) for task in tasks]
-    if len(made) == 1:
-        return made
-    return [PaddedEnv(e, max(e.obs_dim for e in made), max(e.action_dim for e in made)) for e in made]
 
 
 def make_eval_envs(config: dict, seed: int = 0, **physics) -> list:
     """Every task of a checkpoint's config with an evaluation seed (config seed + 20000 + seed: held out from training's
     seed and seed + 10000), optionally with shifted physics."""
-    return make_envs(config_tasks(config), config["seed"] + 20_000 + seed, config.get("episode_length"), **physics)
+    return envs.make_envs(config_tasks(config), config["seed"] + 20_000 + seed, config.get("episode_length"), **physics)
 
 
 def load_agent(checkpoint: Path, device: str = "cpu", seed: int = 0) -> tuple[tdmpc.TDMPC2, dict, list]:

@@ -1618,7 +1618,7 @@ def test_multitask_agent_on_mt30():
     import train
 
     torch.manual_seed(0)
-    task_envs = train.make_envs(envs.MT30, seed=0)
+    task_envs = envs.make_envs(envs.MT30, seed=0)
     obs_dim, action_dim = task_envs[0].obs_dim, task_envs[0].action_dim
     own = [e.env.action_dim for e in task_envs]
     assert len(task_envs) == 30 and (obs_dim, action_dim) == (24, 6)

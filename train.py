@@ -6,8 +6,12 @@
     python train.py --resume runs/walker-run__prism-k4__s1
     python train.py sweep --num-experts 2 4 --horizon 3 5 --dynamics prism mlp --seed 1 2 -- --steps 100000 --model-size 1
 
-Writes runs/{run_name}/: config.json, eval.csv (step,reward,seed; env steps), train.csv, checkpoint.pt.
+Writes runs/{run_name}/: config.json, eval.csv (step,reward,seed; env steps), train.csv, checkpoint.pt, model.pt at the end.
 Every step flag counts environment steps (agent steps x action repeat), the unit of TD-MPC2's curves.
+
+Reading order: Args; prepare() (effective config, run directory); build() (seeding, device, envs, agent, buffer);
+save_checkpoint() / restore(); Logs (CSV files, W&B); evaluate_tasks(); Stop (Ctrl-C, SIGTERM); learn() (the updates
+owed at an agent step); main(), one loop over episodes and agent steps with plain counters. The sweep launcher follows.
 
 Multi-task (--tasks, TD-MPC2's recipe trained online): one agent and one replay buffer; episode e collects task
 e % num_tasks (round-robin); batches are uniform over all stored slices, so tasks mix in proportion to their episodes
@@ -41,7 +45,7 @@ import tyro
 import envs
 import prism
 import tdmpc
-from eval import evaluate, make_envs, print_table, pyplot, read_curve, save_figure, write_csv
+from eval import evaluate, print_table, pyplot, read_curve, save_figure, write_csv
 
 TRAIN_PY = Path(__file__).resolve()
 EVAL_PY = TRAIN_PY.with_name("eval.py")
@@ -359,7 +363,8 @@ TRAIN_FIELDS = [
 ]
 
 
-def main(args: Args) -> None:
+def prepare(args: Args) -> tuple[Args, Path, str]:
+    """The effective config (resume, default task, preset, task embedding size), checked; the run name and directory."""
     args = dataclasses.replace(args, tasks=expand_tasks(args.tasks))
     if args.resume:
         args = resolve_resume(args)
@@ -370,11 +375,9 @@ def main(args: Args) -> None:
     if args.tasks and args.agent.task_dim is None:  # DESIGN.md: 96, and 64 for mt30 at model sizes 5-48 (TD-MPC2)
         mt30 = sorted(args.tasks) == sorted(envs.MT30) and args.agent.model_size >= 5
         args = dataclasses.replace(args, agent=dataclasses.replace(args.agent, task_dim=64 if mt30 else 96))
-    cfg, multitask = args.agent, args.tasks is not None
-    task_names = args.tasks or [args.task]
-    family_name = cfg.dynamics + (f"-k{cfg.num_experts}" if cfg.dynamics != "mlp" else "")
-    family_name += block_suffix(cfg)
-    run_name = f"{set_name(task_names) if multitask else args.task}__{family_name}__s{args.seed}"
+    cfg = args.agent
+    family_name = cfg.dynamics + (f"-k{cfg.num_experts}" if cfg.dynamics != "mlp" else "") + block_suffix(cfg)
+    run_name = f"{set_name(args.tasks) if args.tasks else args.task}__{family_name}__s{args.seed}"
     run_dir = Path(args.run_dir or f"runs/{run_name}")
     if not args.resume and (run_dir / "checkpoint.pt").exists():
         raise UsageError(f"{run_dir} already holds a run: pass --resume {run_dir} to continue it, or choose another --run-dir")
@@ -384,9 +387,34 @@ def main(args: Args) -> None:
         (run_dir / ".write_test").unlink()
     except OSError as e:
         raise UsageError(f"cannot write to run directory {run_dir} ({e.strerror}): choose another --run-dir") from None
-    lock = lock_run_dir(run_dir)  # held until this process ends, however it ends  # noqa: F841
+    return args, run_dir, run_name
 
-    # seeding, device
+
+@dataclass
+class Run:
+    """What a training run is made of, set up once by build(); the loop's counters live in main()."""
+
+    args: Args
+    run_dir: Path
+    task_names: list[str]
+    train_envs: list
+    eval_envs: list
+    agent: tdmpc.TDMPC2
+    buffer: tdmpc.ReplayBuffer
+    np_rng: np.random.Generator
+    task_action_dims: list[int]  # each task's own action size (multi-task: the rest is padding)
+    episode_length: int  # agent steps, the longest task's
+    seed_steps: int  # agent steps of random actions
+    total_steps: int  # agent steps
+
+    @property
+    def multitask(self) -> bool:
+        return self.args.tasks is not None
+
+
+def build(args: Args, run_dir: Path) -> Run:
+    """Seeding, device, environments (multi-task: padded to the largest observation and action), agent, replay buffer;
+    prints what was built."""
     np_rng = np.random.default_rng(args.seed)
     torch.manual_seed(args.seed)
     if args.threads:
@@ -394,21 +422,17 @@ def main(args: Args) -> None:
     device = args.device if args.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise UsageError(f"--device {device} asked for CUDA, which this torch build or machine lacks: use --device cpu")
-
-    # environments (multi-task: padded to the largest observation and action), agent, replay buffer
-    train_envs, eval_envs = (
-        make_envs(task_names, args.seed, args.episode_length),
-        make_envs(task_names, args.seed + 10_000, args.episode_length),
-    )
+    cfg, task_names = args.agent, args.tasks or [args.task]
+    train_envs = envs.make_envs(task_names, args.seed, args.episode_length)
+    eval_envs = envs.make_envs(task_names, args.seed + 10_000, args.episode_length)
     obs_dim, action_dim = train_envs[0].obs_dim, train_envs[0].action_dim
-    task_action_dims = [getattr(e, "env", e).action_dim for e in train_envs]  # each task's own action size
+    task_action_dims = [getattr(e, "env", e).action_dim for e in train_envs]
     action_masks = [[1.0] * d + [0.0] * (action_dim - d) for d in task_action_dims]  # (num_tasks, action_dim)
     episode_length = max(e.episode_length for e in train_envs)
     seed_steps = (args.seed_steps // ACTION_REPEAT) if args.seed_steps is not None else max(1000, 5 * episode_length)
-    if args.seed_steps is None and multitask:  # whole rounds of the task cycle: the same number of random episodes each
+    if args.seed_steps is None and args.tasks:  # whole rounds of the task cycle: the same number of random episodes each
         cycle = episode_length * len(task_names)
         seed_steps = -(-seed_steps // cycle) * cycle
-    total_steps = args.steps // ACTION_REPEAT
     capacity = (args.buffer_size or args.steps) // ACTION_REPEAT + episode_length
     lengths = tuple(e.episode_length for e in train_envs)  # per-task discounts
     agent = tdmpc.TDMPC2(cfg, obs_dim, action_dim, len(task_names), action_masks, lengths, device=device)
@@ -419,124 +443,200 @@ def main(args: Args) -> None:
 
     m = agent.model
     counts = {"encoder": m.encoder, "dynamics": m.dynamics, "reward": m.reward, "policy": m.pi, "Q ensemble": m.qs}
-    family = cfg.dynamics + (
-        f" K={cfg.num_experts}, h={cfg.expert_dim or (cfg.mlp_dim or tdmpc.MODEL_SIZES[cfg.model_size][1]) // 2}"
-        + (f", {cfg.residual} residual" if cfg.residual != "none" else "")
-        + (f", {cfg.mixture} mixture" if cfg.mixture != "layernorm" else "")
-        if cfg.dynamics != "mlp"
-        else ""
-    )
-    tasks_text = f"{describe(task_names)}, obs {obs_dim}, action {action_dim}, task dim {cfg.task_dim}" if multitask else ""
+    family = cfg.dynamics
+    if cfg.dynamics != "mlp":
+        family += f" K={cfg.num_experts}, h={cfg.expert_dim or (cfg.mlp_dim or tdmpc.MODEL_SIZES[cfg.model_size][1]) // 2}"
+        family += (f", {cfg.residual} residual" if cfg.residual != "none" else "") + (
+            f", {cfg.mixture} mixture" if cfg.mixture != "layernorm" else ""
+        )
+    tasks_text = f"{describe(task_names)}, obs {obs_dim}, action {action_dim}, task dim {cfg.task_dim}" if args.tasks else ""
     print(f"{tasks_text or args.task} | {family} | size {cfg.model_size} | device {device} | run dir {run_dir}")
-    print(
-        "parameters: "
-        + ", ".join(f"{k} {prism.count_parameters(v) / 1e6:.3f}M" for k, v in counts.items())
-        + f", total {prism.count_parameters(m) - prism.count_parameters(m.target_qs):,}"
-    )
+    total = prism.count_parameters(m) - prism.count_parameters(m.target_qs)
+    sizes = ", ".join(f"{k} {prism.count_parameters(v) / 1e6:.3f}M" for k, v in counts.items())
+    print(f"parameters: {sizes}, total {total:,}")
     print(
         f"replay buffer: {buffer.nbytes / 1e6:.1f} MB for capacity {capacity:,} transitions "
         f"({buffer.nbytes / capacity:.0f} MB per 1M transitions = 2M env steps); {seed_steps * ACTION_REPEAT} seed env steps"
     )
+    return Run(args, run_dir, task_names, train_envs, eval_envs, agent, buffer, np_rng, task_action_dims, episode_length,
+               seed_steps, args.steps // ACTION_REPEAT)  # fmt: skip
 
-    step, episode, skipped = 0, 0, 0
-    if args.resume:
-        ckpt = tdmpc.load_checkpoint(run_dir / "checkpoint.pt", config=dataclasses.asdict(args))
-        agent.load_state_dict(ckpt["agent"])
-        buffer.load_state_dict(ckpt["buffer"])
-        step, episode = ckpt["step"], ckpt["episode"]  # the episode counter is also the round-robin position
-        skipped = ckpt.get("skipped_updates", 0)
-        np_rng.bit_generator.state = ckpt["rng"]["numpy"]
-        torch.set_rng_state(ckpt["rng"]["torch"])
-        for key, task_envs in (("env", train_envs), ("eval_env", eval_envs)):
-            states = ckpt["rng"][key] if multitask else [ckpt["rng"][key]]  # single-task: one dict, as before
-            for env, state in zip(task_envs, states, strict=True):
-                env.set_rng_state(state)
-        # train.csv rows up to the checkpoint were logged before it; the evaluation at its step comes after it
-        truncate_csv(run_dir / "train.csv", step * ACTION_REPEAT)
-        truncate_csv(run_dir / "eval.csv", step * ACTION_REPEAT - 1)
-        truncate_csv(run_dir / "eval_summary.csv", step * ACTION_REPEAT - 1)
-        print(f"resumed at env step {step * ACTION_REPEAT} (episode {episode}, {buffer.num_steps} transitions in the buffer)")
-    (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
-    eval_log = CSVLog(run_dir / "eval.csv", ["step", "reward", "seed"] + ["task"] * multitask)
-    summary_log = CSVLog(run_dir / "eval_summary.csv", ["step", "score", "seed", *task_names]) if multitask else None
-    gate_fields = [f"gate_entropy/{t}" for t in task_names] if multitask and cfg.dynamics != "mlp" else []
-    train_log = CSVLog(run_dir / "train.csv", TRAIN_FIELDS + gate_fields)
-    wandb = None
-    if args.track:
-        import wandb  # optional dependency
 
-        wandb.init(project=args.wandb_project, name=run_name, config=dataclasses.asdict(args), resume="allow", id=run_name)
+def save_checkpoint(run: Run, step: int, episode: int, skipped: int) -> None:
+    """checkpoint.pt at an episode end: agent, buffer, counters and every RNG state, so a resumed run is bit-identical."""
+    env_states = [e.get_rng_state() for e in run.train_envs]
+    eval_states = [e.get_rng_state() for e in run.eval_envs]
+    state = {
+        "config": dataclasses.asdict(run.args),
+        "agent": run.agent.state_dict(),
+        "buffer": run.buffer.state_dict(),
+        "step": step,
+        "episode": episode,
+        "skipped_updates": skipped,
+        "rng": {
+            "numpy": run.np_rng.bit_generator.state,
+            "torch": torch.get_rng_state(),
+            "env": env_states if run.multitask else env_states[0],  # single-task: one dict, as before multi-task existed
+            "eval_env": eval_states if run.multitask else eval_states[0],
+        },
+    }
+    tdmpc.save_checkpoint(state, run.run_dir / "checkpoint.pt")
 
-    def save():
-        env_states = [e.get_rng_state() for e in train_envs]
-        eval_states = [e.get_rng_state() for e in eval_envs]
-        state = {
-            "config": dataclasses.asdict(args),
-            "agent": agent.state_dict(),
-            "buffer": buffer.state_dict(),
-            "step": step,
-            "episode": episode,
-            "skipped_updates": skipped,
-            "rng": {
-                "numpy": np_rng.bit_generator.state,
-                "torch": torch.get_rng_state(),
-                "env": env_states if multitask else env_states[0],
-                "eval_env": eval_states if multitask else eval_states[0],
-            },
-        }
-        tdmpc.save_checkpoint(state, run_dir / "checkpoint.pt")
 
-    def run_evaluation(final: bool = False) -> None:
-        """Evaluate every task: eval.csv rows, eval_summary.csv (multi-task), a progress line, W&B."""
-        env_step, means = step * ACTION_REPEAT, []
-        for i, (name, env) in enumerate(zip(task_names, eval_envs)):
-            video = None
-            if args.save_video and not final:
-                video = run_dir / "videos" / (f"step{env_step}_{name}.mp4" if multitask else f"step{env_step}.mp4")
-            log = lambda line: print(line, flush=True)  # noqa: E731
-            returns = evaluate(agent, env, args.eval_episodes, task=i if multitask else None, video_path=video, log=log)
-            means.append(float(np.mean(returns)))
-            eval_log.write({"step": env_step, "reward": f"{means[-1]:.2f}", "seed": args.seed, "task": name})
-        returns_text = {t: f"{r:.2f}" for t, r in zip(task_names, means)}
+def restore(run: Run) -> tuple[int, int, int]:
+    """Load checkpoint.pt into the run (it must match the config); drop CSV rows logged after it. Returns the counters
+    (agent step, episode, skipped updates); the episode counter is also the round-robin position over the tasks."""
+    ckpt = tdmpc.load_checkpoint(run.run_dir / "checkpoint.pt", config=dataclasses.asdict(run.args))
+    run.agent.load_state_dict(ckpt["agent"])
+    run.buffer.load_state_dict(ckpt["buffer"])
+    run.np_rng.bit_generator.state = ckpt["rng"]["numpy"]
+    torch.set_rng_state(ckpt["rng"]["torch"])
+    for key, task_envs in (("env", run.train_envs), ("eval_env", run.eval_envs)):
+        states = ckpt["rng"][key] if run.multitask else [ckpt["rng"][key]]
+        for env, state in zip(task_envs, states, strict=True):
+            env.set_rng_state(state)
+    step = ckpt["step"]
+    # train.csv rows up to the checkpoint were logged before it; the evaluation at its step comes after it
+    truncate_csv(run.run_dir / "train.csv", step * ACTION_REPEAT)
+    truncate_csv(run.run_dir / "eval.csv", step * ACTION_REPEAT - 1)
+    truncate_csv(run.run_dir / "eval_summary.csv", step * ACTION_REPEAT - 1)
+    transitions = run.buffer.num_steps
+    print(f"resumed at env step {step * ACTION_REPEAT} (episode {ckpt['episode']}, {transitions} transitions in the buffer)")
+    return step, ckpt["episode"], ckpt.get("skipped_updates", 0)
+
+
+class Logs:
+    """The run's outputs: eval.csv, eval_summary.csv (multi-task), train.csv and W&B; and the sums of the update metrics
+    since the last train.csv row (detached tensors: read once per row, not once per update)."""
+
+    def __init__(self, run: Run, run_name: str):
+        args, self.task_names, self.multitask = run.args, run.task_names, run.multitask
+        self.eval = CSVLog(run.run_dir / "eval.csv", ["step", "reward", "seed"] + ["task"] * self.multitask)
+        summary_fields = ["step", "score", "seed", *self.task_names]
+        self.summary = CSVLog(run.run_dir / "eval_summary.csv", summary_fields) if self.multitask else None
+        gate_fields = [f"gate_entropy/{t}" for t in self.task_names] if self.multitask and args.agent.dynamics != "mlp" else []
+        self.train = CSVLog(run.run_dir / "train.csv", TRAIN_FIELDS + gate_fields)
+        self.wandb, self.sums, self.count = None, {}, 0
+        if args.track:
+            import wandb  # optional dependency
+
+            self.wandb = wandb
+            wandb.init(project=args.wandb_project, name=run_name, config=dataclasses.asdict(args), resume="allow", id=run_name)
+
+    def add(self, metrics: dict) -> None:
+        for k, v in metrics.items():
+            self.sums[k] = self.sums.get(k, 0.0) + v
+        self.count += 1
+
+    def write_train(self, row: dict) -> None:
+        """One train.csv row: the given fields, the metric means since the last row, the per-task gate entropies."""
+        sums = self.sums
+        if "task_samples" in sums:  # per-task gate entropy: mean over that task's samples in the logged updates
+            samples, entropy = sums["task_samples"].tolist(), sums["task_gate_entropy_sum"].tolist()
+            row |= {f"gate_entropy/{t}": f"{h / n:.6g}" for t, h, n in zip(self.task_names, entropy, samples) if n}
+        row |= {k: f"{float(v) / max(self.count, 1):.6g}" for k, v in sums.items() if not k.startswith("task_")}
+        self.train.write(row)
+        if self.wandb:
+            charts = ("episode_reward", "sps", "tau")
+            self.wandb.log({("charts/" if k in charts else "losses/") + k: float(v) for k, v in row.items() if k != "step"},
+                           step=row["step"])  # fmt: skip
+        self.sums, self.count = {}, 0
+
+    def write_eval(self, env_step: int, seed: int, means: list[float], returns: list[float], final: bool) -> None:
+        """eval.csv rows (one per task), eval_summary.csv (multi-task), a progress line, W&B."""
+        for name, mean in zip(self.task_names, means):
+            self.eval.write({"step": env_step, "reward": f"{mean:.2f}", "seed": seed, "task": name})
         score = float(np.mean(means)) / envs.EPISODE_ENV_STEPS  # normalised: DMC returns are at most 1000
         end = " (final)" if final else ""
-        if multitask:
-            summary_log.write({"step": env_step, "score": f"{score:.4f}", "seed": args.seed, **returns_text})
-            per_task = " | " + ", ".join(f"{t} {r:.0f}" for t, r in zip(task_names, means)) if len(means) <= 8 else ""
-            print(f"eval  step {env_step:>8} | score {score:.3f}{per_task}{end}")
+        if self.multitask:
+            self.summary.write({"step": env_step, "score": f"{score:.4f}", "seed": seed, **dict(zip(self.task_names, means))})
+            shown = ", ".join(f"{t} {r:.0f}" for t, r in zip(self.task_names, means))
+            print(f"eval  step {env_step:>8} | score {score:.3f}" + (f" | {shown}" if len(means) <= 8 else "") + end)
         else:
             print(f"eval  step {env_step:>8} | return {means[0]:7.1f} +- {np.std(returns):5.1f}{end}")
-        if wandb:
-            per_task = {f"eval/episode_reward/{t}": r for t, r in zip(task_names, means)} if multitask else {}
-            wandb.log({"eval/episode_reward": np.mean(means), "eval/score": score, **per_task}, step=env_step)
+        if self.wandb:
+            per_task = {f"eval/episode_reward/{t}": r for t, r in zip(self.task_names, means)} if self.multitask else {}
+            self.wandb.log({"eval/episode_reward": np.mean(means), "eval/score": score, **per_task}, step=env_step)
 
-    # Ctrl-C / SIGTERM: finish the agent step, keep the partial episode, save, exit 130 (a second one stops at once;
-    # during an evaluation the evaluation is abandoned: the agent is then exactly as at the last episode end)
-    stop = {"requested": False, "in_eval": False}
+    def close(self) -> None:
+        if self.wandb:
+            self.wandb.finish()
 
-    def on_signal(signum, frame):
-        if stop["requested"] or stop["in_eval"]:
+
+def evaluate_tasks(run: Run, step: int, logs: Logs, final: bool = False) -> None:
+    """--eval-episodes episodes of every task with the planner in eval mode (eval.evaluate), each printed as it ends."""
+    env_step, means, returns = step * ACTION_REPEAT, [], []
+    for i, (name, env) in enumerate(zip(run.task_names, run.eval_envs)):
+        video = None
+        if run.args.save_video and not final:
+            video = run.run_dir / "videos" / (f"step{env_step}_{name}.mp4" if run.multitask else f"step{env_step}.mp4")
+        log = lambda line: print(line, flush=True)  # noqa: E731
+        task = i if run.multitask else None
+        returns = evaluate(run.agent, env, run.args.eval_episodes, task=task, video_path=video, log=log)
+        means.append(float(np.mean(returns)))
+    logs.write_eval(env_step, run.args.seed, means, returns, final)
+
+
+class Stop:
+    """Ctrl-C / SIGTERM. The first asks the loop to stop after the current agent step (or update, inside the pretraining
+    burst): it keeps the partial episode, saves and exits 130. A second one, or one during an evaluation, stops at once;
+    an abandoned evaluation leaves the agent as it was at the last episode end, so it is saved as it is."""
+
+    def __init__(self):
+        self.requested, self.in_eval = False, False
+        signal.signal(signal.SIGINT, self.handle)
+        signal.signal(signal.SIGTERM, self.handle)
+
+    def handle(self, signum, frame):
+        if self.requested or self.in_eval:
             raise KeyboardInterrupt
-        stop["requested"] = True
+        self.requested = True
 
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    sums, num_logged, last_log_step, last_time = {}, 0, step, time.time()
-    start_time, start_step = time.time(), step
+
+def learn(run: Run, owed: int, skipped: int, stop: Stop, logs: Logs, env_step: int) -> int:
+    """The updates owed at this agent step: all seed steps at once when the seed phase ends (pretraining), then one per
+    agent step. A stop request ends the burst within an update; the resumed run then owes (and does) the rest. Returns
+    the count of non-finite updates skipped (--skip-nonfinite); without that flag one stops the run (exit 3)."""
+    for _ in range(owed):
+        if stop.requested:
+            break
+        batch = run.buffer.sample(run.args.agent.batch_size, run.agent.device)  # obs, action, reward, task
+        try:
+            logs.add(run.agent.update(*(batch if run.multitask else batch[:3])))
+        except tdmpc.NonFiniteError as e:
+            if not run.args.skip_nonfinite:
+                raise NumericalFault(
+                    f"{e} (env step {env_step}); the last good checkpoint {run.run_dir / 'checkpoint.pt'} is kept "
+                    "(or rerun with --skip-nonfinite)"
+                ) from None
+            skipped += 1
+            print(f"skipped update at env step {env_step}: {e}", flush=True)
+    return skipped
+
+
+def main(args: Args) -> None:
+    args, run_dir, run_name = prepare(args)
+    lock = lock_run_dir(run_dir)  # held until this process ends, however it ends  # noqa: F841
+    run = build(args, run_dir)
+    agent, buffer, AR = run.agent, run.buffer, ACTION_REPEAT
+    step, episode, skipped = restore(run) if args.resume else (0, 0, 0)  # agent steps, episodes, skipped updates
+    (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
+    logs, stop, saved = Logs(run, run_name), Stop(), False
+    last_log_step, last_time, start_time, start_step = step, time.time(), time.time(), step
     try:
-        while step < total_steps and not stop["requested"]:
-            # ---- episode boundary: evaluate (at the first episode end at or after each multiple of --eval-freq)
-            if step * ACTION_REPEAT % args.eval_freq < episode_length * ACTION_REPEAT or step == 0:
-                stop["in_eval"] = True
-                run_evaluation()
-                stop["in_eval"] = False
-            i = episode % len(task_names)  # round-robin over the tasks, episode by episode
-            env, task = train_envs[i], (i if multitask else None)
+        while step < run.total_steps and not stop.requested:
+            # evaluate at the first episode end at or after each multiple of --eval-freq
+            if step * AR % args.eval_freq < run.episode_length * AR or step == 0:
+                stop.in_eval = True
+                evaluate_tasks(run, step, logs)
+                stop.in_eval = False
+            i = episode % len(run.task_names)  # round-robin over the tasks, episode by episode
+            env, task = run.train_envs[i], (i if run.multitask else None)
             obs, done, t0 = env.reset(), False, True
             ep_obs, ep_action, ep_reward = [obs], [], []
-            while not done and not stop["requested"] and step < total_steps:  # the last episode may be cut at --steps
-                if step < seed_steps:  # random in the task's own dimensions, 0 in the padded ones
-                    action = envs.pad(np_rng.uniform(-1, 1, task_action_dims[i]).astype(np.float32), action_dim)
+            while not done and not stop.requested and step < run.total_steps:  # the last episode may be cut at --steps
+                if step < run.seed_steps:  # random in the task's own dimensions, 0 in the padded ones
+                    action = envs.pad(run.np_rng.uniform(-1, 1, run.task_action_dims[i]).astype(np.float32), env.action_dim)
                 else:
                     action = agent.act(obs, t0=t0, task=task)  # masked by the planner
                 obs, reward, done, _ = env.step(action)
@@ -544,90 +644,45 @@ def main(args: Args) -> None:
                 step, t0 = step + 1, False
                 if done:  # store the episode before this step's updates (pretraining then sees every seed episode)
                     buffer.add(np.stack(ep_obs), np.stack(ep_action), np.array(ep_reward, np.float32), task=i)
-                if step >= seed_steps and buffer.num_starts > 0:
-                    # the updates owed: all seed steps at once (pretraining), then one per agent step. Ctrl-C stops the
-                    # pretraining burst within an update; the resumed run then owes (and does) the rest of it
-                    for _ in range(step - agent.num_updates - skipped):
-                        if stop["requested"]:
-                            break
-                        batch = buffer.sample(cfg.batch_size, agent.device)  # obs, action, reward, task
-                        try:
-                            metrics = agent.update(*(batch if multitask else batch[:3]))
-                        except tdmpc.NonFiniteError as e:
-                            if not args.skip_nonfinite:
-                                raise NumericalFault(
-                                    f"{e} (env step {step * ACTION_REPEAT}); the last good checkpoint "
-                                    f"{run_dir / 'checkpoint.pt'} is kept (or rerun with --skip-nonfinite)"
-                                )
-                            skipped += 1
-                            print(f"skipped update at env step {step * ACTION_REPEAT}: {e}", flush=True)
-                            continue
-                        for k, v in metrics.items():
-                            sums[k] = sums.get(k, 0.0) + v
-                        num_logged += 1
+                if step >= run.seed_steps and buffer.num_starts > 0:
+                    skipped = learn(run, step - agent.num_updates - skipped, skipped, stop, logs, step * AR)
             if not done and ep_action:  # interrupted: keep the partial episode as a truncated one (like a time limit)
                 buffer.add(np.stack(ep_obs), np.stack(ep_action), np.array(ep_reward, np.float32), task=i)
             episode += 1
 
-            # ---- logging and checkpoints, at episode ends
+            # logging and checkpoints, at episode ends
             now = time.time()
-            sps = (step - last_log_step) * ACTION_REPEAT / max(now - last_time, 1e-9)
-            eta = (total_steps - step) * (now - start_time) / max(step - start_step, 1)
-            gates = {}
-            if "task_samples" in sums:  # per-task gate entropy: mean over that task's samples in the logged updates
-                samples, entropy = sums["task_samples"].tolist(), sums["task_gate_entropy_sum"].tolist()
-                gates = {f"gate_entropy/{t}": f"{h / n:.6g}" for t, h, n in zip(task_names, entropy, samples) if n}
-            row = {
-                "step": step * ACTION_REPEAT,
-                "agent_step": step,
-                "episode": episode,
-                "episode_reward": f"{sum(ep_reward):.2f}",
-                "sps": f"{sps:.2f}",
-                "rss_mb": f"{rss_mb():.1f}",
-                "skipped_updates": skipped,
-                **{k: f"{float(v) / max(num_logged, 1):.6g}" for k, v in sums.items() if not k.startswith("task_")},
-                **gates,
-            }
-            if step * ACTION_REPEAT - last_log_step * ACTION_REPEAT >= args.log_freq or step >= total_steps:
-                train_log.write(row)
-                if wandb:
-                    wandb.log(
-                        {
-                            ("charts/" if k in ("episode_reward", "sps", "tau") else "losses/") + k: float(v)
-                            for k, v in row.items()
-                            if k not in ("step",)
-                        },
-                        step=step * ACTION_REPEAT,
-                    )
-                sums, num_logged, last_log_step, last_time = {}, 0, step, now
-            if step * ACTION_REPEAT % args.checkpoint_freq < episode_length * ACTION_REPEAT or step >= total_steps:
-                save()
+            sps = (step - last_log_step) * AR / max(now - last_time, 1e-9)
+            eta = (run.total_steps - step) * (now - start_time) / max(step - start_step, 1)
+            if (step - last_log_step) * AR >= args.log_freq or step >= run.total_steps:
+                row = {"step": step * AR, "agent_step": step, "episode": episode, "episode_reward": f"{sum(ep_reward):.2f}"}
+                logs.write_train(row | {"sps": f"{sps:.2f}", "rss_mb": f"{rss_mb():.1f}", "skipped_updates": skipped})
+                last_log_step, last_time = step, now
+            if step * AR % args.checkpoint_freq < run.episode_length * AR or step >= run.total_steps:
+                save_checkpoint(run, step, episode, skipped)
             print(
-                f"train step {step * ACTION_REPEAT:>8}/{args.steps} (agent {step}) | episode {episode}"
-                + (f" ({task_names[i]})" if multitask else "")
+                f"train step {step * AR:>8}/{args.steps} (agent {step}) | episode {episode}"
+                + (f" ({run.task_names[i]})" if run.multitask else "")
                 + f" | return {sum(ep_reward):7.1f} | SPS {sps:5.1f} | ETA {eta / 3600:5.2f} h",
                 flush=True,
             )
-        if stop["requested"]:
-            save()
-            stop["saved"] = True
+        if stop.requested:
+            save_checkpoint(run, step, episode, skipped)
+            saved = True
             raise KeyboardInterrupt
-        run_evaluation(final=True)
+        evaluate_tasks(run, step, logs, final=True)
         weights = {"config": dataclasses.asdict(args), "agent": agent.weights(), "step": step}
         tdmpc.save_checkpoint(weights, run_dir / "model.pt")  # weights only: what eval.py's analyses load
     except KeyboardInterrupt:
-        if stop["in_eval"] and not stop["requested"]:  # abandoned evaluation: the agent is as at the last episode end
-            save()
-            stop["saved"] = True
-        kept = "checkpoint saved" if stop.get("saved") else "stopped at once, the last checkpoint is kept"
-        print(
-            f"interrupted at env step {step * ACTION_REPEAT}, {kept}; continue with: python train.py --resume {run_dir}",
-            file=sys.stderr,
-        )
+        if stop.in_eval and not stop.requested:  # abandoned evaluation: the agent is as at the last episode end
+            save_checkpoint(run, step, episode, skipped)
+            saved = True
+        kept = "checkpoint saved" if saved else "stopped at once, the last checkpoint is kept"
+        resume = f"python train.py --resume {run_dir}"
+        print(f"interrupted at env step {step * AR}, {kept}; continue with: {resume}", file=sys.stderr)
         sys.exit(130)
     finally:
-        if wandb:
-            wandb.finish()
+        logs.close()
 
 
 # ---------------------------------------------------------------------------------------------------- sweeps (issue 5)
