@@ -549,7 +549,8 @@ class Logs:
         score = float(np.mean(means)) / envs.EPISODE_ENV_STEPS  # normalised: DMC returns are at most 1000
         end = " (final)" if final else ""
         if self.multitask:
-            self.summary.write({"step": env_step, "score": f"{score:.4f}", "seed": seed, **dict(zip(self.task_names, means))})
+            returns_text = {t: f"{r:.2f}" for t, r in zip(self.task_names, means)}
+            self.summary.write({"step": env_step, "score": f"{score:.4f}", "seed": seed, **returns_text})
             shown = ", ".join(f"{t} {r:.0f}" for t, r in zip(self.task_names, means))
             print(f"eval  step {env_step:>8} | score {score:.3f}" + (f" | {shown}" if len(means) <= 8 else "") + end)
         else:
