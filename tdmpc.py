@@ -597,7 +597,7 @@ class TDMPC2:
 
     def weights(self) -> dict:
         """What analyses need (model.pt, a few MB): no optimiser state, so training cannot resume from it."""
-        return {k: v for k, v in self.state_dict().items() if k not in ("optim", "pi_optim")}
+        return {k: v for k, v in self.state_dict().items() if k not in OPTIMISER_KEYS}
 
     def load_state_dict(self, state: dict) -> None:
         """Load a state_dict() or weights() (then the optimisers keep their fresh state)."""
@@ -711,6 +711,7 @@ class ReplayBuffer:
 
 # -------------------------------------------------------------------- checkpoints
 CHECKPOINT_VERSION = 1
+OPTIMISER_KEYS = ("optim", "pi_optim")  # the parts of TDMPC2.state_dict() that model.pt leaves out
 
 
 class CheckpointError(Exception):
@@ -741,7 +742,7 @@ def export_weights(checkpoint: Path, out: Path) -> None:
     """Write the weights-only model file (model.pt: config, step and TDMPC2.weights(), a few MB) of a checkpoint.pt,
     for a run that stopped before train.py wrote its own."""
     state = load_checkpoint(checkpoint)
-    agent = {k: v for k, v in state["agent"].items() if k not in ("optim", "pi_optim")}
+    agent = {k: v for k, v in state["agent"].items() if k not in OPTIMISER_KEYS}
     save_checkpoint({"config": state["config"], "agent": agent, "step": state["step"]}, out)
 
 

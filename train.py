@@ -567,11 +567,11 @@ class Logs:
 def evaluate_tasks(run: Run, step: int, logs: Logs, final: bool = False) -> None:
     """--eval-episodes episodes of every task with the planner in eval mode (eval.evaluate), each printed as it ends."""
     env_step, means, returns = step * ACTION_REPEAT, [], []
+    log = lambda line: print(line, flush=True)  # noqa: E731
     for i, (name, env) in enumerate(zip(run.task_names, run.eval_envs)):
         video = None
         if run.args.save_video and not final:
             video = run.run_dir / "videos" / (f"step{env_step}_{name}.mp4" if run.multitask else f"step{env_step}.mp4")
-        log = lambda line: print(line, flush=True)  # noqa: E731
         task = i if run.multitask else None
         returns = evaluate(run.agent, env, run.args.eval_episodes, task=task, video_path=video, log=log)
         means.append(float(np.mean(returns)))
