@@ -1,23 +1,29 @@
 """Evaluation of PRISM-WM checkpoints and the paper's analyses that this machine can produce.
 
-    python eval.py returns --checkpoint runs/cartpole-swingup__prism-k4__s1/checkpoint.pt --episodes 10 --video ep.mp4
+    python eval.py returns --checkpoint runs/cartpole-swingup__prism-k4__s1/model.pt --episodes 10 --video ep.mp4
     python eval.py curves --runs runs/a runs/b --out results/curves.png
-    python eval.py fidelity --checkpoints runs/a/checkpoint.pt runs/b/checkpoint.pt  # Fig. 8 / 10: open-loop fidelity vs H
-    python eval.py gating --checkpoints runs/a/checkpoint.pt --force 60 0 0           # Fig. 9, §III-C: push, gate-contact MI
-    python eval.py tsne --checkpoints runs/mt30__prism-k4__s1/checkpoint.pt          # Fig. 3: gate weights by task
-    python eval.py transfer --checkpoints runs/a/checkpoint.pt runs/b/checkpoint.pt  # Table I stand-in: shifted physics
-    python eval.py speed --sizes 5 --dynamics mlp prism --num-experts 2 4 6          # Table II: latency, throughput, memory
-    python eval.py gradients --checkpoints runs/a/model.pt runs/b/model.pt          # §III-D: rollout Jacobians, policy grads
-    python eval.py probe --updates 1000                                            # world-model blocks on fixed offline data
+    python eval.py fidelity --checkpoints runs/a/model.pt runs/b/model.pt  # Fig. 8 / 10: open-loop fidelity vs H
+    python eval.py gating --checkpoints runs/a/model.pt --force 60 0 0      # Fig. 9, §III-C: push, gate-contact MI
+    python eval.py tsne --checkpoints runs/mt30__prism-k4__s1/model.pt     # Fig. 3: gate weights by task
+    python eval.py transfer --checkpoints runs/a/model.pt runs/b/model.pt  # Table I stand-in: shifted physics
+    python eval.py speed --sizes 5 --dynamics mlp prism --num-experts 2 4 6 # Table II: latency, throughput, memory
+    python eval.py gradients --checkpoints runs/a/model.pt runs/b/model.pt # §III-D: rollout Jacobians, policy grads
+    python eval.py probe --updates 1000                                   # world-model blocks on fixed offline data
+    python eval.py sweep --sweep-dir runs/sweep                           # a train.py sweep: IQM and CIs, figures
 
-The analyses take several checkpoints or model.pt files (prism, moe and mlp runs compared in one figure) and write a PNG and the numbers
-behind it (CSV or JSON) into --out (default: analysis/ next to the first checkpoint). `evaluate()` is the one evaluation
-loop; train.py calls it too, so training and offline numbers cannot drift apart.
+The analyses take model.pt files (or checkpoint.pt: both hold the weights; prism, moe and mlp runs compared in one
+figure) and write a PNG and the numbers behind it (CSV or JSON) into --out (default: analysis/ next to the first one).
+
+Reading order: evaluate(), the one evaluation loop (train.py calls it too, so training and offline numbers cannot drift
+apart); load_agent() and label(); the helpers the analyses share; then one section per subcommand, each a dataclass of
+its flags (its docstring is the subcommand's --help) and a run_* function; the command line last.
 """
 
 import concurrent.futures
+import contextlib
 import csv
 import dataclasses
+import io
 import json
 import multiprocessing
 import resource
@@ -35,6 +41,7 @@ import tyro
 import envs
 import prism
 import tdmpc
+from tdmpc import UsageError, resolve_device
 
 PUBLISHED = Path(__file__).resolve().parent / "published"  # shipped with the repository (published/README.md)
 
@@ -121,24 +128,25 @@ def load_agent(checkpoint: Path, device: str = "cpu", seed: int = 0) -> tuple[td
     return agent, config, task_envs
 
 
-def label(config: dict) -> str:
-    """Dynamics family and K from a stored config, e.g. 'prism K=4 (size 5, s1)'."""
+def label(config: dict, seed: bool = True) -> str:
+    """The block and run of a stored config, e.g. 'prism K=4, h=64 (size 1, mlp_dim 128, s1)'."""
     a = config["agent"]
-    family = a["dynamics"] + (f" K={a['num_experts']}" if a["dynamics"] != "mlp" else "")
-    if a["dynamics"] != "mlp":
-        legacy = tdmpc.LEGACY_DEFAULTS
-        residual, mixture = a.get("residual", legacy["residual"]), a.get("mixture", legacy["mixture"])
-        family += f", {residual} residual" if residual != "none" else ""
-        family += f", {mixture} mixture" if mixture != "layernorm" else ""
     width = f", mlp_dim {a['mlp_dim']}" if a.get("mlp_dim") else ""
-    return f"{family} (size {a['model_size']}{width}, s{config['seed']})"
+    update = f", {a['policy_update']} policy" if a.get("policy_update", "tdmpc2") != "tdmpc2" else ""
+    update += ", no mpc" if not a.get("mpc", True) else ""
+    return f"{tdmpc.agent_config(a).describe()} (size {a['model_size']}{width}{update}" + (f", s{config['seed']})" if seed else ")")
 
 
-# -------------------------------------------------------------------- helpers of the analyses
+def rss_mb() -> float:
+    """Resident memory of this process in MB (train.csv's rss_mb; flat over a run unless something leaks)."""
+    return int(Path("/proc/self/statm").read_text().split()[1]) * resource.getpagesize() / 2**20 if sys.platform == "linux" else 0.0
+
+
+# -------------------------------------------------------------------------- helpers of the analyses
 @dataclass
 class Analysis:
     checkpoints: list[Path]
-    """checkpoint.pt files written by train.py (prism, moe and mlp runs are compared in one figure)"""
+    """model.pt (or checkpoint.pt) files written by train.py (prism, moe and mlp runs are compared in one figure)"""
     out: Path | None = None
     """output folder (default: analysis/ next to the first checkpoint)"""
     seed: int = 0
@@ -155,7 +163,7 @@ class OneTask(Analysis):
 
 def load_all(cmd: Analysis) -> tuple[Path, list[tuple[Path, str, tdmpc.TDMPC2, dict, list]]]:
     """The output folder and, per checkpoint, (path, unique label, agent, config, evaluation envs)."""
-    device, loaded, labels = auto_device(cmd.device), [], []
+    device, loaded, labels = resolve_device(cmd.device), [], []
     for path in cmd.checkpoints:
         agent, config, task_envs = load_agent(path, device, cmd.seed)
         labels.append(label(config) if label(config) not in labels else f"{label(config)} #{len(labels) + 1}")
@@ -270,13 +278,13 @@ def save_figure(fig, path: Path) -> None:
     pyplot().close(fig)
 
 
-# -------------------------------------------------------------------- commands
+# ---------------------------------------------------------------------- returns and learning curves
 @dataclass
 class Returns:
     """Evaluate a checkpoint: mean, std and per-episode returns, optionally an MP4 of the first episode."""
 
     checkpoint: Path
-    """checkpoint.pt written by train.py"""
+    """model.pt (or checkpoint.pt) written by train.py"""
     episodes: int = 10
     """evaluation episodes"""
     video: Path | None = None
@@ -293,7 +301,7 @@ class Returns:
 
 def run_returns(cmd: Returns) -> None:
     require_positive(episodes=cmd.episodes)
-    agent, config, task_envs = load_agent(cmd.checkpoint, auto_device(cmd.device), cmd.seed)
+    agent, config, task_envs = load_agent(cmd.checkpoint, resolve_device(cmd.device), cmd.seed)
     i = chosen_task(config, cmd.task)
     torch.manual_seed(cmd.seed)  # planner noise, as in the other analyses: after building the agent
     returns = evaluate(agent, task_envs[i], cmd.episodes, task=task_index(config, i), video_path=cmd.video)
@@ -327,6 +335,21 @@ class Curves:
     """x-axis limit in env steps (default: the longest run)"""
     published: Path = PUBLISHED
     """folder of published curves (tdmpc2/, tdmpc/, sac/, dreamerv3/ with {task}.csv)"""
+    group_seeds: bool = False
+    """pool the runs that differ only in their seed into one curve: the mean over seeds with a 95% Student-t interval
+    as a band, at the steps every seed has; the numbers also go to the CSV next to --out"""
+
+
+def seed_interval(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean of x (seeds, steps) over seeds and its 95% Student-t interval (with 2-5 seeds a percentile bootstrap is far
+    too narrow); one seed gives the mean as both bounds."""
+    from scipy import stats  # scipy comes with dm-control
+
+    mean, n = x.mean(0), len(x)
+    if n < 2:
+        return mean, mean, mean
+    half = stats.t.ppf(0.975, n - 1) * x.std(0, ddof=1) / np.sqrt(n)
+    return mean, mean - half, mean + half
 
 
 def read_curve(path: Path, task: str | None = None, divide: int = 1) -> dict[int, list[float]]:
@@ -345,22 +368,32 @@ def run_curves(cmd: Curves) -> None:
         if not (run / "eval.csv").is_file() or not (run / "config.json").is_file():
             raise UsageError(f"{run} has no eval.csv and config.json: give run directories written by train.py")
         config = json.loads((run / "config.json").read_text())
-        runs.append((label(config), config_tasks(config), run))
+        runs.append((label(config, seed=not cmd.group_seeds), config_tasks(config), run))
     tasks = list(dict.fromkeys(t for _, ts, _ in runs for t in ts))  # every task of every run, in order
     multitask = any(len(ts) > 1 for _, ts, _ in runs)
     panels = tasks + (["mean normalised score"] if multitask else [])
     cols = min(len(panels), 4)
     rows = -(-len(panels) // cols)
     fig, axes = pyplot().subplots(rows, cols, figsize=(6 * cols, 4 * rows), squeeze=False)
+    table = []  # with --group-seeds: task, run, step, seeds, mean, lo, hi
     for ax, task in zip(axes.flat, tasks):
-        longest = 0
+        longest, curves = 0, {}  # (name, run or None when pooled) -> one {step: mean reward} per run
         for name, run_tasks, run in runs:
             if task in run_tasks:  # a multi-task run's x axis: env steps spent on this task (total / number of tasks)
                 curve = read_curve(run / "eval.csv", task if len(run_tasks) > 1 else None, len(run_tasks))
-                if not curve:  # started, not evaluated yet
-                    continue
-                longest = max(longest, max(curve))
-                ax.plot(list(curve), [np.mean(v) for v in curve.values()], marker="o", ms=3, label=name)
+                if curve:  # else started, not evaluated yet
+                    key = (name, None if cmd.group_seeds else run)
+                    curves.setdefault(key, []).append({s: float(np.mean(v)) for s, v in curve.items()})
+        for (name, _), seeds in curves.items():
+            steps = sorted(set.intersection(*(set(c) for c in seeds)))  # the steps every seed has reached
+            mean, lo, hi = seed_interval(np.array([[c[s] for s in steps] for c in seeds]))
+            longest = max(longest, steps[-1])
+            pooled = f", {len(seeds)} seed{'s' if len(seeds) > 1 else ''}" if cmd.group_seeds else ""
+            (line,) = ax.plot(steps, mean, marker="o", ms=3, label=name + pooled)
+            if len(seeds) > 1:
+                ax.fill_between(steps, lo, hi, color=line.get_color(), alpha=0.15)
+            table += [dict(task=task, run=name, step=s, seeds=len(seeds), mean=m, lo=a, hi=b)
+                      for s, m, a, b in zip(steps, mean, lo, hi)]  # fmt: skip
         max_step = cmd.max_step or longest
         for algo in ("tdmpc2", "tdmpc", "sac", "dreamerv3"):
             path = cmd.published / algo / f"{task}.csv"
@@ -389,11 +422,15 @@ def run_curves(cmd: Curves) -> None:
             ax.legend(fontsize=7)
     for ax in axes.flat[len(panels) :]:
         ax.axis("off")
-    fig.text(0.01, 0.01, "published: TD-MPC2 repository results (nicklashansen/tdmpc2)", fontsize=6, color="gray")
+    note = "; ours: mean over seeds and 95% Student-t interval" if cmd.group_seeds else ""
+    fig.text(0.01, 0.01, f"published: TD-MPC2 repository results (nicklashansen/tdmpc2){note}", fontsize=6, color="gray")
     save_figure(fig, cmd.out)
-    print(f"wrote {cmd.out}")
+    if cmd.group_seeds:
+        write_csv(cmd.out.with_suffix(".csv"), table)
+    print(f"wrote {cmd.out}" + (f" and {cmd.out.with_suffix('.csv')}" if cmd.group_seeds else ""))
 
 
+# ---------------------------------------------------------------------- fidelity: paper Fig. 8 / 10
 @dataclass
 class Fidelity(OneTask):
     """Paper Fig. 8 / 10: open-loop latent and reward fidelity vs horizon H, from every step of held-out episodes."""
@@ -475,6 +512,7 @@ def run_fidelity(cmd: Fidelity) -> None:
     print(f"wrote {out / 'fidelity.png'}, {out / 'fidelity.csv'}")
 
 
+# -------------------------------------------------------------------------- gradients: paper §III-D
 @dataclass
 class Gradients(OneTask):
     """Paper §III-D: along imagined policy rollouts, the singular values of the dynamics Jacobian dz_j+1/dz_j (actions
@@ -567,6 +605,7 @@ def run_gradients(cmd: Gradients) -> None:
     print(f"wrote {out / 'gradients.png'}, {out / 'gradients.csv'}, {out / 'gradients_summary.csv'}")
 
 
+# --------------------------------------------------------------------- gating: paper Fig. 9, §III-C
 @dataclass
 class Gating(OneTask):
     """Paper Fig. 9 and §III-C: gate weights and entropy under a push, recovery times, gate-contact mutual information."""
@@ -620,7 +659,7 @@ def run_gating(cmd: Gating) -> None:
             record = []
             ret = evaluate(agent, make_eval_envs(config, cmd.seed)[i], 1, task=task, record=record, push=push)[0]
             w = gate_weights(agent, record[0]["obs"], record[0]["action"], task)  # (L, K)
-            runs[kind] = {"return": ret, "w": w, "entropy": -(w * np.log(w + 1e-12)).sum(1), **record[0]}
+            runs[kind] = {"return": ret, "w": w, "entropy": prism.gate_entropy(torch.from_numpy(w)).numpy(), **record[0]}
         p, u = runs["pushed"], runs["unpushed"]
         dt = env._env.control_timestep() * env.action_repeat  # seconds per agent step (DMCEnv has no public accessor)
         r = {
@@ -652,25 +691,7 @@ def run_gating(cmd: Gating) -> None:
             r["mi_w1_bins"] = mi_test(w1_bins, pattern, cmd.permutations, cmd.seed)
         per_step = {kind: {k: run[k] for k in ("reward", "entropy", "w", "contacts")} for kind, run in runs.items()}
         results.append(r | {"per_step": per_step})
-        ax_w, ax_h, ax_c = axes[:, col]
-        ax_w.stackplot(np.arange(len(p["w"])), p["w"].T, labels=[f"w{k + 1}" for k in range(p["w"].shape[1])])
-        ax_w.set(ylabel="gate weights w (pushed)", title=name, ylim=(0, 1))
-        ax_h.plot(p["entropy"], label="pushed")
-        ax_h.plot(u["entropy"], ls="--", lw=0.8, label="unpushed")
-        ax_h.set(ylabel="gate entropy H(w) (nats)")
-        names = env.contact_names
-        if names:
-            ax_c.imshow(p["contacts"].T, aspect="auto", cmap="Greys", extent=(0, len(p["w"]), len(names), 0))
-        ax_c.set(
-            yticks=np.arange(len(names)) + 0.5,
-            yticklabels=names,
-            xlabel="agent step",
-            ylabel="contacts (pushed)" if names else "no contact readout for this domain",
-        )
-        for ax in (ax_w, ax_h):
-            ax.legend(fontsize=6, loc="upper right")
-        for ax in (ax_w, ax_h, ax_c):
-            ax.axvspan(cmd.push_at, end, color="red", alpha=0.2)
+        plot_gating(axes[:, col], name, runs, env.contact_names, (cmd.push_at, end))
     fig.text(0.01, 0.005, f"shaded: push of {tuple(cmd.force)} N on the root body", fontsize=6, color="gray")
     save_figure(fig, out / "gating.png")
     (out / "gating.json").write_text(json.dumps(results, indent=1, default=lambda x: x.tolist()) + "\n")
@@ -695,6 +716,26 @@ def run_gating(cmd: Gating) -> None:
     print(f"wrote {out / 'gating.png'}, {out / 'gating.json'} (entropy in nats, MI in bits, recovery from the push end)")
 
 
+def plot_gating(axes, name: str, runs: dict, names: list[str], push: tuple[int, int]) -> None:
+    """One column of gating.png: the pushed episode's gate weights, the entropy of both episodes, the contacts."""
+    p, u = runs["pushed"], runs["unpushed"]
+    ax_w, ax_h, ax_c = axes
+    ax_w.stackplot(np.arange(len(p["w"])), p["w"].T, labels=[f"w{k + 1}" for k in range(p["w"].shape[1])])
+    ax_w.set(ylabel="gate weights w (pushed)", title=name, ylim=(0, 1))
+    ax_h.plot(p["entropy"], label="pushed")
+    ax_h.plot(u["entropy"], ls="--", lw=0.8, label="unpushed")
+    ax_h.set(ylabel="gate entropy H(w) (nats)")
+    if names:
+        ax_c.imshow(p["contacts"].T, aspect="auto", cmap="Greys", extent=(0, len(p["w"]), len(names), 0))
+    ax_c.set(yticks=np.arange(len(names)) + 0.5, yticklabels=names, xlabel="agent step",
+             ylabel="contacts (pushed)" if names else "no contact readout for this domain")  # fmt: skip
+    for ax in (ax_w, ax_h):
+        ax.legend(fontsize=6, loc="upper right")
+    for ax in (ax_w, ax_h, ax_c):
+        ax.axvspan(*push, color="red", alpha=0.2)
+
+
+# ------------------------------------------------------------------------------ t-SNE: paper Fig. 3
 @dataclass
 class Tsne(Analysis):
     """Paper Fig. 3: 2-D embedding of the dynamics gate weights of a multi-task checkpoint, coloured by task."""
@@ -737,6 +778,7 @@ def run_tsne(cmd: Tsne) -> None:
     print(f"embedding: {rows[0]['method']}; {len(rows)} points -> {out / 'tsne.png'}, {out / 'tsne.csv'}")
 
 
+# -------------------------------------------------------------------------- transfer: paper Table I
 @dataclass
 class Transfer(OneTask):
     """Zero-shot transfer to shifted physics (stands in for the paper's Table I): source and target returns, drop, success."""
@@ -817,6 +859,149 @@ def run_transfer(cmd: Transfer) -> None:
     print(f"{rule} -> {out / 'transfer.png'}, {out / 'transfer.csv'}")
 
 
+# ------------------------------------------------------------- sweep: aggregation of train.py sweep
+@dataclass
+class SweepResults:
+    """Aggregate a train.py sweep: the final return of every finished run under --sweep-dir; mean and IQM with 95%
+    stratified bootstrap CIs per dynamics x K x horizon (tasks pooled) in sweep.csv, each run in cells.csv, and the
+    figures return_vs_k.png, return_vs_horizon.png and curves.png. train.py sweep runs this when its cells end."""
+
+    sweep_dir: Path = Path("runs/sweep")
+    """folder of the run directories (train.py sweep --sweep-dir); the outputs are written there"""
+    fidelity: bool = False
+    """also run `fidelity` on the finished runs of the first seed (one figure per task and horizon, in fidelity/)"""
+
+
+@dataclass(frozen=True)
+class SweepRun:
+    run_dir: Path
+    task: str
+    dynamics: str
+    num_experts: int | str  # "" for mlp
+    horizon: int
+    seed: int
+
+
+def finished_runs(sweep_dir: Path) -> list[SweepRun]:
+    """The run directories under sweep_dir whose final evaluation (at >= their --steps) is in eval.csv."""
+    done = []
+    for run_dir in sorted(p for p in Path(sweep_dir).iterdir() if (p / "config.json").is_file() and (p / "eval.csv").is_file()):
+        config, curve = json.loads((run_dir / "config.json").read_text()), read_curve(run_dir / "eval.csv")
+        if config.get("tasks") or not curve or max(curve) < config["steps"]:
+            continue  # multi-task runs are not sweep cells; a run that has not finished is not counted
+        a = config["agent"]
+        k = a["num_experts"] if a["dynamics"] != "mlp" else ""
+        done.append(SweepRun(run_dir, config["task"], a["dynamics"], k, a["horizon"], config["seed"]))
+    return done
+
+
+def weights_file(run_dir: Path) -> Path:
+    """model.pt (weights only, written at a run's end), else the run's checkpoint.pt."""
+    return run_dir / "model.pt" if (run_dir / "model.pt").is_file() else run_dir / "checkpoint.pt"
+
+
+def iqm(x: np.ndarray) -> np.ndarray:
+    """Interquartile mean over the last axis: the mean of the middle 50% (rliable's IQM, scipy's trim_mean(x, 0.25))."""
+    cut = x.shape[-1] // 4
+    return np.sort(x, axis=-1)[..., cut : x.shape[-1] - cut].mean(-1)
+
+
+def stratified_bootstrap(scores: dict[str, np.ndarray], resamples: int = 2000, seed: int = 0) -> dict[str, float]:
+    """Mean and IQM of the pooled final returns, each with a 95% percentile CI from resampling the seeds of each task
+    (stratified by task, as rliable; a plain bootstrap over seeds with one task)."""
+    rng = np.random.default_rng(seed)
+    samples = np.concatenate([x[rng.integers(0, len(x), (resamples, len(x)))] for x in scores.values()], axis=1)  # (B, N)
+    pooled, out = np.concatenate(list(scores.values())), {}
+    for name, statistic in (("mean", lambda x: x.mean(-1)), ("iqm", iqm)):
+        low, high = np.percentile(statistic(samples), [2.5, 97.5])
+        out |= {name: float(statistic(pooled)), f"{name}_lo": float(low), f"{name}_hi": float(high)}
+    return out
+
+
+def run_sweep_results(cmd: SweepResults) -> None:
+    if not Path(cmd.sweep_dir).is_dir():
+        raise UsageError(f"--sweep-dir {cmd.sweep_dir} is not a directory: give the --sweep-dir of a train.py sweep")
+    done = finished_runs(cmd.sweep_dir)
+    print(f"aggregating {len(done)} finished runs in {cmd.sweep_dir}")
+    if not done:
+        return
+    curves = {r: read_curve(r.run_dir / "eval.csv") for r in done}  # step -> [reward]
+    final = {r: curve[max(curve)][0] for r, curve in curves.items()}  # the final evaluation
+    groups: dict[tuple, dict[str, list[float]]] = {}  # (dynamics, K, horizon) -> task -> final return of each seed
+    for r in done:
+        groups.setdefault((r.dynamics, r.num_experts, r.horizon), {}).setdefault(r.task, []).append(final[r])
+    rows = []
+    for (dynamics, k, horizon), by_task in sorted(groups.items(), key=lambda g: (g[0][0], str(g[0][1]), g[0][2])):
+        stats = stratified_bootstrap({task: np.array(v) for task, v in by_task.items()})
+        runs = sum(map(len, by_task.values()))
+        rows.append(dict(dynamics=dynamics, num_experts=k, horizon=horizon, tasks=len(by_task), runs=runs) | stats)
+    write_csv(cmd.sweep_dir / "sweep.csv", rows)
+    cell_rows = [{"run": r.run_dir.name, **dataclasses.asdict(r), "final_return": final[r]} for r in done]
+    write_csv(cmd.sweep_dir / "cells.csv", [{k: v for k, v in row.items() if k != "run_dir"} for row in cell_rows])
+    print_table(rows, list(rows[0]))
+    sweep_figures(cmd.sweep_dir, rows, curves)
+    if cmd.fidelity:
+        sweep_fidelity(cmd.sweep_dir, done)
+
+
+def errorbar_iqm(ax, x: str, rows: list[dict], **style) -> None:
+    """IQM of the final return against rows' column x, with its 95% CI as error bars."""
+    y, low, high = (np.array([r[k] for r in rows]) for k in ("iqm", "iqm_lo", "iqm_hi"))
+    ax.errorbar([r[x] for r in rows], y, [y - low, high - y], capsize=3, **style)
+
+
+def sweep_figures(out: Path, rows: list[dict], curves: dict[SweepRun, dict[int, list[float]]]) -> None:
+    """return_vs_k.png, return_vs_horizon.png (sweep.csv's IQM and CI) and curves.png (eval.csv, a panel per group)."""
+    plt = pyplot()
+    horizons, families = sorted({r["horizon"] for r in rows}), dict.fromkeys((r["dynamics"], r["num_experts"]) for r in rows)
+    fig_k, ax_k = plt.subplots(figsize=(6, 4))  # a line per family (prism, moe) and horizon; mlp a horizontal band
+    for i, h in enumerate(horizons):
+        for dynamics, fmt in (("prism", "-o"), ("moe", "--s")):
+            line = [r for r in rows if (r["dynamics"], r["horizon"]) == (dynamics, h)]
+            if line:
+                errorbar_iqm(ax_k, "num_experts", line, fmt=fmt, color=f"C{i}", label=f"{dynamics} H={h}")
+        for r in (r for r in rows if (r["dynamics"], r["horizon"]) == ("mlp", h)):
+            ax_k.axhline(r["iqm"], color=f"C{i}", ls=":", label=f"mlp H={h}")
+            ax_k.axhspan(r["iqm_lo"], r["iqm_hi"], color=f"C{i}", alpha=0.1)
+    ax_k.set(xlabel="experts K", xticks=sorted({r["num_experts"] for r in rows if r["num_experts"] != ""}))
+    fig_h, ax_h = plt.subplots(figsize=(6, 4))  # a line per family and K
+    for dynamics, k in families:
+        line = [r for r in rows if (r["dynamics"], r["num_experts"]) == (dynamics, k)]
+        errorbar_iqm(ax_h, "horizon", line, fmt="-o", label=dynamics + (f" K={k}" if k != "" else ""))
+    ax_h.set(xlabel="horizon H", xticks=horizons)
+    for fig, ax, name in ((fig_k, ax_k, "return_vs_k.png"), (fig_h, ax_h, "return_vs_horizon.png")):
+        ax.set(ylabel="final return")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+        fig.text(0.01, 0.01, "IQM over seeds (tasks pooled) and 95% stratified bootstrap CI", fontsize=6, color="gray")
+        save_figure(fig, out / name)
+    groups = list(dict.fromkeys((r.dynamics, r.num_experts, r.horizon) for r in curves))
+    columns, lines = min(4, len(groups)), -(-len(groups) // 4)
+    fig, axes = plt.subplots(lines, columns, figsize=(3.5 * columns, 2.8 * lines), squeeze=False, sharey=True)
+    for ax, (dynamics, k, h) in zip(axes.flat, groups):
+        for run in (r for r in curves if (r.dynamics, r.num_experts, r.horizon) == (dynamics, k, h)):
+            curve = curves[run]
+            ax.plot(list(curve), [v[0] for v in curve.values()], marker="o", ms=2, label=f"{run.task} s{run.seed}")
+        ax.set_title(dynamics + (f" K={k}" if k != "" else "") + f" H={h}", fontsize=9)
+        ax.set(xlabel="environment steps", ylabel="episode return")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=6)
+    for ax in axes.flat[len(groups) :]:
+        ax.set_visible(False)
+    save_figure(fig, out / "curves.png")
+    print(f"wrote {out}/: sweep.csv, cells.csv, return_vs_k.png, return_vs_horizon.png, curves.png")
+
+
+def sweep_fidelity(sweep_dir: Path, done: list[SweepRun]) -> None:
+    """`fidelity` on the finished runs of the first seed, one figure per task and horizon (its lines: families and K)."""
+    for task, horizon in dict.fromkeys((r.task, r.horizon) for r in done):
+        picked = [r for r in done if (r.task, r.horizon) == (task, horizon)]
+        first_seed = min(r.seed for r in picked)
+        checkpoints = [weights_file(r.run_dir) for r in picked if r.seed == first_seed]
+        run_fidelity(Fidelity(checkpoints, out=sweep_dir / "fidelity" / f"{task}__h{horizon}"))
+
+
+# ---------------------------------------------------------------------------- speed: paper Table II
 @dataclass
 class Speed:
     """Paper Table II and per-step costs: act() (plan) latency, plans/s, batched world-model steps/s, update and env-step
@@ -826,7 +1011,7 @@ class Speed:
     """output CSV"""
     sizes: list[int] = field(default_factory=lambda: [1, 5])
     """model sizes"""
-    dynamics: list[str] = field(default_factory=lambda: ["mlp", "prism"])
+    dynamics: list[prism.Family] = field(default_factory=lambda: ["mlp", "prism"])
     """families (prism and moe once per --num-experts); a size's mlp is the baseline of rel_speed"""
     num_experts: list[int] = field(default_factory=lambda: [2, 4, 6])
     """K of the prism/moe variants"""
@@ -897,7 +1082,7 @@ def speed_row(cmd: Speed, size: int, name: str, family: str, num_experts: int, m
     """Time one variant (run in a fresh process): act(), a (num_samples x horizon) world-model rollout, update, env step."""
     if cmd.threads:
         torch.set_num_threads(cmd.threads)
-    device, env, rng = auto_device(cmd.device), envs.make_env(cmd.task, 0), np.random.default_rng(0)
+    device, env, rng = resolve_device(cmd.device), envs.make_env(cmd.task, 0), np.random.default_rng(0)
     cfg = speed_config(cmd, size, family, num_experts, mlp_dim)
     buffer = tdmpc.ReplayBuffer(5000, env.obs_dim, env.action_dim, cfg.horizon, env.episode_length)
     for _ in range(4):  # random episodes to sample updates from
@@ -956,7 +1141,7 @@ def run_speed(cmd: Speed) -> None:
         iterations=cmd.iterations,
         num_experts=min(cmd.num_experts, default=1),
     )
-    auto_device(cmd.device)
+    resolve_device(cmd.device)
     env, variants = envs.make_env(cmd.task, 0), []
     for size in cmd.sizes:
         for family in cmd.dynamics:
@@ -999,6 +1184,7 @@ def run_speed(cmd: Speed) -> None:
     )
 
 
+# ------------------------------------------------------------------------------------------- memory
 @dataclass
 class Memory:
     """Resident memory over many updates and plans (a leak shows as a slope), and the replay buffer's size vs capacity."""
@@ -1021,11 +1207,6 @@ class Memory:
     capacity: int = 500_000
     """replay capacity (agent steps) whose memory is predicted and then measured by filling it"""
     out: Path = Path("results/memory.json")
-
-
-def rss_mb() -> float:
-    """Current resident set size of this process in MB (Linux /proc)."""
-    return int(Path("/proc/self/statm").read_text().split()[1]) * resource.getpagesize() / 2**20
 
 
 def run_memory(cmd: Memory) -> None:
@@ -1098,7 +1279,7 @@ def run_memory(cmd: Memory) -> None:
     )
 
 
-# ---------------------------------------------------------------------------------------------------- probe (issue 12)
+# ---------------------------------------------- probe: the world-model blocks on fixed offline data
 PROBE_VARIANTS = {  # name -> AgentConfig overrides of the small settings below
     "mlp": {"dynamics": "mlp"},
     "prism": {},
@@ -1197,18 +1378,7 @@ def run_probe(cmd: Probe) -> None:
     print(f"-> {cmd.out}")
 
 
-class UsageError(Exception):
-    """A mistake on the command line: one line, exit code 2."""
-
-
-def auto_device(device: str) -> str:
-    if device == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise UsageError(f"--device {device} asked for CUDA, which this machine lacks: use --device cpu")
-    return device
-
-
+# ------------------------------------------------------------------------------------- command line
 COMMANDS = {
     "returns": (Returns, run_returns),
     "curves": (Curves, run_curves),
@@ -1220,12 +1390,44 @@ COMMANDS = {
     "memory": (Memory, run_memory),
     "probe": (Probe, run_probe),
     "gradients": (Gradients, run_gradients),
+    "sweep": (SweepResults, run_sweep_results),
 }
+
+
+def parse_cli(parse):
+    """Run a tyro parse, with tyro's boxed usage error (bad choice, bad value, unknown flag) cut to one line on stderr
+    and exit code 2, as every other error of ours. --help is untouched (it goes to stdout)."""
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured):
+            return parse()
+    except SystemExit as e:
+        text = captured.getvalue()
+        lines = [line for line in text.splitlines() if line.strip()]
+        if e.code in (0, None) or not lines:
+            sys.stderr.write(text)
+            raise
+        blocks = [[]]  # the box's sections, split at its rules; its first line is the title (rich draws the box
+        for line in lines[1:]:  # with ─ and │ on a terminal, with - and spaces when stderr is captured)
+            inner = line.strip().strip("│|╭╮╰╯").strip()
+            if inner and set(inner) <= {"─", "-"}:
+                if blocks[-1]:
+                    blocks.append([])
+            elif inner:
+                blocks[-1].append(inner)
+        message = " ".join(blocks[0])
+        for block in blocks[1:]:
+            if block and block[0].startswith("Perhaps you meant"):
+                message += "; perhaps you meant " + ", ".join(b.split()[0] for b in block[1:] if b.startswith("-"))
+        hint = next((b[-1] for b in blocks if b and b[-1].startswith("For full helptext")), "")
+        print(f"error: {message}" + (f" ({hint[0].lower() + hint[1:]})" if hint else ""), file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 def cli(argv: list[str]) -> int:
     """The command line: run one subcommand; errors a user can fix become one line and exit code 2."""
-    cmd = tyro.extras.subcommand_cli_from_dict({name: cls for name, (cls, _) in COMMANDS.items()}, args=argv, prog="eval.py")
+    commands = {name: cls for name, (cls, _) in COMMANDS.items()}
+    cmd = parse_cli(lambda: tyro.extras.subcommand_cli_from_dict(commands, args=argv, prog="eval.py"))
     try:
         COMMANDS[{cls: name for name, (cls, _) in COMMANDS.items()}[type(cmd)]][1](cmd)
         return 0

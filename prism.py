@@ -19,16 +19,20 @@ families share one interface:
 `prism` (orthogonal MoE), `moe` (the same without Gram-Schmidt) and `mlp` (TD-MPC2's monolithic net).
 Only torch is needed: copy this file into another project as it is.
 
-    python -c "import torch, prism; b = prism.MoE(10, 3, num_experts=4, expert_dim=16); print(b(torch.randn(5, 10)).shape)"
+    python -c "import torch, prism; b = prism.PrismBlock(10, 3, num_experts=4, expert_dim=16); print(b(torch.randn(5, 10)).shape)"
 """
+
+from typing import Literal, get_args
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-FAMILIES = ("prism", "moe", "mlp")
-RESIDUALS = ("none", "log", "linear")
-MIXTURES = ("layernorm", "unit")
+Family = Literal["prism", "moe", "mlp"]  # orthogonal MoE, the same without Gram-Schmidt, TD-MPC2's monolithic net
+FAMILIES = get_args(Family)
+Residual = Literal["none", "log", "linear"]
+Mixture = Literal["layernorm", "unit"]
+RESIDUALS, MIXTURES = get_args(Residual), get_args(Mixture)
 
 
 def mish(x: torch.Tensor) -> torch.Tensor:
@@ -127,8 +131,9 @@ def gram_schmidt(u: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
     return torch.stack(vs, dim=-2)
 
 
-class MoE(nn.Module):
-    """The PRISM block: K experts, optional Gram-Schmidt, a softmax gate with temperature, a shared head.
+class PrismBlock(nn.Module):
+    """The PRISM block: K experts, Gram-Schmidt (Eq. 5), a softmax gate with temperature, a shared head. With
+    orthogonal=False it is the `moe` family, the paper's vanilla-MoE ablation: the same block without Gram-Schmidt.
 
     forward(x) maps (..., in_dim) -> (..., out_dim); forward(x, diagnostics=True) also returns a dict of detached
     per-call statistics (gate weights, gate entropy, orthogonality error, per-expert load). Nothing is kept
@@ -204,7 +209,7 @@ def make_head(
     if family == "mlp":
         return mlp(in_dim, [mlp_dim, mlp_dim], out_dim)
     if family in ("prism", "moe"):
-        return MoE(in_dim, out_dim, num_experts, expert_dim, orthogonal=family == "prism", eps=eps, mixture=mixture)
+        return PrismBlock(in_dim, out_dim, num_experts, expert_dim, orthogonal=family == "prism", eps=eps, mixture=mixture)
     raise ValueError(f"unknown dynamics family {family!r}; choose one of {', '.join(FAMILIES)}")
 
 
@@ -219,7 +224,7 @@ class Dynamics(nn.Module):
         if residual not in RESIDUALS:
             raise ValueError(f"unknown residual {residual!r}; choose one of {', '.join(RESIDUALS)}")
         self.head, self.simnorm = head, SimNorm(simplex_dim)
-        self.moe = isinstance(head, MoE)
+        self.moe = isinstance(head, PrismBlock)
         self.residual = residual if self.moe else "none"
         self.out_norm = nn.Identity()  # TD-MPC2 ends its dynamics with LayerNorm before SimNorm
         if not self.moe:
@@ -259,6 +264,6 @@ def init_weights(module: nn.Module) -> None:
 
 def zero_last_layer(module: nn.Module) -> None:
     """Zero the output layer (TD-MPC2 does this for reward and Q, so both start at a prediction of 0)."""
-    last = module.head if isinstance(module, MoE) else module[-1]
+    last = module.head if isinstance(module, PrismBlock) else module[-1]
     nn.init.zeros_(last.weight)
     nn.init.zeros_(last.bias)

@@ -12,6 +12,7 @@ import os
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal, get_args
 
 import numpy as np
 import torch
@@ -28,7 +29,8 @@ MODEL_SIZES = {
     48: (1792, 1792, 768, 5),
 }
 ENCODER_LAYERS = {1: 1, 5: 1, 19: 2, 48: 3}  # hidden layers of the encoder (TD-MPC2: max(num_enc_layers - 1, 1))
-POLICY_UPDATES = ("tdmpc2", "imagined", "imagined-return")
+PolicyUpdate = Literal["tdmpc2", "imagined", "imagined-return"]
+POLICY_UPDATES = get_args(PolicyUpdate)
 # values of settings added since the first runs, for a saved config that lacks them: the block those runs trained
 LEGACY_DEFAULTS = {"residual": "log", "mixture": "unit"}
 
@@ -37,7 +39,7 @@ LEGACY_DEFAULTS = {"residual": "log", "mixture": "unit"}
 class AgentConfig:
     """TD-MPC2 + PRISM hyperparameters (defaults: official TD-MPC2, PRISM K=4)."""
 
-    dynamics: str = "prism"
+    dynamics: prism.Family = "prism"
     """world-model family for dynamics and reward: prism (orthogonal MoE), moe (no Gram-Schmidt), mlp (TD-MPC2)"""
     num_experts: int = 4
     """K, the number of experts (prism and moe only)"""
@@ -45,10 +47,10 @@ class AgentConfig:
     """expert width h (default mlp_dim // 2, which keeps PRISM K=4 near the MLP's parameter count)"""
     gs_eps: float = 1e-6
     """eps of the stabilised Gram-Schmidt, Eq. 5"""
-    residual: str = "none"
+    residual: prism.Residual = "none"
     """residual of the prism/moe dynamics: none (SimNorm(LayerNorm(y)), TD-MPC2's ending, default), log (SimNorm(log z +
     y), an identity at initialisation) or linear (SimNorm(z + y), the paper's equation as printed)"""
-    mixture: str = "layernorm"
+    mixture: prism.Mixture = "layernorm"
     """what the prism/moe output head reads: layernorm (LayerNorm(m), norm ~sqrt(h), default) or unit (m itself, ||m||
     <= 1: the earlier block)"""
     tau_start: float = 1.0
@@ -57,7 +59,7 @@ class AgentConfig:
     """gate temperature after --tau-decay-updates updates (linear schedule)"""
     tau_decay_updates: int = 100_000
     """number of gradient updates over which the gate temperature anneals"""
-    model_size: int = 5
+    model_size: Literal[1, 5, 19, 48] = 5
     """TD-MPC2 model-size preset: 1, 5, 19 or 48 (million parameters, roughly)"""
     mlp_dim: int | None = None
     """override the preset's mlp width (e.g. a capacity-matched mlp baseline)"""
@@ -103,13 +105,39 @@ class AgentConfig:
     """task embedding size in multi-task training (default 96; train.py uses 64 for mt30 at model sizes 5-48)"""
     dropout: float = 0.01
     """dropout on the first Q layer"""
-    policy_update: str = "tdmpc2"
+    policy_update: PolicyUpdate = "tdmpc2"
     """how the policy prior learns: tdmpc2 (TD-MPC2's: pi on the latents of the data's actions, no gradient through the
     dynamics), imagined (the paper's Algorithm 1: an H-step rollout of pi through the model, -(1/H) sum_j Q/scale +
     entropy, backpropagated through the dynamics) or imagined-return (PWM-style: discounted model rewards plus a
     terminal Q along the same rollout)"""
     mpc: bool = True
     """plan with MPPI (--no-mpc: act from the policy prior alone, the PWM setting)"""
+
+    def widths(self) -> dict[str, int]:
+        """The sizes this config builds (the preset's, overridden by the flags): enc, mlp, latent, expert, num_q, and task
+        (the task embedding of a multi-task agent)."""
+        enc_dim, mlp_dim, latent_dim, num_q = MODEL_SIZES[self.model_size]
+        mlp_dim = self.mlp_dim or mlp_dim
+        expert, task = self.expert_dim or mlp_dim // 2, self.task_dim or 96
+        return dict(enc=self.enc_dim or enc_dim, mlp=mlp_dim, latent=self.latent_dim or latent_dim, expert=expert,
+                    num_q=num_q, task=task)  # fmt: skip
+
+    def family(self) -> str:
+        """Run-name part: 'mlp', 'prism-k4', 'moe-k2', and a suffix for a block other than the default
+        ('prism-k4-log-residual-unit-mixture')."""
+        if self.dynamics == "mlp":
+            return "mlp"
+        suffix = f"-{self.residual}-residual" if self.residual != "none" else ""
+        return f"{self.dynamics}-k{self.num_experts}{suffix}" + (f"-{self.mixture}-mixture" if self.mixture != "layernorm" else "")
+
+    def describe(self) -> str:
+        """Human-readable block: 'mlp' or 'prism K=4, h=64' with the residual and mixture when not the default."""
+        if self.dynamics == "mlp":
+            return "mlp"
+        text = f"{self.dynamics} K={self.num_experts}, h={self.widths()['expert']}"
+        return text + (f", {self.residual} residual" if self.residual != "none" else "") + (
+            f", {self.mixture} mixture" if self.mixture != "layernorm" else ""
+        )
 
 
 def symlog(x):
@@ -175,16 +203,11 @@ class WorldModel(nn.Module):
         action_masks=None,
     ):
         super().__init__()
-        enc_dim, mlp_dim, latent_dim, num_q = MODEL_SIZES[cfg.model_size]
-        enc_dim, mlp_dim, latent_dim = (
-            cfg.enc_dim or enc_dim,
-            cfg.mlp_dim or mlp_dim,
-            cfg.latent_dim or latent_dim,
-        )
-        expert_dim = cfg.expert_dim or mlp_dim // 2
+        w = cfg.widths()
+        enc_dim, mlp_dim, latent_dim, expert_dim, num_q = w["enc"], w["mlp"], w["latent"], w["expert"], w["num_q"]
         self.latent_dim, self.action_dim, self.num_q = latent_dim, action_dim, num_q
         self.multitask = num_tasks > 1
-        task_dim = (cfg.task_dim or 96) if self.multitask else 0
+        task_dim = w["task"] if self.multitask else 0
         if self.multitask:
             self.task_emb = nn.Embedding(num_tasks, task_dim, max_norm=1.0)
         masks = (
@@ -237,8 +260,8 @@ class WorldModel(nn.Module):
         nn.init.zeros_(self.qs[-1].weight)
         self.target_qs = copy.deepcopy(self.qs).requires_grad_(False)
 
-    def moe_blocks(self) -> list[prism.MoE]:
-        return [m for m in (self.dynamics.head, self.reward) if isinstance(m, prism.MoE)]
+    def moe_blocks(self) -> list[prism.PrismBlock]:
+        return [m for m in (self.dynamics.head, self.reward) if isinstance(m, prism.PrismBlock)]
 
     def with_task(self, x, task):
         """Append the task embedding e_task (multi-task only); task is a (N,) long tensor broadcast over x's leading dims."""
@@ -256,7 +279,7 @@ class WorldModel(nn.Module):
     def reward_logits(self, z, a, task=None, diagnostics=False):
         x = self.with_task(torch.cat([z, a], -1), task)
         if diagnostics:  # (logits, the MoE's diagnostics or {} for the mlp)
-            return self.reward(x, diagnostics=True) if isinstance(self.reward, prism.MoE) else (self.reward(x), {})
+            return self.reward(x, diagnostics=True) if isinstance(self.reward, prism.PrismBlock) else (self.reward(x), {})
         return self.reward(x)
 
     def policy(self, z, task=None):
@@ -716,6 +739,19 @@ OPTIMISER_KEYS = ("optim", "pi_optim")  # the parts of TDMPC2.state_dict() that 
 
 class CheckpointError(Exception):
     """A checkpoint that cannot be used: missing, corrupted, from another version or another configuration."""
+
+
+class UsageError(Exception):
+    """A mistake on the command line of train.py or eval.py: printed as one line, exit code 2."""
+
+
+def resolve_device(device: str) -> str:
+    """--device: auto is CUDA when present, else the CPU; asking for CUDA without it is a UsageError."""
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise UsageError(f"--device {device} asked for CUDA, which this torch build or machine lacks: use --device cpu")
+    return device
 
 
 def save_checkpoint(state: dict, path: Path) -> None:

@@ -1,4 +1,8 @@
-"""Unit tests against independent references, CLI errors, checkpoints, and tiny end-to-end runs."""
+"""Unit tests against independent references, CLI errors, checkpoints, and tiny end-to-end runs.
+
+Two tiers (pytest.ini): `python -m pytest -q test_prism.py -m "not slow"` runs the unit and reference tests, well under a
+minute; the tests marked slow run train.py or eval.py (as subprocesses or on a trained run), kill and resume, or sweep.
+CI runs both: `python -m pytest -q test_prism.py`."""
 
 import csv
 import json
@@ -134,7 +138,7 @@ def test_gram_schmidt_is_finite_for_degenerate_inputs():
 def test_batched_experts_match_a_loop():
     torch.manual_seed(0)
     K, d_in, h, d_out = 4, 10, 12, 7
-    block = prism.MoE(d_in, d_out, K, h)
+    block = prism.PrismBlock(d_in, d_out, K, h)
     with torch.no_grad():  # non-trivial LayerNorm affines and gate so the check covers them
         for p in block.parameters():
             p.add_(0.1 * torch.randn_like(p))
@@ -165,27 +169,27 @@ def test_batched_experts_match_a_loop():
     torch.testing.assert_close(info["w"], w)
     assert info["ortho_error"] < 1e-4 and abs(float(info["load"].sum()) - 1) < 1e-5
     assert 0 <= info["entropy"] <= np.log(K) + 1e-6
-    vanilla = prism.MoE(d_in, d_out, K, h, orthogonal=False)
+    vanilla = prism.PrismBlock(d_in, d_out, K, h, orthogonal=False)
     vanilla.load_state_dict(block.state_dict())
     torch.testing.assert_close(vanilla(x), block.head(ln((w.unsqueeze(-1) * u).sum(1))), rtol=1e-4, atol=1e-5)
-    unit = prism.MoE(d_in, d_out, K, h, mixture="unit")  # the earlier block: the head reads m itself
+    unit = prism.PrismBlock(d_in, d_out, K, h, mixture="unit")  # the earlier block: the head reads m itself
     unit.load_state_dict({k: t for k, t in block.state_dict().items() if not k.startswith("mixture_norm.")})
     torch.testing.assert_close(unit(x), block.head(m), rtol=1e-4, atol=1e-5)
     with pytest.raises(ValueError, match="unknown mixture"):
-        prism.MoE(d_in, d_out, K, h, mixture="sqrt")
+        prism.PrismBlock(d_in, d_out, K, h, mixture="sqrt")
 
 
 def test_mixture_layernorm_gives_the_head_a_hidden_layers_scale():
     """||m|| <= 1 (unit vectors mixed by a softmax), whatever the gate; LayerNorm(m) has norm sqrt(h), as a hidden layer."""
     torch.manual_seed(0)
     h = 64
-    block = prism.MoE(10, 3, 4, h)
+    block = prism.PrismBlock(10, 3, 4, h)
     x = torch.randn(32, 10)
     seen = {}
     block.head.register_forward_hook(lambda mod, inp, out: seen.update(inp=inp[0]))
     block(x)
     torch.testing.assert_close(seen["inp"].norm(dim=-1), torch.full((32,), math.sqrt(h)), rtol=1e-2, atol=0)  # LN eps
-    unit = prism.MoE(10, 3, 4, h, mixture="unit")
+    unit = prism.PrismBlock(10, 3, 4, h, mixture="unit")
     unit.head.register_forward_hook(lambda mod, inp, out: seen.update(inp=inp[0]))
     unit(x)
     assert (seen["inp"].norm(dim=-1) <= 1 + 1e-5).all()
@@ -201,11 +205,11 @@ def test_mish_matches_torch():
 
 def test_moe_rejects_more_experts_than_width():
     with pytest.raises(ValueError, match="K <= h"):
-        prism.MoE(8, 4, num_experts=9, expert_dim=8)
+        prism.PrismBlock(8, 4, num_experts=9, expert_dim=8)
 
 
 def test_dynamics_residual_is_identity_for_a_zero_update():
-    head = prism.MoE(16 + 2, 16, 4, 8)
+    head = prism.PrismBlock(16 + 2, 16, 4, 8)
     torch.nn.init.zeros_(head.head.weight), torch.nn.init.zeros_(head.head.bias)
     dyn = prism.Dynamics(head, simplex_dim=8, residual="log")
     z = prism.SimNorm(8)(torch.randn(5, 16) * 3)
@@ -219,7 +223,7 @@ def test_dynamics_residual_variants():
     """--residual: none (softmax(LayerNorm(y)), TD-MPC2's ending), log (softmax(log z + y) = z * e^y renormalised), linear
     (softmax(z + y))."""
     torch.manual_seed(0)
-    head = prism.MoE(18, 16, 4, 8)
+    head = prism.PrismBlock(18, 16, 4, 8)
     z, x = prism.SimNorm(8)(torch.randn(5, 16) * 3), torch.randn(5, 18)
     y = head(x).view(5, 2, 8)
     zg = z.view(5, 2, 8)
@@ -304,9 +308,12 @@ def test_update_and_plan(dynamics):
     assert ("gate_entropy" in out) == (dynamics != "mlp")
     assert not torch.equal(enc_before, agent.model.encoder[0][0].weight)
     a = agent.act(np.zeros(5, np.float32), t0=True)
-    assert a.shape == (2,) and np.all(np.abs(a) <= 1)
-    a2 = agent.act(np.zeros(5, np.float32), t0=False, eval_mode=True)
-    assert np.all(np.abs(a2) <= 1)
+    assert a.shape == (2,) and np.isfinite(a).all()
+    plans = []
+    for _ in range(2):  # the planner's noise is torch's: the same seed gives the same plan
+        torch.manual_seed(1)
+        plans.append(agent.act(np.ones(5, np.float32), t0=True, eval_mode=True))
+    np.testing.assert_array_equal(*plans)
 
 
 def test_policy_entropy_is_tdmpc2s_scaled_gaussian_entropy():
@@ -356,7 +363,7 @@ def test_update_returns_nothing_that_holds_a_graph():
     assert {"task_gate_entropy_sum", "reward_gate_entropy", "latent_rank", "identity_ratio"} <= set(out)
     assert all(v.grad_fn is None and not v.requires_grad for v in out.values())
     x = torch.randn(4, 10, requires_grad=True)
-    assert prism.MoE(10, 3, 2, 8)(x, diagnostics=True)[1]["w"].grad_fn is None
+    assert prism.PrismBlock(10, 3, 2, 8)(x, diagnostics=True)[1]["w"].grad_fn is None
 
 
 def test_latent_health_against_hand_computation():
@@ -373,6 +380,7 @@ def test_latent_health_against_hand_computation():
     torch.testing.assert_close(tdmpc.effective_rank(line), torch.tensor(1.0), atol=1e-3, rtol=0)
 
 
+@pytest.mark.slow
 def test_world_model_blocks_learn_as_fast_as_the_mlp():
     """Regression (the issue "PRISM must learn at least as fast as the MLP"): 200 updates on the same random-action
     walker episodes and batches. The PRISM block keeps the latent's variance and learns the reward about as fast as the
@@ -520,11 +528,14 @@ def test_checkpoint_round_trip(tmp_path):
         (["--num-experts", "300", "--model-size", "1"], "expert width 192"),
         (["--horizon", "0"], "--horizon must be positive"),
         (["--gs-eps", "0"], "--gs-eps must be positive"),
-        (["--dynamics", "transformer"], "--dynamics"),
-        (["--residual", "exp"], "--residual 'exp' is not one of none, log, linear"),
-        (["--mixture", "sqrt"], "--mixture 'sqrt' is not one of layernorm, unit"),
-        (["--preset", "tiny"], "--preset 'tiny' is not one of small"),
-        (["--policy-update", "pwm"], "--policy-update 'pwm' is not one of tdmpc2, imagined, imagined-return"),
+        (["--dynamics", "transformer"], "invalid choice 'transformer' for argument '--dynamics'. Expected one of ('prism'"),
+        (["--residual", "exp"], "invalid choice 'exp' for argument '--residual'. Expected one of ('none', 'log', 'linear')"),
+        (["--mixture", "sqrt"], "invalid choice 'sqrt' for argument '--mixture'"),
+        (["--preset", "tiny"], "invalid choice 'tiny' for argument '--preset'"),
+        (["--policy-update", "pwm"], "invalid choice 'pwm' for argument '--policy-update'"),
+        (["--model-size", "3"], "invalid choice '3' for argument '--model-size'. Expected one of ('1', '5', '19', '48')"),
+        (["--steps", "1e5x"], "Error parsing --steps: invalid literal for int()"),
+        (["--stepz", "100"], "Unrecognized options: --stepz, 100; perhaps you meant --steps (for full helptext, run"),
         (["--resume", "/nonexistent/run"], "no config.json and checkpoint.pt"),
         (["--run-dir", "/proc/forbidden"], "cannot write to run directory"),
         (["--episode-length", "3", "--horizon", "3"], "--episode-length 3 must be between --horizon + 1 (4) and 500"),
@@ -532,10 +543,10 @@ def test_checkpoint_round_trip(tmp_path):
 )
 def test_train_cli_errors(args, message, capsys):
     code, err = in_process(train, *args, capsys=capsys)
-    lines = err.strip().splitlines()
-    assert code == 2 and message in err and (len(lines) == 1 or "usage" in err.lower()), err
+    assert code == 2 and message in err and err.startswith("error: ") and err.strip().count("\n") == 0, err
 
 
+@pytest.mark.slow
 def test_cli_error_exit_code():
     """The same errors through the real command line: one line on stderr, exit code 2."""
     proc = run("train.py", "--task", "walker-rn", check=False)
@@ -555,6 +566,7 @@ def tiny_run(tmp_path_factory):
     return run_dir
 
 
+@pytest.mark.slow
 def test_train_outputs(tiny_run, tmp_path):
     config = json.loads((tiny_run / "config.json").read_text())
     assert config["task"] == "cartpole-swingup" and config["agent"]["num_experts"] == 4
@@ -581,11 +593,13 @@ def test_train_outputs(tiny_run, tmp_path):
         assert torch.equal(a, b), name
 
 
+@pytest.mark.slow
 def test_resume_refuses_another_config(tiny_run, capsys):
     code, err = in_process(train, "--resume", tiny_run, "--dynamics", "mlp", capsys=capsys)
     assert code == 2 and "--dynamics prism" in err and len(err.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_resume_continues_the_run(tiny_run, tmp_path):
     import shutil
 
@@ -599,6 +613,7 @@ def test_resume_continues_the_run(tiny_run, tmp_path):
     assert steps == ["0", "400", "800", "1200", "1600"]
 
 
+@pytest.mark.slow
 def test_resume_of_a_run_from_an_older_version(tiny_run, tmp_path):
     """Settings added since a run was saved take their defaults on resume (--episode-length), or the value the run trained
     with where the default changed since (--residual log and --mixture unit: tdmpc.LEGACY_DEFAULTS)."""
@@ -634,6 +649,7 @@ def test_csv_log_upgrades_an_older_header(tmp_path):
     assert [r["step"] for r in read_csv(path)] == ["1000", "2000", "3000"]
 
 
+@pytest.mark.slow
 def test_kill_and_resume_matches_uninterrupted(tiny_run, tmp_path):
     """kill -9 in the middle of episode 5, resume: same buffer and step count as the uninterrupted run, same curve."""
     killed = tmp_path / "killed"
@@ -665,6 +681,7 @@ def test_kill_and_resume_matches_uninterrupted(tiny_run, tmp_path):
         ]
 
 
+@pytest.mark.slow
 def test_eval_returns_and_video(tiny_run, tmp_path):
     out = tmp_path / "returns.json"
     run(
@@ -692,9 +709,36 @@ def test_eval_errors(tmp_path, capsys):
     assert code == 2 and "not a readable checkpoint" in err and len(err.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_curves_plot(tiny_run, tmp_path):
     run("eval.py", "curves", "--runs", tiny_run, "--out", tmp_path / "c.png")
     assert (tmp_path / "c.png").stat().st_size > 5000
+
+
+def test_curves_group_seeds(tmp_path, monkeypatch):
+    """--group-seeds: runs that differ only in the seed become one line, their mean over seeds at the steps all reached,
+    with a 95% Student-t band (t(0.975, 1) = 12.706 for 2 seeds); another family stays its own line; the CSV holds it."""
+    config = json.loads((ROOT / "runs/walker-run__prism-k4__small-v2__s1/config.json").read_text())
+    curves = {("prism", 1): [(0, 10.0), (10_000, 100.0), (20_000, 300.0)], ("prism", 2): [(0, 20.0), (10_000, 140.0)],
+              ("mlp", 1): [(0, 5.0), (10_000, 50.0)]}  # fmt: skip
+    runs = []
+    for (dynamics, seed), rows in curves.items():
+        run_dir = tmp_path / f"{dynamics}{seed}"
+        run_dir.mkdir()
+        (run_dir / "config.json").write_text(json.dumps(config | {"seed": seed, "agent": config["agent"] | {"dynamics": dynamics}}))
+        (run_dir / "eval.csv").write_text("step,reward,seed\n" + "".join(f"{s},{r},{seed}\n" for s, r in rows))
+        runs.append(run_dir)
+    figures = []
+    monkeypatch.setattr(ev, "save_figure", lambda fig, path: figures.append(fig))
+    ev.run_curves(ev.Curves(runs=runs, out=tmp_path / "c.png", group_seeds=True))
+    lines = {ln.get_label(): ln for ln in figures[0].axes[0].get_lines() if "published" not in ln.get_label()}
+    assert sorted(lines) == ["mlp (size 1, mlp_dim 128), 1 seed", "prism K=4, h=64 (size 1, mlp_dim 128), 2 seeds"]
+    prism_line = lines["prism K=4, h=64 (size 1, mlp_dim 128), 2 seeds"]
+    assert list(prism_line.get_xdata()) == [0, 10_000] and list(prism_line.get_ydata()) == [15.0, 120.0]
+    rows = [r for r in read_csv(tmp_path / "c.csv") if r["run"].startswith("prism")]
+    half = 12.7062 * np.std([100.0, 140.0], ddof=1) / np.sqrt(2)
+    assert float(rows[1]["lo"]) == pytest.approx(120 - half, rel=1e-4) and float(rows[1]["hi"]) == pytest.approx(120 + half, rel=1e-4)
+    assert rows[1]["seeds"] == "2"
 
 
 def test_published_curves_ship_with_the_repository():
@@ -717,6 +761,7 @@ def wait_for(predicate, timeout=120.0):
         time.sleep(0.05)
 
 
+@pytest.mark.slow
 def test_random_kills_never_break_the_checkpoint(tmp_path):
     """SIGKILL at random moments, three times, resuming each time: the checkpoint always loads and the run finishes."""
     import random
@@ -742,6 +787,7 @@ def test_random_kills_never_break_the_checkpoint(tmp_path):
     assert torch.load(ckpt, weights_only=True)["step"] == 500
 
 
+@pytest.mark.slow
 def test_half_written_checkpoint_is_ignored(tmp_path, tiny_run):
     """A crash inside save_checkpoint leaves at most a stray .tmp: the previous checkpoint stays valid and resumable."""
     import shutil
@@ -755,6 +801,7 @@ def test_half_written_checkpoint_is_ignored(tmp_path, tiny_run):
     assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["step"] == 800
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_interrupt_saves_a_checkpoint(tmp_path, sig):
     run_dir = tmp_path / "r"
@@ -779,6 +826,7 @@ def test_interrupt_saves_a_checkpoint(tmp_path, sig):
     assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["step"] == 500
 
 
+@pytest.mark.slow
 def test_a_second_train_py_on_a_run_directory_is_refused(tmp_path, capsys):
     """One writer per run directory: a flock that the kernel drops when its holder dies, kill -9 included."""
     run_dir = tmp_path / "r"
@@ -798,6 +846,7 @@ def test_a_second_train_py_on_a_run_directory_is_refused(tmp_path, capsys):
     train.lock_run_dir(run_dir).close()  # free again
 
 
+@pytest.mark.slow
 def test_interrupt_during_the_pretraining_burst(tmp_path):
     """Ctrl-C inside the burst of seed-step updates stops within an update; the resumed run does the rest of the burst,
     so it ends with exactly one update per agent step, as an uninterrupted run."""
@@ -819,6 +868,7 @@ def test_interrupt_during_the_pretraining_burst(tmp_path):
     assert state["step"] == 1200 and state["agent"]["num_updates"] == 1200
 
 
+@pytest.mark.slow
 def test_disk_full_on_save(tmp_path):
     run_dir = tmp_path / "r"
     run_dir.mkdir()
@@ -833,6 +883,7 @@ def corrupt(run_dir: Path, edit) -> None:
     tdmpc.save_checkpoint({k: v for k, v in state.items() if k != "version"}, run_dir / "checkpoint.pt")
 
 
+@pytest.mark.slow
 def test_nan_stops_the_run_and_keeps_the_checkpoint(tmp_path, tiny_run):
     import shutil
 
@@ -846,6 +897,7 @@ def test_nan_stops_the_run_and_keeps_the_checkpoint(tmp_path, tiny_run):
     assert (run_dir / "checkpoint.pt").read_bytes() == before
 
 
+@pytest.mark.slow
 def test_nan_batches_can_be_skipped(tmp_path, tiny_run):
     import shutil
 
@@ -859,6 +911,7 @@ def test_nan_batches_can_be_skipped(tmp_path, tiny_run):
     assert int(last["skipped_updates"]) > 0 and np.isfinite(float(last["consistency_loss"]))
 
 
+@pytest.mark.slow
 def test_memory_command(tmp_path):
     out = tmp_path / "memory.json"
     run("eval.py", "memory", "--updates", 200, "--every", 50, "--capacity", 5000, "--out", out)
@@ -903,7 +956,6 @@ def test_sweep_dry_run_grid(tmp_path, capsys):
     [
         (["--task", "cartpole-swing"], "unknown task"),
         (["--num-experts", "2", "0"], "--num-experts 0"),
-        (["--dynamics", "prism", "transformer"], "--dynamics 'transformer'"),
         (["--seed"], "--seed needs at least one value"),
         (["--", "--horizon", "5"], "--horizon after --"),
         (["--workers", "0"], "--workers"),
@@ -914,11 +966,17 @@ def test_sweep_usage_errors(args, message):
         train.sweep_main(tyro.cli(train.Sweep, args=[*args, "--dry-run"]))
 
 
+@pytest.mark.slow
 def test_sweep_usage_error_is_one_line():
     proc = sweep("--num-experts", "0", "--dry-run", check=False)
     assert proc.returncode == 2 and proc.stderr.strip().count("\n") == 0 and proc.stderr.startswith("error: --num-experts 0")
+    for args, message in ((["--dynamics", "prism", "transformer"], "invalid choice 'transformer' for argument '--dynamics'"),
+                          (["--", "--stepz", "5"], "Unrecognized options: --stepz, 5; perhaps you meant --steps")):  # fmt: skip
+        proc = sweep("--dry-run", *args, check=False)
+        assert proc.returncode == 2 and proc.stderr.strip().count("\n") == 0 and message in proc.stderr, proc.stderr
 
 
+@pytest.mark.slow
 def test_sweep_pool_kill_resume_skip(tmp_path):
     """Local pool, 2 cells: the first is SIGKILLed after its first checkpoint; it is reported with its log and the other
     cell still runs. A rerun resumes the killed cell (--resume, its log says so), skips the finished one, and
@@ -958,8 +1016,15 @@ def test_sweep_pool_kill_resume_skip(tmp_path):
     for name in ("return_vs_k.png", "return_vs_horizon.png", "curves.png", "cells.csv"):
         assert (tmp_path / name).stat().st_size > 0
     assert "0 to start, 0 to resume, 2 finished" in sweep(*grid, "--aggregate-only", "--", *CELL).stdout
+    # a clone keeps model.pt, not checkpoint.pt: the cell is still finished; eval.py sweep aggregates the same numbers
+    (mlp / "checkpoint.pt").unlink()
+    assert "0 to start, 0 to resume, 2 finished" in sweep(*grid, "--dry-run", "--", *CELL).stdout
+    (tmp_path / "sweep.csv").unlink()
+    run("eval.py", "sweep", "--sweep-dir", tmp_path)
+    assert read_csv(tmp_path / "sweep.csv") == rows
 
 
+@pytest.mark.slow
 def test_sweep_submitit_local_executor_and_failing_cell(tmp_path):
     """The --slurm path through submitit's LocalExecutor (one job array running run_cell): a cell with an unreadable
     checkpoint fails (train.py exits 2) and is reported; the other cell finishes and is aggregated."""
@@ -986,8 +1051,8 @@ def test_iqm_and_stratified_bootstrap():
     from scipy.stats import trim_mean
 
     x = np.array([5.0, 1.0, 9.0, 3.0, 7.0, 100.0, -50.0, 4.0])
-    assert np.isclose(train.iqm(x), trim_mean(x, 0.25))
-    stats = train.stratified_bootstrap({"a": np.array([1.0, 2.0, 3.0]), "b": np.array([10.0, 10.0])})
+    assert np.isclose(ev.iqm(x), trim_mean(x, 0.25))
+    stats = ev.stratified_bootstrap({"a": np.array([1.0, 2.0, 3.0]), "b": np.array([10.0, 10.0])})
     assert np.isclose(stats["mean"], 26 / 5)
     assert stats["mean_lo"] <= stats["mean"] <= stats["mean_hi"]
     # stratified: every resample keeps 3 seeds of a and 2 of b, so the mean stays within [(3*1+20)/5, (3*3+20)/5]
@@ -1049,6 +1114,7 @@ def test_dynamics_jacobians_match_autograd():
     torch.testing.assert_close(jac[1, 2], want)
 
 
+@pytest.mark.slow
 def test_gradients_analysis(checkpoints, tmp_path, capsys):
     args = ["--horizon", 3, "--starts", 8, "--minibatches", 3, "--batch-size", 4, "--out", tmp_path]
     code, err = in_process(ev, "gradients", "--checkpoints", checkpoints["prism"], checkpoints["mlp"], *args, capsys=capsys)
@@ -1062,6 +1128,7 @@ def test_gradients_analysis(checkpoints, tmp_path, capsys):
     assert (tmp_path / "gradients.png").stat().st_size > 5000
 
 
+@pytest.mark.slow
 def test_fidelity(checkpoints, tmp_path):
     proc = run(
         "eval.py",
@@ -1087,6 +1154,7 @@ def test_fidelity(checkpoints, tmp_path):
     assert (tmp_path / "fidelity.png").stat().st_size > 5000
 
 
+@pytest.mark.slow
 def test_fidelity_on_shared_episodes(checkpoints, tmp_path, monkeypatch):
     """--shared-episodes: only the prism agent collects, and the mlp is scored on its episode as open_loop_fidelity
     scores it directly. (Untrained agents with zero-initialised reward and Q plan the same actions, so the episodes
@@ -1107,6 +1175,7 @@ def test_fidelity_on_shared_episodes(checkpoints, tmp_path, monkeypatch):
         np.testing.assert_allclose([float(r[k]) for r in rows], want[k].mean(0), rtol=1e-4)
 
 
+@pytest.mark.slow
 def test_gating_push_and_mutual_information(checkpoints, tmp_path):
     proc = run(
         "eval.py",
@@ -1148,33 +1217,32 @@ def test_gating_push_and_mutual_information(checkpoints, tmp_path):
     assert (tmp_path / "gating.png").stat().st_size > 5000
 
 
+@pytest.mark.slow
 def test_transfer(checkpoints, tmp_path):
-    run(
-        "eval.py",
-        "transfer",
-        "--checkpoints",
-        checkpoints["mlp"],
-        "--episodes",
-        1,
-        "--friction-scale",
-        0.5,
-        "--mass-scale",
-        "--solref",
-        "None",
-        "--out",
-        tmp_path,
-    )
+    """transfer.csv against returns computed here with evaluate() on envs built independently (the same seeds), on 2
+    episodes so that success_pct can be 0, 50 or 100; the shifted env really has half the friction."""
+    run("eval.py", "transfer", "--checkpoints", checkpoints["mlp"], "--episodes", 2, "--friction-scale", 0.5, "--mass-scale",
+        "--solref", "None", "--out", tmp_path)  # fmt: skip
     rows = {r["shift"]: r for r in read_csv(tmp_path / "transfer.csv")}
     assert set(rows) == {"source", "friction x0.5"}
-    source = rows["source"]
-    assert float(source["target_mean"]) == float(source["source_mean"]) and float(source["drop_pct"]) == 0
-    assert float(source["success_pct"]) == 100  # one episode is always >= 0.8 x its own mean (returns are >= 0)
-    shifted = rows["friction x0.5"]
-    drop = 100 * (1 - float(shifted["target_mean"]) / float(shifted["source_mean"]))
-    assert float(shifted["drop_pct"]) == pytest.approx(drop, rel=1e-4, abs=1e-3) and float(shifted["success_pct"]) in (0, 100)
+    agent, config, _ = ev.load_agent(checkpoints["mlp"])
+    returns = {}
+    for shift, physics in (("source", {}), ("friction x0.5", {"friction_scale": 0.5})):
+        torch.manual_seed(0)
+        env = envs.make_env("walker-walk", config["seed"] + 20_000, episode_length=config["episode_length"], **physics)
+        returns[shift] = np.array(ev.evaluate(agent, env, 2))
+        friction = env.physics.model.geom_friction[:, 0]
+        assert np.allclose(friction, envs.make_env("walker-walk", 0).physics.model.geom_friction[:, 0] * (0.5 if physics else 1))
+    source = returns["source"].mean()
+    for shift, r in rows.items():
+        assert float(r["source_mean"]) == pytest.approx(source, abs=0.01)
+        assert float(r["target_mean"]) == pytest.approx(returns[shift].mean(), abs=0.01)
+        assert float(r["drop_pct"]) == pytest.approx(100 * (1 - returns[shift].mean() / source), abs=0.01)
+        assert float(r["success_pct"]) == 100 * np.mean(returns[shift] >= 0.8 * source)
     assert (tmp_path / "transfer.png").stat().st_size > 5000
 
 
+@pytest.mark.slow
 def test_speed_table_ii(tmp_path):
     import envs
     import tdmpc
@@ -1204,11 +1272,11 @@ def test_speed_table_ii(tmp_path):
     )
     rows = {r["model"]: r for r in read_csv(out)}
     assert list(rows) == ["mlp", "mlp matched to prism K=4"]
-    for r in rows.values():
-        assert float(r["plan_ms"]) > 0 and float(r["plans_per_s"]) == pytest.approx(1e3 / float(r["plan_ms"]), rel=1e-3)
-        assert float(r["wm_steps_per_s"]) > 0 and float(r["peak_mem_mb"]) >= 0 and float(r["param_mb"]) > 0
-        assert float(r["rel_speed"]) == pytest.approx(float(rows["mlp"]["plan_s"]) / float(r["plan_s"]), rel=1e-3)
     env = envs.make_env("walker-run", 0)
+    for r in rows.values():  # the parameters counted here, on a model built from the row's own widths
+        model = tdmpc.WorldModel(tdmpc.AgentConfig("mlp", model_size=1, mlp_dim=int(r["mlp_dim"])), env.obs_dim, env.action_dim)
+        assert int(r["params"]) == sum(p.numel() for p in model.parameters()) - sum(p.numel() for p in model.target_qs.parameters())
+        assert float(r["plan_ms"]) > 0 and float(r["wm_steps_per_s"]) > 0
     prism4 = tdmpc.WorldModel(tdmpc.AgentConfig(model_size=1, mlp_dim=32, num_experts=4), env.obs_dim, env.action_dim)
     target = sum(p.numel() for net in (prism4.dynamics, prism4.reward) for p in net.parameters())
     matched = rows["mlp matched to prism K=4"]
@@ -1254,6 +1322,7 @@ def test_eval_analysis_errors(args, message, capsys):
     assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
 
 
+@pytest.mark.slow
 def test_gating_needs_a_gate_and_tsne_needs_tasks(checkpoints, tmp_path):
     """In-process (each subprocess costs seconds of imports): the UsageError that main() turns into `error: ...`, exit 2."""
     with pytest.raises(ev.UsageError, match="only mlp checkpoints"):
@@ -1524,6 +1593,7 @@ def mt_run(tmp_path_factory):
     return run_dir, proc.stdout
 
 
+@pytest.mark.slow
 def test_multitask_outputs(mt_run):
     run_dir, stdout = mt_run
     config = json.loads((run_dir / "config.json").read_text())
@@ -1542,6 +1612,7 @@ def test_multitask_outputs(mt_run):
     assert "MB per 1M transitions" in stdout and "| score " in stdout
 
 
+@pytest.mark.slow
 def test_multitask_cycles_tasks_and_masks_actions(mt_run):
     run_dir, stdout = mt_run
     for episode, task in enumerate(MT_TASKS + MT_TASKS[:1], 1):
@@ -1556,6 +1627,7 @@ def test_multitask_cycles_tasks_and_masks_actions(mt_run):
         assert np.abs(obs[e, :, :obs_dim]).sum() > 0 and (action[e, :-1, :action_dim] != 0).all()
 
 
+@pytest.mark.slow
 def test_tsne_and_task_choice_on_a_multitask_checkpoint(mt_run, tmp_path):
     """tsne embeds every task's gate weights; --task picks the task of a multi-task checkpoint that the others analyse."""
     checkpoint = mt_run[0] / "checkpoint.pt"
@@ -1578,6 +1650,7 @@ def test_tsne_and_task_choice_on_a_multitask_checkpoint(mt_run, tmp_path):
         ev.run_returns(ev.Returns(checkpoint=checkpoint, task="walker-run"))
 
 
+@pytest.mark.slow
 def test_curves_of_multitask_and_single_task_runs(mt_run, tiny_run, monkeypatch):
     """One panel per task (a multi-task run's x axis: env steps on that task) and the normalised-score panel."""
     figures = []
@@ -1596,6 +1669,7 @@ def test_curves_of_multitask_and_single_task_runs(mt_run, tiny_run, monkeypatch)
     assert list(score.get_xdata()) == [0, 800] and all(0 <= y <= 1 for y in score.get_ydata())
 
 
+@pytest.mark.slow
 def test_curves_of_a_run_not_evaluated_yet(mt_run, tiny_run, tmp_path, monkeypatch):
     """A run that has started but written no evaluation yet (header-only CSVs) is drawn as nothing, not a crash."""
     fresh = tmp_path / "fresh"
@@ -1613,6 +1687,7 @@ def test_curves_of_a_run_not_evaluated_yet(mt_run, tiny_run, tmp_path, monkeypat
     ]
 
 
+@pytest.mark.slow
 def test_multitask_agent_on_mt30():
     """All 30 MT30 envs build; the agent plans with masked actions and takes an update with per-task gate entropy."""
     import train
@@ -1673,6 +1748,7 @@ def test_multitask_resume_mismatch(tmp_path, capsys):
         _one_line_error(in_process(train, "--resume", tmp_path / name, *args, capsys=capsys), message)
 
 
+@pytest.mark.slow
 def test_multitask_kill_and_resume_matches_uninterrupted(mt_run, tmp_path):
     """kill -9 after episode 2's checkpoint, resume: the same buffer, round-robin position and evaluations as mt_run."""
     full, _ = mt_run

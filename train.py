@@ -6,12 +6,14 @@
     python train.py --resume runs/walker-run__prism-k4__s1
     python train.py sweep --num-experts 2 4 --horizon 3 5 --dynamics prism mlp --seed 1 2 -- --steps 100000 --model-size 1
 
-Writes runs/{run_name}/: config.json, eval.csv (step,reward,seed; env steps), train.csv, checkpoint.pt, model.pt at the end.
+Writes runs/{run_name}/: config.json, eval.csv (step,reward,seed; env steps), train.csv, checkpoint.pt (resume; not for
+git: mostly the replay buffer) and, at the end, model.pt (weights only: what eval.py loads and a finished run commits).
 Every step flag counts environment steps (agent steps x action repeat), the unit of TD-MPC2's curves.
 
 Reading order: Args; prepare() (effective config, run directory); build() (seeding, device, envs, agent, buffer);
-save_checkpoint() / restore(); Logs (CSV files, W&B); evaluate_tasks(); Stop (Ctrl-C, SIGTERM); learn() (the updates
-owed at an agent step); main(), one loop over episodes and agent steps with plain counters. The sweep launcher follows.
+save_checkpoint() / restore(); Logs (CSV files, W&B); evaluate_tasks(); Progress (the bar and the episode lines); Stop
+(Ctrl-C, SIGTERM); learn() (the updates owed at an agent step); main(), one loop over episodes and agent steps with plain
+counters. The sweep launcher follows; what it writes is aggregated by eval.py sweep.
 
 Multi-task (--tasks, TD-MPC2's recipe trained online): one agent and one replay buffer; episode e collects task
 e % num_tasks (round-robin); batches are uniform over all stored slices, so tasks mix in proportion to their episodes
@@ -41,14 +43,15 @@ from typing import Annotated, Literal
 import numpy as np
 import torch
 import tyro
+from tqdm import tqdm
 
 import envs
 import prism
 import tdmpc
-from eval import evaluate, print_table, pyplot, read_curve, save_figure, write_csv
+from eval import SweepResults, evaluate, parse_cli, rss_mb, run_sweep_results
+from tdmpc import UsageError
 
 TRAIN_PY = Path(__file__).resolve()
-EVAL_PY = TRAIN_PY.with_name("eval.py")
 
 ACTION_REPEAT = 2
 # flags that define the experiment: a resumed run must keep them
@@ -102,7 +105,7 @@ class Args:
     """skip an update whose loss, gradient or gate weights are NaN/inf (and count it) instead of stopping the run"""
     buffer_size: int | None = None
     """replay capacity in environment steps (default: --steps, so nothing is overwritten)"""
-    preset: str | None = None
+    preset: Literal["small"] | None = None
     """small: the CPU settings of the committed results (width 128, latent 64, MPPI 64 samples x 2 iterations, 16 elites,
     8 policy trajectories, batch 64: walker-run learns in about 1 h per 100k env steps on one core); agent flags given
     with other values than their defaults win"""
@@ -128,28 +131,13 @@ def apply_preset(args: "Args") -> "Args":
     """Set the preset's agent settings wherever the command line left the default."""
     if args.preset is None:
         return args
-    if args.preset not in PRESETS:
-        raise UsageError(f"--preset {args.preset!r} is not one of {', '.join(PRESETS)}")
     default = tdmpc.AgentConfig()
     changes = {k: v for k, v in PRESETS[args.preset].items() if getattr(args.agent, k) == getattr(default, k)}
     return dataclasses.replace(args, agent=dataclasses.replace(args.agent, **changes))
 
 
-class UsageError(Exception):
-    """A mistake in the command line or the run directory: printed as one line, exit code 2."""
-
-
 class NumericalFault(Exception):
     """A NaN/inf in a loss, gradient or gate weight: printed as one line, exit code 3, the last checkpoint is kept."""
-
-
-def rss_mb() -> float:
-    """Resident memory of this process in MB (logged in train.csv; flat over a run unless something leaks)."""
-    return (
-        int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
-        if sys.platform == "linux"
-        else 0.0
-    )
 
 
 def expand_tasks(tasks: list[str] | None) -> list[str] | None:
@@ -189,19 +177,8 @@ def check_args(args: Args) -> None:
             envs.check_task(args.task)
     except ValueError as e:
         raise UsageError(str(e)) from None
-    if a.dynamics not in ("prism", "moe", "mlp"):
-        raise UsageError(f"--dynamics {a.dynamics!r} is not one of prism, moe, mlp")
-    if a.residual not in prism.RESIDUALS:
-        raise UsageError(f"--residual {a.residual!r} is not one of {', '.join(prism.RESIDUALS)}")
-    if a.policy_update not in tdmpc.POLICY_UPDATES:
-        raise UsageError(f"--policy-update {a.policy_update!r} is not one of {', '.join(tdmpc.POLICY_UPDATES)}")
-    if a.mixture not in prism.MIXTURES:
-        raise UsageError(f"--mixture {a.mixture!r} is not one of {', '.join(prism.MIXTURES)}")
-    if a.model_size not in tdmpc.MODEL_SIZES:
-        raise UsageError(f"--model-size {a.model_size} is not one of {', '.join(map(str, tdmpc.MODEL_SIZES))}")
-    mlp_dim = a.mlp_dim or tdmpc.MODEL_SIZES[a.model_size][1]
-    expert_dim = a.expert_dim or mlp_dim // 2
-    latent_dim = a.latent_dim or tdmpc.MODEL_SIZES[a.model_size][2]
+    widths = a.widths()  # string and model-size flags are Literal types: tyro has checked them
+    expert_dim, latent_dim = widths["expert"], widths["latent"]
     if latent_dim % a.simnorm_dim:
         raise UsageError(f"--latent-dim {latent_dim} must be a multiple of --simnorm-dim {a.simnorm_dim}")
     if a.dynamics != "mlp" and not 1 <= a.num_experts <= expert_dim:
@@ -245,15 +222,6 @@ def check_args(args: Args) -> None:
         raise UsageError(
             f"--buffer-size {args.buffer_size} is smaller than --steps {args.steps}; the buffer does not overwrite"
         )
-
-
-def block_suffix(cfg: tdmpc.AgentConfig) -> str:
-    """Run-name suffix for a prism/moe block other than the default: '-log-residual', '-unit-mixture', ..."""
-    if cfg.dynamics == "mlp":
-        return ""
-    return (f"-{cfg.residual}-residual" if cfg.residual != "none" else "") + (
-        f"-{cfg.mixture}-mixture" if cfg.mixture != "layernorm" else ""
-    )
 
 
 def lock_run_dir(run_dir: Path):
@@ -376,8 +344,7 @@ def prepare(args: Args) -> tuple[Args, Path, str]:
         mt30 = sorted(args.tasks) == sorted(envs.MT30) and args.agent.model_size >= 5
         args = dataclasses.replace(args, agent=dataclasses.replace(args.agent, task_dim=64 if mt30 else 96))
     cfg = args.agent
-    family_name = cfg.dynamics + (f"-k{cfg.num_experts}" if cfg.dynamics != "mlp" else "") + block_suffix(cfg)
-    run_name = f"{set_name(args.tasks) if args.tasks else args.task}__{family_name}__s{args.seed}"
+    run_name = f"{set_name(args.tasks) if args.tasks else args.task}__{cfg.family()}__s{args.seed}"
     run_dir = Path(args.run_dir or f"runs/{run_name}")
     if not args.resume and (run_dir / "checkpoint.pt").exists():
         raise UsageError(f"{run_dir} already holds a run: pass --resume {run_dir} to continue it, or choose another --run-dir")
@@ -419,9 +386,7 @@ def build(args: Args, run_dir: Path) -> Run:
     torch.manual_seed(args.seed)
     if args.threads:
         torch.set_num_threads(args.threads)
-    device = args.device if args.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise UsageError(f"--device {device} asked for CUDA, which this torch build or machine lacks: use --device cpu")
+    device = tdmpc.resolve_device(args.device)
     cfg, task_names = args.agent, args.tasks or [args.task]
     train_envs = envs.make_envs(task_names, args.seed, args.episode_length)
     eval_envs = envs.make_envs(task_names, args.seed + 10_000, args.episode_length)
@@ -443,14 +408,8 @@ def build(args: Args, run_dir: Path) -> Run:
 
     m = agent.model
     counts = {"encoder": m.encoder, "dynamics": m.dynamics, "reward": m.reward, "policy": m.pi, "Q ensemble": m.qs}
-    family = cfg.dynamics
-    if cfg.dynamics != "mlp":
-        family += f" K={cfg.num_experts}, h={cfg.expert_dim or (cfg.mlp_dim or tdmpc.MODEL_SIZES[cfg.model_size][1]) // 2}"
-        family += (f", {cfg.residual} residual" if cfg.residual != "none" else "") + (
-            f", {cfg.mixture} mixture" if cfg.mixture != "layernorm" else ""
-        )
     tasks_text = f"{describe(task_names)}, obs {obs_dim}, action {action_dim}, task dim {cfg.task_dim}" if args.tasks else ""
-    print(f"{tasks_text or args.task} | {family} | size {cfg.model_size} | device {device} | run dir {run_dir}")
+    print(f"{tasks_text or args.task} | {cfg.describe()} | size {cfg.model_size} | device {device} | run dir {run_dir}")
     total = prism.count_parameters(m) - prism.count_parameters(m.target_qs)
     sizes = ", ".join(f"{k} {prism.count_parameters(v) / 1e6:.3f}M" for k, v in counts.items())
     print(f"parameters: {sizes}, total {total:,}")
@@ -552,9 +511,9 @@ class Logs:
             returns_text = {t: f"{r:.2f}" for t, r in zip(self.task_names, means)}
             self.summary.write({"step": env_step, "score": f"{score:.4f}", "seed": seed, **returns_text})
             shown = ", ".join(f"{t} {r:.0f}" for t, r in zip(self.task_names, means))
-            print(f"eval  step {env_step:>8} | score {score:.3f}" + (f" | {shown}" if len(means) <= 8 else "") + end)
+            say(f"eval  step {env_step:>8} | score {score:.3f}" + (f" | {shown}" if len(means) <= 8 else "") + end)
         else:
-            print(f"eval  step {env_step:>8} | return {means[0]:7.1f} +- {np.std(returns):5.1f}{end}")
+            say(f"eval  step {env_step:>8} | return {means[0]:7.1f} +- {np.std(returns):5.1f}{end}")
         if self.wandb:
             per_task = {f"eval/episode_reward/{t}": r for t, r in zip(self.task_names, means)} if self.multitask else {}
             self.wandb.log({"eval/episode_reward": np.mean(means), "eval/score": score, **per_task}, step=env_step)
@@ -567,15 +526,43 @@ class Logs:
 def evaluate_tasks(run: Run, step: int, logs: Logs, final: bool = False) -> None:
     """--eval-episodes episodes of every task with the planner in eval mode (eval.evaluate), each printed as it ends."""
     env_step, means, returns = step * ACTION_REPEAT, [], []
-    log = lambda line: print(line, flush=True)  # noqa: E731
     for i, (name, env) in enumerate(zip(run.task_names, run.eval_envs)):
         video = None
         if run.args.save_video and not final:
             video = run.run_dir / "videos" / (f"step{env_step}_{name}.mp4" if run.multitask else f"step{env_step}.mp4")
         task = i if run.multitask else None
-        returns = evaluate(run.agent, env, run.args.eval_episodes, task=task, video_path=video, log=log)
+        returns = evaluate(run.agent, env, run.args.eval_episodes, task=task, video_path=video, log=say)
         means.append(float(np.mean(returns)))
     logs.write_eval(env_step, run.args.seed, means, returns, final)
+
+
+def say(line: str) -> None:
+    """Print a line above the progress bar (plain print when there is none), flushed for logs and pipes."""
+    tqdm.write(line)
+    sys.stdout.flush()
+
+
+class Progress:
+    """What the terminal shows: a tqdm bar over env steps (on a terminal only; logs get the lines alone) and a line per
+    episode with SPS and an ETA measured in the update phase: the seed phase, random actions and no updates, runs many
+    times faster and would promise far too early an end."""
+
+    def __init__(self, run: Run, step: int):
+        self.run, self.origin = run, None  # origin: (time, agent step) at the first episode end after pretraining
+        self.bar = tqdm(total=run.args.steps, initial=step * ACTION_REPEAT, unit="env step", disable=None,
+                        dynamic_ncols=True, bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")  # fmt: skip
+
+    def episode_end(self, step: int, episode: int, task: str, episode_return: float, sps: float) -> None:
+        now = time.time()
+        if self.origin is None and step > self.run.seed_steps:
+            self.origin = (now, step)
+        eta = "after pretraining"
+        if self.origin is not None and step > self.origin[1]:
+            hours = (self.run.total_steps - step) * (now - self.origin[0]) / (step - self.origin[1]) / 3600
+            eta = f"{hours:5.2f} h"
+        self.bar.set_postfix_str(f"SPS {sps:.1f}, ETA {eta}", refresh=False)
+        say(f"train step {step * ACTION_REPEAT:>8}/{self.run.args.steps} (agent {step}) | episode {episode}{task} | "
+            f"return {episode_return:7.1f} | SPS {sps:5.1f} | ETA {eta}")  # fmt: skip
 
 
 class Stop:
@@ -611,7 +598,7 @@ def learn(run: Run, owed: int, skipped: int, stop: Stop, logs: Logs, env_step: i
                     "(or rerun with --skip-nonfinite)"
                 ) from None
             skipped += 1
-            print(f"skipped update at env step {env_step}: {e}", flush=True)
+            say(f"skipped update at env step {env_step}: {e}")
     return skipped
 
 
@@ -622,8 +609,8 @@ def main(args: Args) -> None:
     agent, buffer, AR = run.agent, run.buffer, ACTION_REPEAT
     step, episode, skipped = restore(run) if args.resume else (0, 0, 0)  # agent steps, episodes, skipped updates
     (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
-    logs, stop, saved = Logs(run, run_name), Stop(), False
-    last_log_step, last_time, start_time, start_step = step, time.time(), time.time(), step
+    logs, stop, progress, saved = Logs(run, run_name), Stop(), Progress(run, step), False
+    last_log_step, last_time = step, time.time()
     try:
         while step < run.total_steps and not stop.requested:
             # evaluate at the first episode end at or after each multiple of --eval-freq
@@ -643,6 +630,7 @@ def main(args: Args) -> None:
                 obs, reward, done, _ = env.step(action)
                 ep_obs.append(obs), ep_action.append(action), ep_reward.append(reward)
                 step, t0 = step + 1, False
+                progress.bar.update(AR)
                 if done:  # store the episode before this step's updates (pretraining then sees every seed episode)
                     buffer.add(np.stack(ep_obs), np.stack(ep_action), np.array(ep_reward, np.float32), task=i)
                 if step >= run.seed_steps and buffer.num_starts > 0:
@@ -654,19 +642,13 @@ def main(args: Args) -> None:
             # logging and checkpoints, at episode ends
             now = time.time()
             sps = (step - last_log_step) * AR / max(now - last_time, 1e-9)
-            eta = (run.total_steps - step) * (now - start_time) / max(step - start_step, 1)
             if (step - last_log_step) * AR >= args.log_freq or step >= run.total_steps:
                 row = {"step": step * AR, "agent_step": step, "episode": episode, "episode_reward": f"{sum(ep_reward):.2f}"}
                 logs.write_train(row | {"sps": f"{sps:.2f}", "rss_mb": f"{rss_mb():.1f}", "skipped_updates": skipped})
                 last_log_step, last_time = step, now
             if step * AR % args.checkpoint_freq < run.episode_length * AR or step >= run.total_steps:
                 save_checkpoint(run, step, episode, skipped)
-            print(
-                f"train step {step * AR:>8}/{args.steps} (agent {step}) | episode {episode}"
-                + (f" ({run.task_names[i]})" if run.multitask else "")
-                + f" | return {sum(ep_reward):7.1f} | SPS {sps:5.1f} | ETA {eta / 3600:5.2f} h",
-                flush=True,
-            )
+            progress.episode_end(step, episode, f" ({run.task_names[i]})" if run.multitask else "", sum(ep_reward), sps)
         if stop.requested:
             save_checkpoint(run, step, episode, skipped)
             saved = True
@@ -683,10 +665,11 @@ def main(args: Args) -> None:
         print(f"interrupted at env step {step * AR}, {kept}; continue with: {resume}", file=sys.stderr)
         sys.exit(130)
     finally:
+        progress.bar.close()
         logs.close()
 
 
-# ---------------------------------------------------------------------------------------------------- sweeps (issue 5)
+# --------------------------------------------------------------------------- sweeps: a grid of runs
 # set by the sweep for each cell, so not accepted among the train.py flags after --
 SWEEP_SET = ("--task", "--tasks", "--dynamics", "--num-experts", "--horizon", "--seed", "--run-dir", "--resume")
 
@@ -699,7 +682,7 @@ class Sweep:
 
     task: list[str] = field(default_factory=lambda: ["walker-run"])
     """DMC tasks"""
-    dynamics: list[str] = field(default_factory=lambda: ["prism"])
+    dynamics: list[prism.Family] = field(default_factory=lambda: ["prism"])
     """world-model families: prism, moe, mlp"""
     num_experts: list[int] = field(default_factory=lambda: [4])
     """expert counts K (prism and moe cells)"""
@@ -718,7 +701,7 @@ class Sweep:
     dry_run: bool = False
     """print the command of every cell and exit"""
     aggregate_only: bool = False
-    """run nothing: aggregate the finished cells into sweep.csv and the figures"""
+    """run nothing: aggregate the finished cells into sweep.csv and the figures (the same as eval.py sweep)"""
     fidelity: bool = False
     """also run `eval.py fidelity` on the finished cells of the first seed (one figure per task and horizon)"""
     slurm: bool = False
@@ -766,7 +749,7 @@ def sweep_cells(sweep: Sweep) -> list[Cell]:
             raise UsageError(f"{flag} after -- is set by the sweep for each cell: {hint}")
     if sweep.workers < 1:
         raise UsageError(f"--workers must be at least 1 (got {sweep.workers})")
-    base = tyro.cli(Args, args=sweep.train_args, prog="train.py")  # train.py's parser: unknown flags fail as there
+    base = parse_cli(lambda: tyro.cli(Args, args=sweep.train_args, prog="train.py"))  # unknown flags fail as in train.py
     threads = base.threads or (sweep.cpus_per_task if sweep.slurm else max(1, len(os.sched_getaffinity(0)) // sweep.workers))
     cells = {}
     grid = itertools.product(*(dict.fromkeys(v) for v in (sweep.task, sweep.dynamics, sweep.num_experts, sweep.horizon)))
@@ -788,11 +771,13 @@ def sweep_cells(sweep: Sweep) -> list[Cell]:
 
 def cell_status(cell: Cell) -> str:
     """finished, resume (a checkpoint, the run not done) or start. A run's final evaluation (at >= --steps) is the last
-    row it writes, after its last checkpoint, so eval.csv tells; no need to load a checkpoint that holds the buffer."""
-    if not (cell.run_dir / "checkpoint.pt").is_file():
-        return "start"
+    row it writes, after its last checkpoint, so eval.csv tells; no need to load a checkpoint that holds the buffer.
+    A finished run whose checkpoint.pt was deleted (a clone keeps model.pt only) stays finished."""
     rows = (cell.run_dir / "eval.csv").read_text().splitlines()[1:] if (cell.run_dir / "eval.csv").is_file() else []
-    return "finished" if rows and int(rows[-1].split(",")[0]) >= cell.steps else "resume"
+    ended = bool(rows) and int(rows[-1].split(",")[0]) >= cell.steps
+    if ended and any((cell.run_dir / name).is_file() for name in ("checkpoint.pt", "model.pt")):
+        return "finished"
+    return "resume" if (cell.run_dir / "checkpoint.pt").is_file() else "start"
 
 
 def cell_flags(cell: Cell, status: str) -> list[str]:
@@ -855,113 +840,6 @@ def run_submitit(sweep: Sweep, cells: list[Cell]):
         yield cell_of[job.job_id], job.result() if error is None else f"job failed ({str(error).splitlines()[0]})"
 
 
-def iqm(x: np.ndarray) -> np.ndarray:
-    """Interquartile mean over the last axis: the mean of the middle 50% (rliable's IQM, scipy's trim_mean(x, 0.25))."""
-    cut = x.shape[-1] // 4
-    return np.sort(x, axis=-1)[..., cut : x.shape[-1] - cut].mean(-1)
-
-
-def stratified_bootstrap(scores: dict[str, np.ndarray], resamples: int = 2000, seed: int = 0) -> dict[str, float]:
-    """Mean and IQM of the pooled final returns, each with a 95% percentile CI from resampling the seeds of each task
-    (stratified by task, as rliable; a plain bootstrap over seeds with one task)."""
-    rng = np.random.default_rng(seed)
-    samples = np.concatenate([x[rng.integers(0, len(x), (resamples, len(x)))] for x in scores.values()], axis=1)  # (B, N)
-    pooled, out = np.concatenate(list(scores.values())), {}
-    for name, statistic in (("mean", lambda x: x.mean(-1)), ("iqm", iqm)):
-        low, high = np.percentile(statistic(samples), [2.5, 97.5])
-        out |= {name: float(statistic(pooled)), f"{name}_lo": float(low), f"{name}_hi": float(high)}
-    return out
-
-
-def sweep_aggregate(sweep: Sweep, cells: list[Cell]) -> None:
-    """Final returns of the finished cells: cells.csv, and sweep.csv and a table per dynamics x K x horizon (over seeds,
-    tasks pooled); then the figures."""
-    done = [cell for cell in cells if cell_status(cell) == "finished"]
-    print(f"aggregating {len(done)} finished of {len(cells)} cells")
-    if not done:
-        return
-    curves = {cell: read_curve(cell.run_dir / "eval.csv") for cell in done}  # step -> [reward]
-    final = {cell: curve[max(curve)][0] for cell, curve in curves.items()}  # the final evaluation
-    groups: dict[tuple, dict[str, list[float]]] = {}  # (dynamics, K, horizon) -> task -> final return of each seed
-    for cell in done:
-        groups.setdefault((cell.dynamics, cell.num_experts or 0, cell.horizon), {}).setdefault(cell.task, []).append(
-            final[cell]
-        )
-    rows = []
-    for (dynamics, k, horizon), by_task in sorted(groups.items()):
-        stats = stratified_bootstrap({task: np.array(v) for task, v in by_task.items()})
-        runs = sum(map(len, by_task.values()))
-        rows.append(dict(dynamics=dynamics, num_experts=k or "", horizon=horizon, tasks=len(by_task), runs=runs) | stats)
-    write_csv(sweep.sweep_dir / "sweep.csv", rows)
-    settings = lambda c: dict(task=c.task, dynamics=c.dynamics, num_experts=c.num_experts or "", horizon=c.horizon)  # noqa: E731
-    cell_rows = [{"run": c.run_dir.name, **settings(c), "seed": c.seed, "final_return": final[c]} for c in done]
-    write_csv(sweep.sweep_dir / "cells.csv", cell_rows)
-    print_table(rows, list(rows[0]))
-    sweep_figures(sweep.sweep_dir, rows, curves)
-
-
-def errorbar_iqm(ax, x: str, rows: list[dict], **style) -> None:
-    """IQM of the final return against rows' column x, with its 95% CI as error bars."""
-    y, low, high = (np.array([r[k] for r in rows]) for k in ("iqm", "iqm_lo", "iqm_hi"))
-    ax.errorbar([r[x] for r in rows], y, [y - low, high - y], capsize=3, **style)
-
-
-def sweep_figures(out: Path, rows: list[dict], curves: dict[Cell, dict[int, list[float]]]) -> None:
-    """return_vs_k.png, return_vs_horizon.png (sweep.csv's IQM and CI) and curves.png (eval.csv, a panel per group)."""
-    plt = pyplot()
-    horizons, families = sorted({r["horizon"] for r in rows}), dict.fromkeys((r["dynamics"], r["num_experts"]) for r in rows)
-    fig_k, ax_k = plt.subplots(figsize=(6, 4))  # a line per family (prism, moe) and horizon; mlp a horizontal band
-    for i, h in enumerate(horizons):
-        for dynamics, fmt in (("prism", "-o"), ("moe", "--s")):
-            line = [r for r in rows if (r["dynamics"], r["horizon"]) == (dynamics, h)]
-            if line:
-                errorbar_iqm(ax_k, "num_experts", line, fmt=fmt, color=f"C{i}", label=f"{dynamics} H={h}")
-        for r in (r for r in rows if (r["dynamics"], r["horizon"]) == ("mlp", h)):
-            ax_k.axhline(r["iqm"], color=f"C{i}", ls=":", label=f"mlp H={h}")
-            ax_k.axhspan(r["iqm_lo"], r["iqm_hi"], color=f"C{i}", alpha=0.1)
-    ax_k.set(xlabel="experts K", xticks=sorted({r["num_experts"] for r in rows if r["num_experts"] != ""}))
-    fig_h, ax_h = plt.subplots(figsize=(6, 4))  # a line per family and K
-    for dynamics, k in families:
-        line = [r for r in rows if (r["dynamics"], r["num_experts"]) == (dynamics, k)]
-        errorbar_iqm(ax_h, "horizon", line, fmt="-o", label=dynamics + (f" K={k}" if k != "" else ""))
-    ax_h.set(xlabel="horizon H", xticks=horizons)
-    for fig, ax, name in ((fig_k, ax_k, "return_vs_k.png"), (fig_h, ax_h, "return_vs_horizon.png")):
-        ax.set(ylabel="final return")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-        fig.text(0.01, 0.01, "IQM over seeds (tasks pooled) and 95% stratified bootstrap CI", fontsize=6, color="gray")
-        save_figure(fig, out / name)
-    groups = list(dict.fromkeys((c.dynamics, c.num_experts, c.horizon) for c in curves))
-    columns, lines = min(4, len(groups)), -(-len(groups) // 4)
-    fig, axes = plt.subplots(lines, columns, figsize=(3.5 * columns, 2.8 * lines), squeeze=False, sharey=True)
-    for ax, (dynamics, k, h) in zip(axes.flat, groups):
-        for cell in (c for c in curves if (c.dynamics, c.num_experts, c.horizon) == (dynamics, k, h)):
-            curve = curves[cell]
-            ax.plot(list(curve), [v[0] for v in curve.values()], marker="o", ms=2, label=f"{cell.task} s{cell.seed}")
-        ax.set_title(dynamics + (f" K={k}" if k else "") + f" H={h}", fontsize=9)
-        ax.set(xlabel="environment steps", ylabel="episode return")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=6)
-    for ax in axes.flat[len(groups) :]:
-        ax.set_visible(False)
-    save_figure(fig, out / "curves.png")
-    print(f"wrote {out}/: sweep.csv, cells.csv, return_vs_k.png, return_vs_horizon.png, curves.png")
-
-
-def sweep_fidelity(sweep: Sweep, cells: list[Cell]) -> int:
-    """eval.py fidelity (open-loop fidelity vs rollout length) on the finished cells of the first seed, one call per
-    task and training horizon so that its lines are the families and K; returns the number of calls that failed."""
-    failed = 0
-    for task, horizon in itertools.product(dict.fromkeys(sweep.task), dict.fromkeys(sweep.horizon)):
-        picked = [c for c in cells if (c.task, c.horizon, c.seed) == (task, horizon, sweep.seed[0])]
-        checkpoints = [str(c.run_dir / "checkpoint.pt") for c in picked if cell_status(c) == "finished"]
-        if checkpoints:
-            out = sweep.sweep_dir / "fidelity" / f"{task}__h{horizon}"
-            command = [sys.executable, str(EVAL_PY), "fidelity", "--checkpoints", *checkpoints, "--out", str(out)]
-            failed += subprocess.run(command).returncode != 0
-    return failed
-
-
 def sweep_main(sweep: Sweep) -> int:
     """python train.py sweep: print, run (local pool or submitit) and aggregate the grid; exit code 1 if a cell failed."""
     cells = sweep_cells(sweep)
@@ -992,12 +870,11 @@ def sweep_main(sweep: Sweep) -> int:
             return 130
         if sweep.slurm and not sweep.wait:
             return 0
-    sweep_aggregate(sweep, cells)
-    failed_fidelity = sweep_fidelity(sweep, cells) if sweep.fidelity else 0
-    if failed or failed_fidelity:
+    run_sweep_results(SweepResults(sweep.sweep_dir, sweep.fidelity))  # eval.py sweep: sweep.csv, cells.csv, figures
+    if failed:
         names = ", ".join(c.run_dir.name for c in failed)
-        print(f"error: {len(failed)} of {len(pending)} cells failed ({names}); {failed_fidelity} fidelity runs failed; "
-              f"see the logs, fix, and rerun the same command to resume", file=sys.stderr)  # fmt: skip
+        print(f"error: {len(failed)} of {len(pending)} cells failed ({names}); see the logs, fix, and rerun the same "
+              "command to resume", file=sys.stderr)  # fmt: skip
         return 1
     return 0
 
@@ -1006,8 +883,8 @@ def cli(argv: list[str]) -> int:
     """The command line: train (or `sweep ...`), and turn the errors a user can fix into one line and an exit code."""
     try:
         if argv[:1] == ["sweep"]:  # python train.py sweep ...: a grid of runs (Sweep)
-            return sweep_main(tyro.cli(Sweep, args=argv[1:], prog="train.py sweep"))
-        main(tyro.cli(Args, args=argv, prog="train.py"))
+            return sweep_main(parse_cli(lambda: tyro.cli(Sweep, args=argv[1:], prog="train.py sweep")))
+        main(parse_cli(lambda: tyro.cli(Args, args=argv, prog="train.py")))
         return 0
     except (UsageError, tdmpc.CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
