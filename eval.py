@@ -1033,7 +1033,7 @@ class Speed:
     device: str = "auto"
     """torch device"""
     compile: bool = False
-    """torch.compile the rollout and update, as train.py --compile"""
+    """torch.compile the planner and the losses (TDMPC2.compile), as train.py --compile"""
 
 
 def median_seconds(fn, repeats: int, device: str, warmup: int = 0) -> float:
@@ -1101,7 +1101,7 @@ def speed_row(cmd: Speed, size: int, name: str, family: str, num_experts: int, m
     agent = tdmpc.TDMPC2(cfg, env.obs_dim, env.action_dim, device=device)
     m, obs = agent.model, env.reset()
     if cmd.compile:
-        agent.value, agent.update = torch.compile(agent.value), torch.compile(agent.update)
+        agent.compile()
     z = m.encode(torch.as_tensor(obs, device=device)).expand(cfg.num_samples, -1)  # (N, latent)
     actions = torch.rand(cfg.horizon, cfg.num_samples, env.action_dim, device=device) * 2 - 1  # (H, N, A)
 

@@ -304,7 +304,8 @@ class WorldModel(nn.Module):
         x = self.with_task(torch.cat([z, a], -1), task)
         lead = x.shape[:-1]
         x = x.reshape(-1, x.shape[-1])
-        idx = None if kind == "all" else torch.randperm(self.num_q, device=x.device)[:2]
+        # 2 random members: the first two of a random order (argsort of uniforms; inductor mis-compiles randperm(2)[:2])
+        idx = None if kind == "all" else torch.rand(self.num_q, device=x.device).argsort()[:2]
         for layer in self.target_qs if target else self.qs:
             x = layer(x, idx=idx, detach=detach)
         logits = x.view(x.shape[0], *lead, -1)  # (members, ..., num_bins)
@@ -378,6 +379,16 @@ class TDMPC2:
         self.prev_mean = torch.zeros(cfg.horizon, action_dim, device=self.device)
         self.set_tau()
 
+    def compile(self) -> None:
+        """torch.compile the three hot paths, each one graph with no graph breaks: the MPPI planner (rollouts, Q, elite
+        selection, mean/std update, all iterations), the world-model loss and the policy loss (their backward passes
+        are compiled with them). The optimiser steps and the finite checks stay eager; the eager methods are the
+        reference (a test holds compiled and eager to the same numbers). On CUDA, mode reduce-overhead adds CUDA
+        graphs, as official TD-MPC2 does."""
+        mode = "reduce-overhead" if self.device.type == "cuda" else None
+        for name in ("plan", "world_model_loss", "policy_loss"):  # fullgraph: a graph break is an error, not a slowdown
+            setattr(self, name, torch.compile(getattr(self, name), mode=mode, fullgraph=True))
+
     def set_tau(self) -> float:
         tau = prism.tau_schedule(
             self.num_updates,
@@ -405,7 +416,10 @@ class TDMPC2:
         if not self.cfg.mpc:
             action, mean, _ = self.model.policy(self.model.encode(obs, task_t), task_t)
             return (mean if eval_mode else action)[0].cpu().numpy()
-        return self.plan(obs, task_t, t0, eval_mode).cpu().numpy()
+        mean = torch.zeros_like(self.prev_mean)
+        if not t0:
+            mean[:-1] = self.prev_mean[1:]  # warm start: last step's plan, shifted by one step
+        return self.plan(obs, task_t, mean, eval_mode).cpu().numpy()
 
     def value(self, z, actions, task):
         """Estimated return of action sequences (H, N, A) from latents z (N, L): sum gamma^t r_t + gamma^H Q(z_H, pi(z_H))."""
@@ -419,8 +433,9 @@ class TDMPC2:
         return ret + gamma * self.model.q(z, action, task, kind="avg")  # (N, 1)
 
     @torch.no_grad()
-    def plan(self, obs, task, t0: bool, eval_mode: bool):
-        """MPPI (TD-MPC2's): policy-prior trajectories plus Gaussian samples, refined around the elites."""
+    def plan(self, obs, task, mean, eval_mode: bool):
+        """MPPI (TD-MPC2's) from the initial mean (H, A): policy-prior trajectories plus Gaussian samples, refined around
+        the elites."""
         cfg, H, A = self.cfg, self.cfg.horizon, self.action_dim
         mask = torch.ones(A, device=self.device) if task is None else self.model.action_masks[task[0]]
         z0 = self.model.encode(obs, task)  # (1, L)
@@ -432,10 +447,7 @@ class TDMPC2:
             if t < H - 1:
                 z = self.model.next(z, pi_actions[t], task)
         z = z0.expand(cfg.num_samples, -1)
-        mean = torch.zeros(H, A, device=self.device)
         std = torch.full((H, A), cfg.max_std, device=self.device)
-        if not t0:
-            mean[:-1] = self.prev_mean[1:]  # warm start: shift last step's plan
         actions = torch.empty(H, cfg.num_samples, A, device=self.device)
         actions[:, : cfg.num_pi_trajs] = pi_actions
         for _ in range(self.iterations):
@@ -450,7 +462,7 @@ class TDMPC2:
             std = std.clamp(cfg.min_std, cfg.max_std) * mask
             mean = mean * mask
         choice = torch.multinomial(score, 1)  # one elite, with probability = its score (TD-MPC2's Gumbel draw)
-        action = elite_actions[0, choice[0]]
+        action = elite_actions[0].index_select(0, choice)[0]  # (A,); an index tensor, not .item(): no graph break
         if not eval_mode:
             action = action + std[0] * torch.randn(A, device=self.device)
         self.prev_mean.copy_(mean)
@@ -469,13 +481,39 @@ class TDMPC2:
         Returns detached scalar tensors (no host sync here; the caller decides when to read them); with a task and a gated
         dynamics also (num_tasks,) sums of the per-sample gate entropy and sample counts per task. Besides the losses:
         gate entropy and largest expert load of each MoE block, and the latent's health (variance over the batch,
-        effective rank, consistency loss / loss of predicting z_t+1 = z_t), which show a collapse as it happens."""
-        cfg, m, H = self.cfg, self.model, self.cfg.horizon
+        effective rank, consistency loss / loss of predicting z_t+1 = z_t), which show a collapse as it happens.
+        The losses are world_model_loss() and policy_loss(), which compile() compiles; the optimiser steps and the
+        finite checks stay eager."""
+        cfg, m = self.cfg, self.model
         tau = m.moe_blocks()[0].tau.clone() if m.moe_blocks() else torch.ones(())  # schedule(num_updates), set below
+        m.train()
+        loss, out, zs = self.world_model_loss(obs, action, reward, task)
+        self.optim.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = nn.utils.clip_grad_norm_([p for g in self.optim.param_groups for p in g["params"]], cfg.grad_clip)
+        names = {"consistency_loss": "consistency loss", "reward_loss": "reward loss", "value_loss": "value loss",
+                 "gate_entropy": "gate weights"}  # fmt: skip
+        self.check_finite({text: out[k] for k, text in names.items() if k in out} | {"world-model gradient": grad_norm})
+        self.optim.step()
+
+        pi_loss, pi_entropy = self.update_pi(zs, task)
+        with torch.no_grad():
+            for p_target, p in zip(m.target_qs.parameters(), m.qs.parameters()):
+                p_target.lerp_(p, cfg.polyak)
+        m.eval()
+        self.num_updates += 1
+        self.set_tau()  # planning between updates, and a resumed run, see the same temperature
+        return out | {"pi_loss": pi_loss, "pi_entropy": pi_entropy, "grad_norm": grad_norm.detach(),
+                      "q_scale": self.scale.value.clone(), "tau": tau}  # fmt: skip
+
+    def world_model_loss(self, obs, action, reward, task=None):
+        """TD-MPC2's world-model objective on one batch: the latent rolled through the dynamics along the data's actions,
+        consistency with the encoded next observations, two-hot reward and value losses (rho-weighted over H). Returns
+        (loss, detached metrics, the rolled latents (H+1, B, L) detached for the policy step)."""
+        cfg, m, H = self.cfg, self.model, self.cfg.horizon
         with torch.no_grad():
             next_z = m.encode(obs[1:], task)  # (H, B, L), consistency targets from the online encoder
             td_target = self.td_target(next_z, reward, task)
-        m.train()
         rho = cfg.rho ** torch.arange(H, device=self.device, dtype=torch.float32)  # (H,)
         z = m.encode(obs[0], task)
         zs, consistency, infos = [z], 0.0, []
@@ -492,40 +530,9 @@ class TDMPC2:
         consistency = consistency / H
         reward_loss, value_loss = (rho * reward_loss).mean(), (rho * value_loss).mean()
         loss = cfg.consistency_coef * consistency + cfg.reward_coef * reward_loss + cfg.value_coef * value_loss
-        self.optim.zero_grad(set_to_none=True)
-        loss.backward()
-        grad_norm = nn.utils.clip_grad_norm_([p for g in self.optim.param_groups for p in g["params"]], cfg.grad_clip)
-        gate = {"gate weights": torch.stack([i["entropy"] for i in infos])} if infos[0] else {}
-        self.check_finite(
-            {
-                "consistency loss": consistency,
-                "reward loss": reward_loss,
-                "value loss": value_loss,
-                "world-model gradient": grad_norm,
-                **gate,
-            }
-        )
-        self.optim.step()
-
-        pi_loss, pi_entropy = self.update_pi(zs.detach(), task)
-        with torch.no_grad():
-            for p_target, p in zip(m.target_qs.parameters(), m.qs.parameters()):
-                p_target.lerp_(p, cfg.polyak)
-        m.eval()
-        self.num_updates += 1
-        self.set_tau()  # planning between updates, and a resumed run, see the same temperature
-        out = {
-            "consistency_loss": consistency.detach(),
-            "reward_loss": reward_loss.detach(),
-            "value_loss": value_loss.detach(),
-            "pi_loss": pi_loss,
-            "pi_entropy": pi_entropy,
-            "grad_norm": grad_norm.detach(),
-            "q_scale": self.scale.value.clone(),
-            "tau": tau,
-        }
+        out = {"consistency_loss": consistency.detach(), "reward_loss": reward_loss.detach(), "value_loss": value_loss.detach()}
         out.update(latent_health(zs[0].detach(), next_z, consistency.detach(), rho))
-        if infos and infos[0]:
+        if infos[0]:
             out["gate_entropy"] = torch.stack([i["entropy"] for i in infos]).mean()
             out["ortho_error"] = torch.stack([i["ortho_error"] for i in infos]).mean()
             out["expert_load_max"] = torch.stack([i["load"] for i in infos]).mean(0).max()
@@ -537,7 +544,7 @@ class TDMPC2:
                 zeros = torch.zeros(m.action_masks.shape[0], device=self.device)  # (num_tasks,)
                 out["task_gate_entropy_sum"] = zeros.index_add(0, task, entropy)
                 out["task_samples"] = zeros.index_add(0, task, torch.ones_like(entropy))
-        return out
+        return loss, out, zs.detach()
 
     def update_pi(self, zs, task):
         """One step of the policy prior on the latents zs (H+1, B, L) of the world-model update (detached); returns

@@ -316,6 +316,42 @@ def test_update_and_plan(dynamics):
     np.testing.assert_array_equal(*plans)
 
 
+@pytest.mark.slow
+def test_compiled_agent_matches_eager(monkeypatch):
+    """TDMPC2.compile() on PRISM with Algorithm 1's policy loss (its gradient crosses the compiled dynamics): the planner
+    and both losses compile to one graph each (fullgraph: a break is an error), do not recompile on later calls (warm
+    start or not), and give eager's numbers on a fixed seed (inductor drawing torch's random numbers): the metrics of
+    3 updates, every weight after them and 4 plans, to 1e-4."""
+    import torch._inductor.config
+
+    monkeypatch.setattr(torch._inductor.config, "fallback_random", True)
+    results = []
+    for compiled in (False, True):
+        torch.manual_seed(0)
+        agent = tiny_agent(policy_update="imagined", horizon=2, iterations=1, num_samples=16, num_pi_trajs=2)
+        buffer = filled_buffer(horizon=2)
+        if compiled:
+            agent.compile()
+        outs = [agent.update(*buffer.sample(8, "cpu")[:3]) for _ in range(2)]
+        plans = [agent.act(np.ones(5, np.float32), t0=t0) for t0 in (True, False)]
+        if compiled:
+            torch.compiler.set_stance("fail_on_recompile")
+        try:
+            outs.append(agent.update(*buffer.sample(8, "cpu")[:3]))
+            plans += [agent.act(np.full(5, 0.5, np.float32), t0=t0) for t0 in (True, False)]
+        finally:
+            torch.compiler.set_stance("default")
+        results.append((outs, plans, {k: v.clone() for k, v in agent.model.state_dict().items()}))
+    (eager_outs, eager_plans, eager_weights), (outs, plans, weights) = results
+    for eager, comp in zip(eager_outs, outs):
+        assert set(eager) == set(comp)
+        for k in eager:
+            torch.testing.assert_close(comp[k], eager[k], rtol=1e-4, atol=1e-4, msg=k)
+    for k in eager_weights:
+        torch.testing.assert_close(weights[k], eager_weights[k], rtol=1e-4, atol=1e-4, msg=k)
+    np.testing.assert_allclose(np.stack(plans), np.stack(eager_plans), rtol=1e-4, atol=1e-4)
+
+
 def test_policy_entropy_is_tdmpc2s_scaled_gaussian_entropy():
     """TD-MPC2's entropy: -(action_dim x log N(pre-tanh sample; mean, std)), no tanh correction; a task's own action_dim."""
     cfg = tdmpc.AgentConfig(model_size=1, mlp_dim=32, enc_dim=32, latent_dim=16, task_dim=4)

@@ -79,7 +79,7 @@ class Args:
     threads: int = 0
     """torch CPU threads (0: torch's default); use 1 for runs that share the machine"""
     compile: bool = False
-    """torch.compile the planner's rollout and the update (opt-in; the eager code is the reference)"""
+    """torch.compile the planner, the world-model loss and the policy loss (TDMPC2.compile; opt-in, eager is the reference)"""
     track: bool = False
     """log to Weights & Biases (needs `pip install wandb`)"""
     wandb_project: str = "prism-wm"
@@ -403,8 +403,7 @@ def build(args: Args, run_dir: Path) -> Run:
     agent = tdmpc.TDMPC2(cfg, obs_dim, action_dim, len(task_names), action_masks, lengths, device=device)
     buffer = tdmpc.ReplayBuffer(capacity, obs_dim, action_dim, cfg.horizon, episode_length, seed=args.seed)
     if args.compile:
-        agent.value = torch.compile(agent.value)
-        agent.update = torch.compile(agent.update)
+        agent.compile()
 
     m = agent.model
     counts = {"encoder": m.encoder, "dynamics": m.dynamics, "reward": m.reward, "policy": m.pi, "Q ensemble": m.qs}
