@@ -693,6 +693,8 @@ def test_small_preset():
     args = train.apply_preset(train.Args(preset="small", agent=tdmpc.AgentConfig(num_samples=128)))
     assert args.agent.mlp_dim == 128 and args.agent.latent_dim == 64 and args.agent.batch_size == 64
     assert args.agent.num_samples == 128  # given on the command line: kept
+    assert (args.steps, args.eval_episodes) == (100_000, 3)  # the run's length and evaluation of the committed results
+    assert train.apply_preset(train.Args(preset="small", steps=20_000)).steps == 20_000
     assert train.apply_preset(train.Args()) == train.Args()
 
 

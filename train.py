@@ -107,33 +107,29 @@ class Args:
     """replay capacity in environment steps (default: --steps, so nothing is overwritten)"""
     preset: Literal["small"] | None = None
     """small: the CPU settings of the committed results (width 128, latent 64, MPPI 64 samples x 2 iterations, 16 elites,
-    8 policy trajectories, batch 64: walker-run learns in about 1 h per 100k env steps on one core); agent flags given
-    with other values than their defaults win"""
+    8 policy trajectories, batch 64; 100k env steps, 3 evaluation episodes): walker-run learns in about 1 h on one
+    core; flags given with other values than their defaults win"""
     agent: Annotated[tdmpc.AgentConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=tdmpc.AgentConfig)
 
 
-PRESETS = {
-    "small": dict(
-        model_size=1,
-        mlp_dim=128,
-        enc_dim=128,
-        latent_dim=64,
-        num_samples=64,
-        iterations=2,
-        num_elites=16,
-        num_pi_trajs=8,
-        batch_size=64,
+PRESETS = {  # name -> (Args settings, AgentConfig settings)
+    "small": (
+        dict(steps=100_000, eval_episodes=3),
+        dict(model_size=1, mlp_dim=128, enc_dim=128, latent_dim=64, num_samples=64, iterations=2, num_elites=16,
+             num_pi_trajs=8, batch_size=64),
     )
-}
+}  # fmt: skip
 
 
 def apply_preset(args: "Args") -> "Args":
-    """Set the preset's agent settings wherever the command line left the default."""
+    """Set the preset's settings wherever the command line (or a resumed run's config) left the default."""
     if args.preset is None:
         return args
-    default = tdmpc.AgentConfig()
-    changes = {k: v for k, v in PRESETS[args.preset].items() if getattr(args.agent, k) == getattr(default, k)}
-    return dataclasses.replace(args, agent=dataclasses.replace(args.agent, **changes))
+    run, agent = PRESETS[args.preset]
+    defaults, agent_defaults = Args(), tdmpc.AgentConfig()
+    run = {k: v for k, v in run.items() if getattr(args, k) == getattr(defaults, k)}
+    agent = {k: v for k, v in agent.items() if getattr(args.agent, k) == getattr(agent_defaults, k)}
+    return dataclasses.replace(args, **run, agent=dataclasses.replace(args.agent, **agent))
 
 
 class NumericalFault(Exception):
