@@ -122,22 +122,24 @@ class AgentConfig:
         return dict(enc=self.enc_dim or enc_dim, mlp=mlp_dim, latent=self.latent_dim or latent_dim, expert=expert,
                     num_q=num_q, task=task)  # fmt: skip
 
+    def block_options(self) -> list[tuple[str, str]]:
+        """The prism/moe block's settings that differ from the default, e.g. [("log", "residual"), ("unit", "mixture")]."""
+        options = [(self.residual, "residual", "none"), (self.mixture, "mixture", "layernorm")]
+        return [(value, name) for value, name, default in options if value != default]
+
     def family(self) -> str:
         """Run-name part: 'mlp', 'prism-k4', 'moe-k2', and a suffix for a block other than the default
         ('prism-k4-log-residual-unit-mixture')."""
         if self.dynamics == "mlp":
             return "mlp"
-        suffix = f"-{self.residual}-residual" if self.residual != "none" else ""
-        return f"{self.dynamics}-k{self.num_experts}{suffix}" + (f"-{self.mixture}-mixture" if self.mixture != "layernorm" else "")
+        return f"{self.dynamics}-k{self.num_experts}" + "".join(f"-{v}-{name}" for v, name in self.block_options())
 
     def describe(self) -> str:
         """Human-readable block: 'mlp' or 'prism K=4, h=64' with the residual and mixture when not the default."""
         if self.dynamics == "mlp":
             return "mlp"
         text = f"{self.dynamics} K={self.num_experts}, h={self.widths()['expert']}"
-        return text + (f", {self.residual} residual" if self.residual != "none" else "") + (
-            f", {self.mixture} mixture" if self.mixture != "layernorm" else ""
-        )
+        return text + "".join(f", {v} {name}" for v, name in self.block_options())
 
 
 def symlog(x):
