@@ -26,9 +26,13 @@ import dataclasses
 import io
 import json
 import multiprocessing
+import os
 import resource
+import shutil
 import statistics
+import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -1034,6 +1038,16 @@ class Speed:
     """torch device"""
     compile: bool = False
     """torch.compile the planner and the losses (TDMPC2.compile), as train.py --compile"""
+    precision: tdmpc.Precision = "fp32"
+    """bf16: matmuls in bfloat16 (torch.autocast), as train.py --precision"""
+    official: Path | None = None
+    """also time official TD-MPC2 at each size in the same sitting: the tdmpc2/ directory of a CPU-patched checkout
+    (../shared/bench/README.md has the recipe); adds its rows (eager, its own code via the shared harness) and vs_official,
+    each row's agent step / official's at that size"""
+    official_python: str = "python"
+    """the Python of official's environment (a venv with tensordict, torchrl, hydra-core)"""
+    official_harness: Path = Path("../shared/bench/official_tdmpc2.py")
+    """the shared harness that times official's act() and update() (prints one JSON line)"""
 
 
 def median_seconds(fn, repeats: int, device: str, warmup: int = 0) -> float:
@@ -1098,7 +1112,7 @@ def speed_row(cmd: Speed, size: int, name: str, family: str, num_experts: int, m
     rss0, cuda = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, device.startswith("cuda")  # ru_maxrss: KiB on Linux
     if cuda:
         torch.cuda.reset_peak_memory_stats()
-    agent = tdmpc.TDMPC2(cfg, env.obs_dim, env.action_dim, device=device)
+    agent = tdmpc.TDMPC2(cfg, env.obs_dim, env.action_dim, device=device, precision=cmd.precision)
     m, obs = agent.model, env.reset()
     if cmd.compile:
         agent.compile()
@@ -1108,9 +1122,10 @@ def speed_row(cmd: Speed, size: int, name: str, family: str, num_experts: int, m
     @torch.no_grad()
     def rollout():  # one world-model step = dynamics and reward at (z, a), as in the planner's value()
         zt = z
-        for a in actions:
-            m.reward_logits(zt, a)
-            zt = m.next(zt, a)
+        with agent.autocast():
+            for a in actions:
+                m.reward_logits(zt, a)
+                zt = m.next(zt, a)
 
     plan_s = median_seconds(lambda: agent.act(obs, t0=False), cmd.repeats, device, warmup=5)  # warm-up: also compilation
     rollout_s = median_seconds(rollout, cmd.repeats, device, warmup=5)
@@ -1131,7 +1146,25 @@ def speed_row(cmd: Speed, size: int, name: str, family: str, num_experts: int, m
     row["update_s"] = median_seconds(lambda: agent.update(*buffer.sample(cfg.batch_size, device)[:3]), cmd.repeats, device, 5)
     row["env_s"] = median_seconds(lambda: env.step(rng.uniform(-1, 1, env.action_dim)), cmd.repeats, device)
     row["agent_step_s"] = plan_s + row["update_s"] + row["env_s"]
-    return row | {"device": device, "threads": torch.get_num_threads(), "compile": cmd.compile}
+    return row | {"device": device, "threads": torch.get_num_threads(), "compile": cmd.compile, "precision": cmd.precision}
+
+
+def official_row(cmd: Speed, size: int, env_s: float) -> dict:
+    """Official TD-MPC2's plan and update at `size` (walker-run, its default planner and batch), timed by the shared
+    harness in its own environment; its agent step adds the env step time measured here (the same dm_control task)."""
+    threads = str(cmd.threads or torch.get_num_threads())
+    command = [cmd.official_python, str(cmd.official_harness), str(size), threads, str(cmd.repeats)]
+    env = {**os.environ, "OFFICIAL_TDMPC2": str(cmd.official.resolve())}
+    result = subprocess.run(command, capture_output=True, text=True, env=env, cwd=tempfile.gettempdir())
+    if result.returncode != 0:
+        tail = (result.stderr.strip().splitlines() or ["no output"])[-1]
+        raise UsageError(f"official TD-MPC2's harness failed at size {size} ({tail}); check --official and --official-python")
+    timing = json.loads(result.stdout.strip().splitlines()[-1])
+    plan_s, update_s = timing["plan_s"], timing["update_s"]
+    return {"model_size": size, "model": "official TD-MPC2", "params": timing["params"], "plan_s": plan_s,
+            "plan_ms": plan_s * 1e3, "plans_per_s": 1 / plan_s, "update_s": update_s, "env_s": env_s,
+            "agent_step_s": plan_s + update_s + env_s, "device": "cpu", "threads": int(threads), "compile": False,
+            "precision": "fp32"}  # fmt: skip
 
 
 def run_speed(cmd: Speed) -> None:
@@ -1142,6 +1175,16 @@ def run_speed(cmd: Speed) -> None:
         num_experts=min(cmd.num_experts, default=1),
     )
     resolve_device(cmd.device)
+    if cmd.official is not None:
+        if not (cmd.official / "tdmpc2.py").is_file():
+            raise UsageError(f"--official {cmd.official} has no tdmpc2.py: give the tdmpc2/ directory of the checkout")
+        if shutil.which(cmd.official_python) is None:
+            raise UsageError(f"--official-python {cmd.official_python} is not an executable: give the Python of official's venv")
+        if not cmd.official_harness.is_file():
+            raise UsageError(f"--official-harness {cmd.official_harness} does not exist (../shared/bench/official_tdmpc2.py)")
+        if (cmd.num_samples, cmd.iterations) != (512, 6) or resolve_device(cmd.device) != "cpu":
+            raise UsageError("--official times official's default planner on the CPU: keep --num-samples 512, "
+                             "--iterations 6 and use --device cpu")  # fmt: skip
     env, variants = envs.make_env(cmd.task, 0), []
     for size in cmd.sizes:
         for family in cmd.dynamics:
@@ -1154,12 +1197,22 @@ def run_speed(cmd: Speed) -> None:
     fresh = multiprocessing.get_context("forkserver")  # a fresh process per variant, forked from one that only imported
     fresh.set_forkserver_preload(["torch", "torch._dynamo", "envs", "tdmpc"])  # torch._dynamo: imported by optimisers, 2-4 s
     with concurrent.futures.ProcessPoolExecutor(1, mp_context=fresh, max_tasks_per_child=1) as pool:
-        for row in pool.map(speed_row, *zip(*[(cmd, *v) for v in variants])):
+        for i, variant in enumerate(variants):  # one at a time, nothing else running beside it
+            row = pool.submit(speed_row, cmd, *variant).result()
             rows.append(row)
             print(", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()), flush=True)
+            last_of_size = i + 1 == len(variants) or variants[i + 1][0] != variant[0]
+            if cmd.official is not None and last_of_size:  # official right after our variants of this size
+                env_s = statistics.median(r["env_s"] for r in rows if r["model_size"] == row["model_size"])
+                rows.append(official_row(cmd, row["model_size"], env_s))
+                print(f"official TD-MPC2, size {row['model_size']}: plan {rows[-1]['plan_ms']:.4g} ms, "
+                      f"update {rows[-1]['update_s'] * 1e3:.4g} ms", flush=True)
     baseline = {r["model_size"]: r["plan_s"] for r in rows[::-1] if r["model"] == "mlp"}
+    official = {r["model_size"]: r["agent_step_s"] for r in rows if r["model"] == "official TD-MPC2"}
     for r in rows:
         r["rel_speed"] = baseline[r["model_size"]] / r["plan_s"] if r["model_size"] in baseline else None
+        if official:
+            r["vs_official"] = r["agent_step_s"] / official[r["model_size"]]
     cmd.out.parent.mkdir(parents=True, exist_ok=True)
     write_csv(cmd.out, rows)
     print_table(
@@ -1175,12 +1228,15 @@ def run_speed(cmd: Speed) -> None:
             "param_mb",
             "peak_mem_mb",
             "rel_speed",
-        ],
+        ]
+        + (["update_s", "agent_step_s", "vs_official"] if cmd.official is not None else []),
     )
     memory = "peak CUDA memory allocated" if rows[0]["device"].startswith("cuda") else "growth of the process's peak RSS"
     print(
         f"peak_mem_mb: {memory} while building the agent and planning (param_mb: its weights and buffers); "
-        f"rel_speed: mlp plan time / this one -> {cmd.out}"
+        f"rel_speed: mlp plan time / this one"
+        + ("; vs_official: agent step (plan + update + env step) / official TD-MPC2's" if cmd.official is not None else "")
+        + f" -> {cmd.out}"
     )
 
 

@@ -49,7 +49,8 @@ class Mish(nn.Module):
 
 
 class SimNorm(nn.Module):
-    """Simplicial normalisation (TD-MPC2): a softmax over consecutive groups of `simplex_dim` features."""
+    """Simplicial normalisation (TD-MPC2): a softmax over consecutive groups of `simplex_dim` features (in float32, also
+    under bf16 autocast)."""
 
     def __init__(self, simplex_dim: int = 8):
         super().__init__()
@@ -58,7 +59,15 @@ class SimNorm(nn.Module):
     def forward(self, x):
         shape = x.shape
         x = x.view(*shape[:-1], shape[-1] // self.simplex_dim, self.simplex_dim)  # (..., groups, simplex_dim)
-        return F.softmax(x, dim=-1).view(shape)
+        return F.softmax(x.float(), dim=-1).view(shape)
+
+
+class LayerNorm(nn.LayerNorm):
+    """nn.LayerNorm computed in float32 whatever its input's dtype: under --precision bf16 the matmuls before it run in
+    bfloat16 and its statistics (and everything up to the next matmul) stay float32. A no-op cast in float32."""
+
+    def forward(self, x):
+        return F.layer_norm(x.float(), self.normalized_shape, self.weight, self.bias, self.eps)
 
 
 class NormedLinear(nn.Sequential):
@@ -66,7 +75,7 @@ class NormedLinear(nn.Sequential):
 
     def __init__(self, in_dim: int, out_dim: int, act: nn.Module | None = None, dropout: float = 0.0):
         layers = [nn.Linear(in_dim, out_dim)] + ([nn.Dropout(dropout)] if dropout else [])
-        super().__init__(*layers, nn.LayerNorm(out_dim), act if act is not None else Mish())
+        super().__init__(*layers, LayerNorm(out_dim), act if act is not None else Mish())
 
 
 def mlp(
@@ -110,7 +119,7 @@ class StackedLinear(nn.Module):
         if self.dropout and self.training:
             y = F.dropout(y, self.dropout)
         if self.normed:
-            y = mish(F.layer_norm(y, y.shape[-1:]) * params[2] + params[3])
+            y = mish(F.layer_norm(y.float(), y.shape[-1:]) * params[2] + params[3])  # float32 statistics
         return y
 
 
@@ -131,13 +140,38 @@ def gram_schmidt(u: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
     return torch.stack(vs, dim=-2)
 
 
+def gram_schmidt_coefficients(u: torch.Tensor, eps: float = 1e-6) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eq. 5 in coefficient space: the lower-triangular C (..., K, K) with v = C u, and the Gram matrix G = u u^T.
+
+    The same recursion as gram_schmidt, on K x K numbers instead of h-vectors: writing v_i = sum_j C_ij u_j,
+    <v_i, u_k> = (C G)_ik and ||v~_k||^2 = r_k G r_k^T for the coefficients r_k of v~_k. It touches u twice, for G and
+    for whatever combines the v_k (a mixture sum_k w_k v_k = (w^T C) u needs no (..., K, h) tensor v at all), so it
+    is the form the compiled block uses (PrismBlock.fused). Float32 agrees with gram_schmidt to ~1e-7 for unrelated
+    experts; like it, the error grows as experts become collinear (squared norms lose more digits there: both are
+    ~1e-3 at cosine 0.99).
+    """
+    gram = u @ u.transpose(-1, -2)  # (..., K, K), <u_j, u_k>
+    eye = torch.eye(u.shape[-2], dtype=u.dtype, device=u.device)
+    rows = []  # C_i (..., K) for i < k
+    for k in range(u.shape[-2]):
+        r = eye[k].expand(gram.shape[:-1])  # v~_k = u_k - sum_{i<k} <v_i, u_k> v_i, in coefficients
+        for c_i in rows:
+            r = r - (c_i * gram[..., k]).sum(-1, keepdim=True) * c_i
+        norm_sq = ((r.unsqueeze(-2) @ gram).squeeze(-2) * r).sum(-1, keepdim=True)  # ||v~_k||^2 = r_k G r_k^T
+        norm = norm_sq.clamp_min(1e-20).sqrt()  # the floor: >= 0 after rounding, and a finite gradient at u_k = 0
+        rows.append(r / (norm + eps))
+    return torch.stack(rows, dim=-2), gram
+
+
 class PrismBlock(nn.Module):
     """The PRISM block: K experts, Gram-Schmidt (Eq. 5), a softmax gate with temperature, a shared head. With
     orthogonal=False it is the `moe` family, the paper's vanilla-MoE ablation: the same block without Gram-Schmidt.
 
     forward(x) maps (..., in_dim) -> (..., out_dim); forward(x, diagnostics=True) also returns a dict of detached
     per-call statistics (gate weights, gate entropy, orthogonality error, per-expert load). Nothing is kept
-    between calls except the temperature buffer `tau`, which the learner sets from its schedule.
+    between calls except the temperature buffer `tau`, which the learner sets from its schedule. `fused` (set by
+    TDMPC2.compile) computes Gram-Schmidt and the mixture as gram_schmidt_coefficients and (w^T C) u, without the
+    (N, K, h) basis; the default is Eq. 5 as written, the reference.
     """
 
     def __init__(
@@ -162,19 +196,28 @@ class PrismBlock(nn.Module):
         self.expert2 = StackedLinear(num_experts, expert_dim, expert_dim)
         self.gate = nn.Linear(in_dim, num_experts)
         # LayerNorm(m): the head's input gets norm ~sqrt(h) whatever the gate does ("unit": the raw mixture, ||m|| <= 1)
-        self.mixture_norm = nn.LayerNorm(expert_dim) if mixture == "layernorm" else nn.Identity()
+        self.mixture_norm = LayerNorm(expert_dim) if mixture == "layernorm" else nn.Identity()
         self.head = nn.Linear(expert_dim, out_dim)
         self.register_buffer("tau", torch.ones(()))
+        self.fused = False
 
     def forward(self, x: torch.Tensor, diagnostics: bool = False):
         lead = x.shape[:-1]
         x = x.reshape(-1, x.shape[-1])  # (N, in)
         u = self.expert2(self.expert1(x)).transpose(0, 1)  # (N, K, h)
-        v = gram_schmidt(u, self.eps) if self.orthogonal else u  # (N, K, h)
-        w = F.softmax(self.gate(x) / self.tau, dim=-1)  # (N, K)
-        m = (w.unsqueeze(-1) * v).sum(-2)  # (N, h), sum_k w_k v_k
+        w = F.softmax(self.gate(x).float() / self.tau, dim=-1)  # (N, K)
+        if self.fused and self.orthogonal:
+            coef, gram_u = gram_schmidt_coefficients(u, self.eps)  # v = C u
+            m = ((w.unsqueeze(-2) @ coef) @ u).squeeze(-2)  # (N, h), sum_k w_k v_k = (w^T C) u
+        else:
+            v = gram_schmidt(u, self.eps) if self.orthogonal else u  # (N, K, h)
+            m = (w.unsqueeze(-1) * v).sum(-2)  # (N, h), sum_k w_k v_k
         y = self.head(self.mixture_norm(m)).view(*lead, -1)
-        return (y, moe_diagnostics(w, v)) if diagnostics else y
+        if not diagnostics:
+            return y
+        with torch.no_grad():  # the basis' Gram matrix V V^T (N, K, K), for the orthogonality error
+            gram = coef @ gram_u @ coef.transpose(-1, -2) if self.fused and self.orthogonal else v @ v.transpose(-1, -2)
+        return y, moe_diagnostics(w, gram)
 
 
 def gate_entropy(w: torch.Tensor) -> torch.Tensor:
@@ -183,10 +226,10 @@ def gate_entropy(w: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
-def moe_diagnostics(w: torch.Tensor, v: torch.Tensor) -> dict[str, torch.Tensor]:
-    """Gate weights w (N, K), mean gate entropy H(w) in nats, mean ||V V^T - I||_F, per-expert load (mean w, (K,))."""
-    eye = torch.eye(v.shape[-2], device=v.device)
-    gram = v @ v.transpose(-1, -2)  # (N, K, K)
+def moe_diagnostics(w: torch.Tensor, gram: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Gate weights w (N, K), mean gate entropy H(w) in nats, mean ||V V^T - I||_F from the basis' Gram matrix V V^T
+    (N, K, K), per-expert load (mean w, (K,))."""
+    eye = torch.eye(gram.shape[-1], device=gram.device)
     return {
         "w": w.detach(),  # no_grad does not detach an input: an undetached w would keep the update's graph alive
         "entropy": gate_entropy(w).mean(),
@@ -231,7 +274,7 @@ class Dynamics(nn.Module):
             last = self.head[-1]
             self.head[-1] = NormedLinear(last.in_features, last.out_features, act=nn.Identity())
         elif residual == "none":
-            self.out_norm = nn.LayerNorm(head.head.out_features)
+            self.out_norm = LayerNorm(head.head.out_features)
 
     def forward(self, z: torch.Tensor, x: torch.Tensor, diagnostics: bool = False):
         delta, info = self.head(x, diagnostics=True) if diagnostics and self.moe else (self.head(x), {})

@@ -30,6 +30,7 @@ MODEL_SIZES = {
 }
 ENCODER_LAYERS = {1: 1, 5: 1, 19: 2, 48: 3}  # hidden layers of the encoder (TD-MPC2: max(num_enc_layers - 1, 1))
 PolicyUpdate = Literal["tdmpc2", "imagined", "imagined-return"]
+Precision = Literal["fp32", "bf16"]  # bf16: matmuls under torch.autocast; normalisations, softmaxes and losses in float32
 POLICY_UPDATES = get_args(PolicyUpdate)
 # values of settings added since the first runs, for a saved config that lacks them: the block those runs trained
 LEGACY_DEFAULTS = {"residual": "log", "mixture": "unit"}
@@ -163,13 +164,13 @@ def two_hot(x: torch.Tensor, vmin: float, vmax: float, num_bins: int) -> torch.T
 
 def two_hot_inv(logits: torch.Tensor, vmin: float, vmax: float, num_bins: int) -> torch.Tensor:
     """Logits (..., num_bins) -> expected scalar (..., 1), the inverse of two_hot on its support."""
-    bins = torch.linspace(vmin, vmax, num_bins, device=logits.device, dtype=logits.dtype)
-    return symexp((F.softmax(logits, dim=-1) * bins).sum(-1, keepdim=True))
+    bins = torch.linspace(vmin, vmax, num_bins, device=logits.device)
+    return symexp((F.softmax(logits.float(), dim=-1) * bins).sum(-1, keepdim=True))
 
 
 def soft_ce(logits, target, vmin, vmax, num_bins):
     """Cross-entropy between predicted logits (..., num_bins) and the two-hot encoding of target (..., 1)."""
-    return -(two_hot(target, vmin, vmax, num_bins) * F.log_softmax(logits, dim=-1)).sum(-1, keepdim=True)
+    return -(two_hot(target, vmin, vmax, num_bins) * F.log_softmax(logits.float(), dim=-1)).sum(-1, keepdim=True)
 
 
 class RunningScale(nn.Module):
@@ -288,7 +289,7 @@ class WorldModel(nn.Module):
         """Tanh-Gaussian prior: returns (action, mean action, entropy), masked per task. The entropy is TD-MPC2's
         scaled one, -(action_dim x log N(pre-tanh sample; mean, std)), without the tanh correction; action_dim is the
         task's own."""
-        mean, log_std = self.pi(self.with_task(z, task)).chunk(2, dim=-1)
+        mean, log_std = self.pi(self.with_task(z, task)).float().chunk(2, dim=-1)
         log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (torch.tanh(log_std) + 1)
         eps = torch.randn_like(mean)
         if self.multitask:
@@ -357,8 +358,11 @@ class TDMPC2:
         action_masks=None,
         episode_lengths=(500,),
         device: str = "cpu",
+        precision: Precision = "fp32",
     ):
-        self.cfg, self.device = cfg, torch.device(device)
+        if precision not in get_args(Precision):
+            raise ValueError(f"unknown precision {precision!r}; choose one of {', '.join(get_args(Precision))}")
+        self.cfg, self.device, self.precision = cfg, torch.device(device), precision
         self.model = (
             WorldModel(cfg, obs_dim, action_dim, num_tasks, action_masks).to(self.device).eval()
         )  # train() only in update
@@ -385,11 +389,19 @@ class TDMPC2:
         """torch.compile the three hot paths, each one graph with no graph breaks: the MPPI planner (rollouts, Q, elite
         selection, mean/std update, all iterations), the world-model loss and the policy loss (their backward passes
         are compiled with them). The optimiser steps and the finite checks stay eager; the eager methods are the
-        reference (a test holds compiled and eager to the same numbers). On CUDA, mode reduce-overhead adds CUDA
-        graphs, as official TD-MPC2 does."""
+        reference (a test holds compiled and eager to the same numbers). PRISM blocks switch to the fused form of
+        Gram-Schmidt and the mixture (prism.gram_schmidt_coefficients). On CUDA, mode reduce-overhead adds CUDA graphs,
+        as official TD-MPC2 does."""
         mode = "reduce-overhead" if self.device.type == "cuda" else None
+        for block in self.model.moe_blocks():  # Gram-Schmidt and the mixture without the (N, K, h) basis
+            block.fused = True
         for name in ("plan", "world_model_loss", "policy_loss"):  # fullgraph: a graph break is an error, not a slowdown
             setattr(self, name, torch.compile(getattr(self, name), mode=mode, fullgraph=True))
+
+    def autocast(self):
+        """The context of the planner and the losses: with precision bf16, torch.autocast runs the matmuls in bfloat16;
+        LayerNorm, SimNorm, the gate's softmax, two-hot decoding and the losses stay float32 (see prism.LayerNorm)."""
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16")
 
     def set_tau(self) -> float:
         tau = prism.tau_schedule(
@@ -415,13 +427,14 @@ class TDMPC2:
         prior's action, its mean in eval mode, a sample in training."""
         obs = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
         task_t = None if task is None else torch.tensor([task], device=self.device)
-        if not self.cfg.mpc:
-            action, mean, _ = self.model.policy(self.model.encode(obs, task_t), task_t)
-            return (mean if eval_mode else action)[0].cpu().numpy()
-        mean = torch.zeros_like(self.prev_mean)
-        if not t0:
-            mean[:-1] = self.prev_mean[1:]  # warm start: last step's plan, shifted by one step
-        return self.plan(obs, task_t, mean, eval_mode).cpu().numpy()
+        with self.autocast():
+            if not self.cfg.mpc:
+                action, mean, _ = self.model.policy(self.model.encode(obs, task_t), task_t)
+                return (mean if eval_mode else action)[0].cpu().numpy()
+            mean = torch.zeros_like(self.prev_mean)
+            if not t0:
+                mean[:-1] = self.prev_mean[1:]  # warm start: last step's plan, shifted by one step
+            return self.plan(obs, task_t, mean, eval_mode).cpu().numpy()
 
     def value(self, z, actions, task):
         """Estimated return of action sequences (H, N, A) from latents z (N, L): sum gamma^t r_t + gamma^H Q(z_H, pi(z_H))."""
@@ -489,7 +502,8 @@ class TDMPC2:
         cfg, m = self.cfg, self.model
         tau = m.moe_blocks()[0].tau.clone() if m.moe_blocks() else torch.ones(())  # schedule(num_updates), set below
         m.train()
-        loss, out, zs = self.world_model_loss(obs, action, reward, task)
+        with self.autocast():  # the forward pass only; backward runs each op in its forward's dtype
+            loss, out, zs = self.world_model_loss(obs, action, reward, task)
         self.optim.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = nn.utils.clip_grad_norm_([p for g in self.optim.param_groups for p in g["params"]], cfg.grad_clip)
@@ -552,7 +566,8 @@ class TDMPC2:
         """One step of the policy prior on the latents zs (H+1, B, L) of the world-model update (detached); returns
         (loss, mean entropy). Only the policy's parameters get gradients: Q's are detached, and with an imagined
         rollout the gradient crosses the dynamics without reaching its parameters."""
-        loss, entropy = self.policy_loss(zs, task)
+        with self.autocast():
+            loss, entropy = self.policy_loss(zs, task)
         params = list(self.model.pi.parameters())
         for p, g in zip(params, torch.autograd.grad(loss, params)):
             p.grad = g

@@ -80,6 +80,9 @@ class Args:
     """torch CPU threads (0: torch's default); use 1 for runs that share the machine"""
     compile: bool = False
     """torch.compile the planner, the world-model loss and the policy loss (TDMPC2.compile; opt-in, eager is the reference)"""
+    precision: tdmpc.Precision = "fp32"
+    """bf16: matmuls in bfloat16 under torch.autocast, normalisations, softmaxes and losses in float32 (opt-in; fast only
+    where the hardware has bf16 units: recent GPUs, Sapphire Rapids or Zen 4 CPUs)"""
     track: bool = False
     """log to Weights & Biases (needs `pip install wandb`)"""
     wandb_project: str = "prism-wm"
@@ -396,7 +399,7 @@ def build(args: Args, run_dir: Path) -> Run:
         seed_steps = -(-seed_steps // cycle) * cycle
     capacity = (args.buffer_size or args.steps) // ACTION_REPEAT + episode_length
     lengths = tuple(e.episode_length for e in train_envs)  # per-task discounts
-    agent = tdmpc.TDMPC2(cfg, obs_dim, action_dim, len(task_names), action_masks, lengths, device=device)
+    agent = tdmpc.TDMPC2(cfg, obs_dim, action_dim, len(task_names), action_masks, lengths, device, args.precision)
     buffer = tdmpc.ReplayBuffer(capacity, obs_dim, action_dim, cfg.horizon, episode_length, seed=args.seed)
     if args.compile:
         agent.compile()
