@@ -1153,7 +1153,7 @@ def official_row(cmd: Speed, size: int, env_s: float) -> dict:
     """Official TD-MPC2's plan and update at `size` (walker-run, its default planner and batch), timed by the shared
     harness in its own environment; its agent step adds the env step time measured here (the same dm_control task)."""
     threads = str(cmd.threads or torch.get_num_threads())
-    command = [cmd.official_python, str(cmd.official_harness), str(size), threads, str(cmd.repeats)]
+    command = [cmd.official_python, str(cmd.official_harness.resolve()), str(size), threads, str(cmd.repeats)]
     env = {**os.environ, "OFFICIAL_TDMPC2": str(cmd.official.resolve())}
     result = subprocess.run(command, capture_output=True, text=True, env=env, cwd=tempfile.gettempdir())
     if result.returncode != 0:

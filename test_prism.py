@@ -1452,7 +1452,7 @@ def test_speed_beside_official(tmp_path):
     )
     out = tmp_path / "speed.csv"
     args = ["eval.py", "speed", "--sizes", 1, "--dynamics", "mlp", "--match-k", 0, "--mlp-dim", 16, "--repeats", 1,
-            "--threads", 1, "--out", out, "--official", official, "--official-harness", harness,
+            "--threads", 1, "--out", out, "--official", official, "--official-harness", os.path.relpath(harness, ROOT),
             "--official-python", sys.executable]  # fmt: skip
     run(*args)
     rows = {r["model"]: r for r in read_csv(out)}
