@@ -1174,7 +1174,7 @@ def run_speed(cmd: Speed) -> None:
         iterations=cmd.iterations,
         num_experts=min(cmd.num_experts, default=1),
     )
-    resolve_device(cmd.device)
+    device = resolve_device(cmd.device)
     if cmd.official is not None:
         if not (cmd.official / "tdmpc2.py").is_file():
             raise UsageError(f"--official {cmd.official} has no tdmpc2.py: give the tdmpc2/ directory of the checkout")
@@ -1182,7 +1182,7 @@ def run_speed(cmd: Speed) -> None:
             raise UsageError(f"--official-python {cmd.official_python} is not an executable: give the Python of official's venv")
         if not cmd.official_harness.is_file():
             raise UsageError(f"--official-harness {cmd.official_harness} does not exist (../shared/bench/official_tdmpc2.py)")
-        if (cmd.num_samples, cmd.iterations) != (512, 6) or resolve_device(cmd.device) != "cpu":
+        if (cmd.num_samples, cmd.iterations) != (512, 6) or device != "cpu":
             raise UsageError("--official times official's default planner on the CPU: keep --num-samples 512, "
                              "--iterations 6 and use --device cpu")  # fmt: skip
     env, variants = envs.make_env(cmd.task, 0), []

@@ -206,7 +206,8 @@ class PrismBlock(nn.Module):
         x = x.reshape(-1, x.shape[-1])  # (N, in)
         u = self.expert2(self.expert1(x)).transpose(0, 1)  # (N, K, h)
         w = F.softmax(self.gate(x).float() / self.tau, dim=-1)  # (N, K)
-        if self.fused and self.orthogonal:
+        fused = self.fused and self.orthogonal  # the moe family has no Gram-Schmidt to fuse
+        if fused:
             coef, gram_u = gram_schmidt_coefficients(u, self.eps)  # v = C u
             m = ((w.unsqueeze(-2) @ coef) @ u).squeeze(-2)  # (N, h), sum_k w_k v_k = (w^T C) u
         else:
@@ -216,7 +217,7 @@ class PrismBlock(nn.Module):
         if not diagnostics:
             return y
         with torch.no_grad():  # the basis' Gram matrix V V^T (N, K, K), for the orthogonality error
-            gram = coef @ gram_u @ coef.transpose(-1, -2) if self.fused and self.orthogonal else v @ v.transpose(-1, -2)
+            gram = coef @ gram_u @ coef.transpose(-1, -2) if fused else v @ v.transpose(-1, -2)
         return y, moe_diagnostics(w, gram)
 
 
