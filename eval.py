@@ -412,13 +412,23 @@ def run_curves(cmd: Curves) -> None:
         xlabel = "environment steps on this task" if multitask else "environment steps"
         ax.set(xlabel=xlabel, ylabel="episode return", title=task, xlim=(0, (max_step or 100_000) * 1.02))
     if multitask:  # the paper's 0-1 score against total env steps, from eval_summary.csv
-        ax = axes.flat[len(tasks)]
+        ax, scores = axes.flat[len(tasks)], {}  # (name, tasks, run or None when pooled) -> one {step: score} per run
         for name, run_tasks, run in runs:
             if len(run_tasks) > 1 and (run / "eval_summary.csv").is_file():
                 with open(run / "eval_summary.csv", newline="") as f:
-                    summary = [(int(r["step"]), float(r["score"])) for r in csv.DictReader(f)]
+                    summary = {int(r["step"]): float(r["score"]) for r in csv.DictReader(f)}
                 if summary:
-                    ax.plot(*zip(*summary), marker="o", ms=3, label=f"{name}, {len(run_tasks)} tasks")
+                    key = (name, len(run_tasks), None if cmd.group_seeds else run)
+                    scores.setdefault(key, []).append(summary)
+        for (name, num_tasks, _), seeds in scores.items():
+            steps = sorted(set.intersection(*(set(c) for c in seeds)))
+            mean, lo, hi = seed_interval(np.array([[c[s] for s in steps] for c in seeds]))
+            pooled = f", {len(seeds)} seed{'s' if len(seeds) > 1 else ''}" if cmd.group_seeds else ""
+            (line,) = ax.plot(steps, mean, marker="o", ms=3, label=f"{name}, {num_tasks} tasks{pooled}")
+            if len(seeds) > 1:
+                ax.fill_between(steps, lo, hi, color=line.get_color(), alpha=0.15)
+            table += [dict(task=panels[-1], run=name, step=s, seeds=len(seeds), mean=m, lo=a, hi=b)
+                      for s, m, a, b in zip(steps, mean, lo, hi)]  # fmt: skip
         ax.set(xlabel="environment steps (all tasks)", ylabel="mean of return / 1000", title=panels[-1], ylim=(0, 1))
     for ax in axes.flat[: len(panels)]:
         ax.grid(alpha=0.3)
@@ -1345,6 +1355,8 @@ PROBE_VARIANTS = {  # name -> AgentConfig overrides of the small settings below
     "prism-linear-residual": {"residual": "linear"},
     "prism-full-width": {"expert_dim": 128},
     "prism-tau2": {"tau_start": 2.0},
+    "prism-tau0.25": {"tau_start": 0.25, "tau_end": 0.25},  # a sharper gate from the start (issue 12's uniform gates)
+    "prism-tau0.1": {"tau_start": 0.1, "tau_end": 0.1},
     "moe": {"dynamics": "moe"},
 }
 PROBE_SETTINGS = {"model_size": 1, "mlp_dim": 128, "enc_dim": 128, "latent_dim": 64, "batch_size": 64}

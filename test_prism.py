@@ -750,6 +750,19 @@ def test_resume_refuses_another_config(tiny_run, capsys):
     assert code == 2 and "--dynamics prism" in err and len(err.strip().splitlines()) == 1
 
 
+def test_a_new_run_does_not_append_to_a_finished_runs_logs(tmp_path, capsys):
+    """A committed run keeps its logs and model.pt but no checkpoint.pt: starting a run in its directory once appended
+    the new run's rows to its eval.csv and train.csv. Now it is a one-line error and the files are untouched."""
+    import shutil
+
+    run_dir = tmp_path / "finished"
+    shutil.copytree(ROOT / "runs/walker-run__mlp__small-v2__s1", run_dir)
+    before = {p.name: p.read_bytes() for p in run_dir.iterdir()}
+    code, err = in_process(train, "--run-dir", run_dir, "--preset", "small", "--dynamics", "mlp", capsys=capsys)
+    assert code == 2 and "eval.csv and train.csv but no checkpoint.pt" in err and len(err.strip().splitlines()) == 1
+    assert {p.name: p.read_bytes() for p in run_dir.iterdir()} == before
+
+
 @pytest.mark.slow
 def test_resume_continues_the_run(tiny_run, tmp_path):
     import shutil
@@ -892,6 +905,30 @@ def test_curves_group_seeds(tmp_path, monkeypatch):
     half = 12.7062 * np.std([100.0, 140.0], ddof=1) / np.sqrt(2)
     assert float(rows[1]["lo"]) == pytest.approx(120 - half, rel=1e-4) and float(rows[1]["hi"]) == pytest.approx(120 + half, rel=1e-4)
     assert rows[1]["seeds"] == "2"
+
+
+def test_curves_group_seeds_pools_the_mean_normalised_score(tmp_path, monkeypatch):
+    """Multi-task runs with --group-seeds: the mean-normalised-score panel has one line per family too (it drew one per
+    seed under the same label), the mean over seeds of eval_summary.csv, and its rows go to the CSV."""
+    config = json.loads((ROOT / "runs/walker__prism-k4__small-v2__s1/config.json").read_text())
+    runs = []
+    for seed, scores in ((1, [0.1, 0.5]), (2, [0.2, 0.7])):
+        run_dir = tmp_path / f"s{seed}"
+        run_dir.mkdir()
+        (run_dir / "config.json").write_text(json.dumps(config | {"seed": seed}))
+        (run_dir / "eval.csv").write_text("step,reward,seed,task\n" + "".join(
+            f"{s},{100 * x},{seed},{t}\n" for s, x in zip((0, 3000), scores) for t in config["tasks"]))  # fmt: skip
+        (run_dir / "eval_summary.csv").write_text("step,score\n" + "".join(f"{s},{x}\n" for s, x in zip((0, 3000), scores)))
+        runs.append(run_dir)
+    figures = []
+    monkeypatch.setattr(ev, "save_figure", lambda fig, path: figures.append(fig))
+    ev.run_curves(ev.Curves(runs=runs, out=tmp_path / "c.png", group_seeds=True))
+    panel = figures[0].axes[len(config["tasks"])]
+    assert panel.get_title() == "mean normalised score"
+    (line,) = panel.get_lines()
+    assert line.get_label().endswith("3 tasks, 2 seeds") and list(line.get_ydata()) == pytest.approx([0.15, 0.6])
+    rows = [r for r in read_csv(tmp_path / "c.csv") if r["task"] == "mean normalised score"]
+    assert [float(r["mean"]) for r in rows] == pytest.approx([0.15, 0.6]) and {r["seeds"] for r in rows} == {"2"}
 
 
 def test_published_curves_ship_with_the_repository():
