@@ -366,6 +366,19 @@ def read_curve(path: Path, task: str | None = None, divide: int = 1) -> dict[int
     return dict(sorted(curve.items()))
 
 
+def plot_seeds(ax, panel: str, name: str, label: str, seeds: list[dict[int, float]], grouped: bool) -> list[dict]:
+    """One line on ax: the mean over seeds (each a {step: value} curve) at the steps every seed has reached, with a band
+    for the 95% Student-t interval when there are several; returns the rows of the --group-seeds CSV."""
+    steps = sorted(set.intersection(*(set(c) for c in seeds)))
+    mean, lo, hi = seed_interval(np.array([[c[s] for s in steps] for c in seeds]))
+    pooled = f", {len(seeds)} seed{'s' if len(seeds) > 1 else ''}" if grouped else ""
+    (line,) = ax.plot(steps, mean, marker="o", ms=3, label=label + pooled)
+    if len(seeds) > 1:
+        ax.fill_between(steps, lo, hi, color=line.get_color(), alpha=0.15)
+    return [dict(task=panel, run=name, step=s, seeds=len(seeds), mean=m, lo=a, hi=b)
+            for s, m, a, b in zip(steps, mean, lo, hi)]  # fmt: skip
+
+
 def run_curves(cmd: Curves) -> None:
     runs = []  # (label, tasks, run dir)
     for run in map(Path, cmd.runs):
@@ -389,15 +402,8 @@ def run_curves(cmd: Curves) -> None:
                     key = (name, None if cmd.group_seeds else run)
                     curves.setdefault(key, []).append({s: float(np.mean(v)) for s, v in curve.items()})
         for (name, _), seeds in curves.items():
-            steps = sorted(set.intersection(*(set(c) for c in seeds)))  # the steps every seed has reached
-            mean, lo, hi = seed_interval(np.array([[c[s] for s in steps] for c in seeds]))
-            longest = max(longest, steps[-1])
-            pooled = f", {len(seeds)} seed{'s' if len(seeds) > 1 else ''}" if cmd.group_seeds else ""
-            (line,) = ax.plot(steps, mean, marker="o", ms=3, label=name + pooled)
-            if len(seeds) > 1:
-                ax.fill_between(steps, lo, hi, color=line.get_color(), alpha=0.15)
-            table += [dict(task=task, run=name, step=s, seeds=len(seeds), mean=m, lo=a, hi=b)
-                      for s, m, a, b in zip(steps, mean, lo, hi)]  # fmt: skip
+            table += plot_seeds(ax, task, name, name, seeds, cmd.group_seeds)
+            longest = max(longest, table[-1]["step"])
         max_step = cmd.max_step or longest
         for algo in ("tdmpc2", "tdmpc", "sac", "dreamerv3"):
             path = cmd.published / algo / f"{task}.csv"
@@ -421,14 +427,7 @@ def run_curves(cmd: Curves) -> None:
                     key = (name, len(run_tasks), None if cmd.group_seeds else run)
                     scores.setdefault(key, []).append(summary)
         for (name, num_tasks, _), seeds in scores.items():
-            steps = sorted(set.intersection(*(set(c) for c in seeds)))
-            mean, lo, hi = seed_interval(np.array([[c[s] for s in steps] for c in seeds]))
-            pooled = f", {len(seeds)} seed{'s' if len(seeds) > 1 else ''}" if cmd.group_seeds else ""
-            (line,) = ax.plot(steps, mean, marker="o", ms=3, label=f"{name}, {num_tasks} tasks{pooled}")
-            if len(seeds) > 1:
-                ax.fill_between(steps, lo, hi, color=line.get_color(), alpha=0.15)
-            table += [dict(task=panels[-1], run=name, step=s, seeds=len(seeds), mean=m, lo=a, hi=b)
-                      for s, m, a, b in zip(steps, mean, lo, hi)]  # fmt: skip
+            table += plot_seeds(ax, panels[-1], name, f"{name}, {num_tasks} tasks", seeds, cmd.group_seeds)
         ax.set(xlabel="environment steps (all tasks)", ylabel="mean of return / 1000", title=panels[-1], ylim=(0, 1))
     for ax in axes.flat[: len(panels)]:
         ax.grid(alpha=0.3)

@@ -347,7 +347,7 @@ def prepare(args: Args) -> tuple[Args, Path, str]:
     run_dir = Path(args.run_dir or f"runs/{run_name}")
     if not args.resume and (run_dir / "checkpoint.pt").exists():
         raise UsageError(f"{run_dir} already holds a run: pass --resume {run_dir} to continue it, or choose another --run-dir")
-    logs = [name for name in ("eval.csv", "train.csv") if not args.resume and (run_dir / name).is_file()]
+    logs = [] if args.resume else [name for name in ("eval.csv", "train.csv") if (run_dir / name).is_file()]
     if logs:  # a finished run (a clone keeps no checkpoint.pt) or one that died before its first checkpoint
         raise UsageError(f"{run_dir} holds another run's {' and '.join(logs)} but no checkpoint.pt to resume: choose "
                          f"another --run-dir, or delete the directory to start it over (a new run would append to them)")
