@@ -36,6 +36,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -1049,6 +1050,9 @@ class Speed:
     """torch.compile the planner and the losses (TDMPC2.compile), as train.py --compile"""
     precision: tdmpc.Precision = "fp32"
     """bf16: matmuls in bfloat16 (torch.autocast), as train.py --precision"""
+    gram_schmidt: Literal["auto", "loop", "fused"] = "auto"
+    """PRISM's Gram-Schmidt and mixture: auto as in training (fused when compiled, Eq. 5's loop in eager); loop or
+    fused forces one form, to time the fused form's effect on its own"""
     official: Path | None = None
     """also time official TD-MPC2 at each size in the same sitting: the tdmpc2/ directory of a CPU-patched checkout
     (../shared/bench/README.md has the recipe); adds its rows (eager, its own code via the shared harness) and vs_official,
@@ -1125,6 +1129,11 @@ def speed_row(cmd: Speed, size: int, name: str, family: str, num_experts: int, m
     m, obs = agent.model, env.reset()
     if cmd.compile:
         agent.compile()
+    blocks = m.moe_blocks()
+    if cmd.gram_schmidt != "auto":  # compilation is lazy: the form set here is the one traced
+        for block in blocks:
+            block.fused = cmd.gram_schmidt == "fused"
+    gram_schmidt = ("fused" if blocks[0].fused else "loop") if family == "prism" else "none"
     z = m.encode(torch.as_tensor(obs, device=device)).expand(cfg.num_samples, -1)  # (N, latent)
     actions = torch.rand(cfg.horizon, cfg.num_samples, env.action_dim, device=device) * 2 - 1  # (H, N, A)
 
@@ -1155,7 +1164,8 @@ def speed_row(cmd: Speed, size: int, name: str, family: str, num_experts: int, m
     row["update_s"] = median_seconds(lambda: agent.update(*buffer.sample(cfg.batch_size, device)[:3]), cmd.repeats, device, 5)
     row["env_s"] = median_seconds(lambda: env.step(rng.uniform(-1, 1, env.action_dim)), cmd.repeats, device)
     row["agent_step_s"] = plan_s + row["update_s"] + row["env_s"]
-    return row | {"device": device, "threads": torch.get_num_threads(), "compile": cmd.compile, "precision": cmd.precision}
+    return row | {"device": device, "threads": torch.get_num_threads(), "compile": cmd.compile, "precision": cmd.precision,
+                  "gram_schmidt": gram_schmidt}  # fmt: skip
 
 
 def official_row(cmd: Speed, size: int, env_s: float) -> dict:

@@ -207,16 +207,17 @@ class PrismBlock(nn.Module):
         u = self.expert2(self.expert1(x)).transpose(0, 1)  # (N, K, h)
         w = F.softmax(self.gate(x).float() / self.tau, dim=-1)  # (N, K)
         fused = self.fused and self.orthogonal  # the moe family has no Gram-Schmidt to fuse
-        if fused:
-            coef, gram_u = gram_schmidt_coefficients(u, self.eps)  # v = C u
-            m = ((w.unsqueeze(-2) @ coef) @ u).squeeze(-2)  # (N, h), sum_k w_k v_k = (w^T C) u
+        if fused:  # its products are matmuls, which bf16 autocast would run in bfloat16: Eq. 5 stays float32
+            with torch.autocast(x.device.type, enabled=False):
+                coef, gram_u = gram_schmidt_coefficients(u, self.eps)  # v = C u
+                m = ((w.unsqueeze(-2) @ coef) @ u).squeeze(-2)  # (N, h), sum_k w_k v_k = (w^T C) u
         else:
             v = gram_schmidt(u, self.eps) if self.orthogonal else u  # (N, K, h)
             m = (w.unsqueeze(-1) * v).sum(-2)  # (N, h), sum_k w_k v_k
         y = self.head(self.mixture_norm(m)).view(*lead, -1)
         if not diagnostics:
             return y
-        with torch.no_grad():  # the basis' Gram matrix V V^T (N, K, K), for the orthogonality error
+        with torch.no_grad(), torch.autocast(x.device.type, enabled=False):  # V V^T (N, K, K) in float32
             gram = coef @ gram_u @ coef.transpose(-1, -2) if fused else v @ v.transpose(-1, -2)
         return y, moe_diagnostics(w, gram)
 

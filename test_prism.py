@@ -177,6 +177,23 @@ def test_fused_block_matches_the_reference(orthogonal):
         torch.testing.assert_close(g1, g0, rtol=1e-4, atol=1e-6)
 
 
+@pytest.mark.parametrize("fused", [False, True])
+def test_gram_schmidt_stays_float32_under_bf16_autocast(fused):
+    """Under --precision bf16 the experts' matmuls run in bfloat16, but Eq. 5 does not: the basis is orthonormal to
+    float32 rounding in both forms, with the fused form's Gram products and the diagnostic's V V^T kept out of autocast
+    (before, both ran in bfloat16: orthogonality errors of 8e-3 fused and 1e-3 logged)."""
+    torch.manual_seed(0)
+    block = prism.PrismBlock(40, 16, num_experts=4, expert_dim=64)
+    block.fused = fused
+    x = torch.randn(256, 40)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y, info = block(x, diagnostics=True)
+        v = prism.gram_schmidt(block.expert2(block.expert1(x)).transpose(0, 1))
+    assert y.dtype == torch.bfloat16 and v.dtype == torch.float32
+    assert info["ortho_error"] < 1e-5
+    torch.testing.assert_close(v @ v.transpose(-1, -2), torch.eye(4).expand(256, 4, 4), rtol=0, atol=1e-5)
+
+
 def test_batched_experts_match_a_loop():
     torch.manual_seed(0)
     K, d_in, h, d_out = 4, 10, 12, 7
@@ -1471,6 +1488,17 @@ def test_speed_table_ii(tmp_path):
     target = sum(p.numel() for net in (prism4.dynamics, prism4.reward) for p in net.parameters())
     matched = rows["mlp matched to prism K=4"]
     assert int(matched["mlp_dim"]) > 32 and abs(int(matched["dyn_reward_params"]) - target) / target < 0.05
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("form, expected", [("auto", "loop"), ("fused", "fused")])
+def test_speed_gram_schmidt_form(tmp_path, form, expected):
+    """--gram-schmidt forces PRISM's form (auto: Eq. 5's loop in eager, as in training), and the row records it."""
+    out = tmp_path / "speed.csv"
+    run("eval.py", "speed", "--sizes", 1, "--dynamics", "prism", "--num-experts", 2, "--match-k", 0, "--mlp-dim", 16,
+        "--num-samples", 16, "--iterations", 1, "--repeats", 1, "--threads", 1, "--gram-schmidt", form, "--out", out)  # fmt: skip
+    (row,) = read_csv(out)
+    assert (row["model"], row["gram_schmidt"], row["compile"]) == ("prism K=2", expected, "False")
 
 
 @pytest.mark.slow
