@@ -571,11 +571,37 @@ def policy_gradients(agent: tdmpc.TDMPC2, z: torch.Tensor, minibatches: int, bat
     return torch.stack(grads)
 
 
+def plot_gradients(rows: list[dict], summary: list[dict], note: str, path: Path) -> None:
+    """Three panels, one colour per model: the one-step Jacobian's condition number along the rollout, the largest
+    singular value of the H-step product, and the policy gradient's relative variance (log scale)."""
+    fig, axes = pyplot().subplots(1, 3, figsize=(15, 4.5), gridspec_kw={"width_ratios": [1.2, 1, 1]})
+    names, colours = [r["model"] for r in summary], []
+    for name in names:
+        steps = [r for r in rows if r["model"] == name]
+        (line,) = axes[0].plot([r["j"] for r in steps], [r["log10_condition"] for r in steps], marker="o", label=name)
+        colours.append(line.get_color())
+    axes[0].set(xlabel="imagined step j", ylabel="log10 condition number of dz_j+1/dz_j (median)")
+    axes[0].legend(fontsize=7), axes[0].grid(alpha=0.3)
+    horizon = summary[0]["H"]
+    for ax, key, xlabel in (
+        (axes[1], "product_sigma_max", f"largest singular value of dz_{horizon}/dz_0 (median)"),
+        (axes[2], "grad_relative_variance", f"policy-gradient variance / squared mean norm (H={horizon})"),
+    ):
+        values = [float(r[key]) for r in summary]
+        ax.barh(range(len(names)), values, color=colours)
+        for i, v in enumerate(values):
+            ax.text(v, i, f" {v:.3g}", va="center", fontsize=7)
+        ax.set_yticks(range(len(names)), [""] * len(names))  # the legend names them
+        ax.invert_yaxis(), ax.set(xlabel=xlabel), ax.grid(alpha=0.3, axis="x")
+    axes[2].set_xscale("log")
+    fig.text(0.01, 0.01, note, fontsize=6)
+    save_figure(fig, path)
+
+
 def run_gradients(cmd: Gradients) -> None:
     require_positive(episodes=cmd.episodes, horizon=cmd.horizon, starts=cmd.starts, minibatches=cmd.minibatches)
     require_positive(batch_size=cmd.batch_size)
     out, loaded = load_all(cmd)
-    fig, axes = pyplot().subplots(1, 2, figsize=(10, 4))
     rows, summary = [], []
     for path, name, agent, config, task_envs in loaded:
         i = chosen_task(config, cmd.task)
@@ -605,14 +631,8 @@ def run_gradients(cmd: Gradients) -> None:
         summary[-1] |= {"grad_relative_variance": relative_variance, "product_sigma_max": float(product.median())}
         conditions = [r["log10_condition"] for r in rows if r["checkpoint"] == str(path)]
         summary[-1] |= {"log10_condition": float(np.median(conditions))}
-        axes[0].plot(range(cmd.horizon), [r["log10_condition"] for r in rows[-cmd.horizon :]], marker="o", label=name)
-    axes[0].set(xlabel="imagined step j", ylabel="log10 condition number of dz_j+1/dz_j (median)")
-    axes[1].bar(range(len(summary)), [r["grad_relative_variance"] for r in summary])
-    axes[1].set_xticks(range(len(summary)), [r["model"] for r in summary], rotation=20, fontsize=6)
-    axes[1].set(ylabel=f"policy-gradient variance / squared mean norm (H={cmd.horizon})")
-    axes[0].legend(fontsize=7), axes[0].grid(alpha=0.3)
-    fig.text(0.01, 0.01, f"{cmd.starts} start states, {cmd.minibatches} minibatches of {cmd.batch_size}", fontsize=6)
-    save_figure(fig, out / "gradients.png")
+    note = f"{cmd.starts} start states, {cmd.minibatches} minibatches of {cmd.batch_size}"
+    plot_gradients(rows, summary, note, out / "gradients.png")
     write_csv(out / "gradients.csv", rows)
     write_csv(out / "gradients_summary.csv", summary)
     print_table(summary, ["model", "H", "log10_condition", "product_sigma_max", "grad_norm", "grad_relative_variance"])
