@@ -593,7 +593,8 @@ def plot_gradients(rows: list[dict], summary: list[dict], note: str, path: Path)
             ax.text(v, i, f" {v:.3g}", va="center", fontsize=7)
         ax.set_yticks(range(len(names)), [""] * len(names))  # the legend names them
         ax.invert_yaxis(), ax.set(xlabel=xlabel), ax.grid(alpha=0.3, axis="x")
-    axes[2].set_xscale("log")
+    axes[2].set_xscale("log")  # from a decade below the smallest, so that the bars' lengths compare on a log scale
+    axes[2].set_xlim(left=min(float(r["grad_relative_variance"]) for r in summary) / 10)
     fig.text(0.01, 0.01, note, fontsize=6)
     save_figure(fig, path)
 
