@@ -375,8 +375,9 @@ class TDMPC2:
                 {"params": [p for n, p in m.named_parameters() if not n.startswith(("encoder.", "pi.", "target_qs."))]},
             ],
             lr=cfg.lr,
+            fused=True,  # one kernel for all parameters: on a CPU ~3x faster than the default per-parameter loop
         )
-        self.pi_optim = torch.optim.Adam(m.pi.parameters(), lr=cfg.lr, eps=1e-5)
+        self.pi_optim = torch.optim.Adam(m.pi.parameters(), lr=cfg.lr, eps=1e-5, fused=True)
         self.scale = RunningScale().to(self.device)
         # discount from episode length L (agent steps): clip((L/5 - 1) / (L/5), 0.95, 0.995), one per task
         lengths = torch.as_tensor(episode_lengths, dtype=torch.float32)
@@ -391,12 +392,15 @@ class TDMPC2:
         are compiled with them). The optimiser steps and the finite checks stay eager; the eager methods are the
         reference (a test holds compiled and eager to the same numbers). PRISM blocks switch to the fused form of
         Gram-Schmidt and the mixture (prism.gram_schmidt_coefficients). On CUDA, mode reduce-overhead adds CUDA graphs,
-        as official TD-MPC2 does."""
-        mode = "reduce-overhead" if self.device.type == "cuda" else None
+        as official TD-MPC2 does. On the CPU, inductor draws torch's own random numbers (fallback_random): its own CPU
+        kernels draw them one element at a time, and the Q ensemble's dropout masks (~2M numbers per update at size 1)
+        cost ~10% of a compiled update; compiled and eager then also share the random stream."""
+        on_cuda = self.device.type == "cuda"
+        options = dict(mode="reduce-overhead") if on_cuda else dict(options={"fallback_random": True})
         for block in self.model.moe_blocks():  # Gram-Schmidt and the mixture without the (N, K, h) basis
             block.fused = True
         for name in ("plan", "world_model_loss", "policy_loss"):  # fullgraph: a graph break is an error, not a slowdown
-            setattr(self, name, torch.compile(getattr(self, name), mode=mode, fullgraph=True))
+            setattr(self, name, torch.compile(getattr(self, name), fullgraph=True, **options))
 
     def autocast(self):
         """The context of the planner and the losses: with precision bf16, torch.autocast runs the matmuls in bfloat16;

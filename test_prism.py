@@ -376,14 +376,11 @@ def test_update_and_plan(dynamics):
 
 
 @pytest.mark.slow
-def test_compiled_agent_matches_eager(monkeypatch):
+def test_compiled_agent_matches_eager():
     """TDMPC2.compile() on PRISM with Algorithm 1's policy loss (its gradient crosses the compiled dynamics): the planner
     and both losses compile to one graph each (fullgraph: a break is an error), do not recompile on later calls (warm
-    start or not), and give eager's numbers on a fixed seed (inductor drawing torch's random numbers): the metrics of
-    3 updates, every weight after them and 4 plans, to 1e-4."""
-    import torch._inductor.config
-
-    monkeypatch.setattr(torch._inductor.config, "fallback_random", True)
+    start or not), and give eager's numbers on a fixed seed (on the CPU compile() has inductor draw torch's random
+    numbers, dropout masks included): the metrics of 3 updates, every weight after them and 4 plans, to 1e-4."""
     results = []
     for compiled in (False, True):
         torch.manual_seed(0)
