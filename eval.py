@@ -1074,6 +1074,10 @@ class Speed:
     gram_schmidt: Literal["auto", "loop", "fused"] = "auto"
     """PRISM's Gram-Schmidt and mixture: auto as in training (fused when compiled, Eq. 5's loop in eager); loop or
     fused forces one form, to time the fused form's effect on its own"""
+    interleave: bool = False
+    """time the variants of a size in one process, one call of each in turn (a rotating order), instead of one after
+    another in fresh processes: a slow drift of the machine then hits all of them alike, and vs_mlp is the median of
+    the per-round ratios of agent step to the mlp's (for PRISM / mlp ratios on a noisy machine; no memory columns)"""
     official: Path | None = None
     """also time official TD-MPC2 at each size in the same sitting: the tdmpc2/ directory of a CPU-patched checkout
     (../shared/bench/README.md has the recipe); adds its rows (eager, its own code via the shared harness) and vs_official,
@@ -1126,35 +1130,41 @@ def matched_mlp_dim(cfg: tdmpc.AgentConfig, obs_dim: int, action_dim: int) -> in
     return min((lo, hi), key=lambda width: abs(mlp(width) - target))
 
 
+def speed_buffer(cmd: Speed, cfg: tdmpc.AgentConfig, env) -> tdmpc.ReplayBuffer:
+    """A replay buffer of 4 episodes of uniform random actions, for the timed updates to sample from."""
+    buffer = tdmpc.ReplayBuffer(5000, env.obs_dim, env.action_dim, cfg.horizon, env.episode_length)
+    for episode in random_episodes(cmd.task, 4, seed=0):
+        buffer.add(*episode)
+    return buffer
+
+
+def speed_agent(cmd: Speed, cfg: tdmpc.AgentConfig, env, device: str) -> tuple[tdmpc.TDMPC2, str]:
+    """The timed agent, compiled with --compile, with --gram-schmidt's form; returns it and the form's name."""
+    agent = tdmpc.TDMPC2(cfg, env.obs_dim, env.action_dim, device=device, precision=cmd.precision)
+    if cmd.compile:
+        agent.compile()
+    blocks = agent.model.moe_blocks()
+    if cmd.gram_schmidt != "auto":  # compilation is lazy: the form set here is the one traced
+        for block in blocks:
+            block.fused = cmd.gram_schmidt == "fused"
+    return agent, ("fused" if blocks[0].fused else "loop") if cfg.dynamics == "prism" else "none"
+
+
 def speed_row(cmd: Speed, size: int, name: str, family: str, num_experts: int, mlp_dim: int | None) -> dict:
     """Time one variant (run in a fresh process): act(), a (num_samples x horizon) world-model rollout, update, env step."""
     if cmd.threads:
         torch.set_num_threads(cmd.threads)
     device, env, rng = resolve_device(cmd.device), envs.make_env(cmd.task, 0), np.random.default_rng(0)
     cfg = speed_config(cmd, size, family, num_experts, mlp_dim)
-    buffer = tdmpc.ReplayBuffer(5000, env.obs_dim, env.action_dim, cfg.horizon, env.episode_length)
-    for _ in range(4):  # random episodes to sample updates from
-        actions, obs, rewards = rng.uniform(-1, 1, (env.episode_length, env.action_dim)).astype(np.float32), [env.reset()], []
-        for a in actions:
-            o, r, _, _ = env.step(a)
-            obs.append(o)
-            rewards.append(r)
-        buffer.add(np.stack(obs), actions, np.array(rewards, np.float32))
+    buffer = speed_buffer(cmd, cfg, env)
     torch.manual_seed(0)
     small = dataclasses.replace(cfg, model_size=1, mlp_dim=16, expert_dim=None, num_samples=8, num_pi_trajs=2, num_elites=2)
     tdmpc.TDMPC2(small, env.obs_dim, env.action_dim, device=device).act(env.reset(), t0=True)  # torch's one-time set-up
     rss0, cuda = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, device.startswith("cuda")  # ru_maxrss: KiB on Linux
     if cuda:
         torch.cuda.reset_peak_memory_stats()
-    agent = tdmpc.TDMPC2(cfg, env.obs_dim, env.action_dim, device=device, precision=cmd.precision)
+    agent, gram_schmidt = speed_agent(cmd, cfg, env, device)
     m, obs = agent.model, env.reset()
-    if cmd.compile:
-        agent.compile()
-    blocks = m.moe_blocks()
-    if cmd.gram_schmidt != "auto":  # compilation is lazy: the form set here is the one traced
-        for block in blocks:
-            block.fused = cmd.gram_schmidt == "fused"
-    gram_schmidt = ("fused" if blocks[0].fused else "loop") if family == "prism" else "none"
     z = m.encode(torch.as_tensor(obs, device=device)).expand(cfg.num_samples, -1)  # (N, latent)
     actions = torch.rand(cfg.horizon, cfg.num_samples, env.action_dim, device=device) * 2 - 1  # (H, N, A)
 
@@ -1187,6 +1197,51 @@ def speed_row(cmd: Speed, size: int, name: str, family: str, num_experts: int, m
     row["agent_step_s"] = plan_s + row["update_s"] + row["env_s"]
     return row | {"device": device, "threads": torch.get_num_threads(), "compile": cmd.compile, "precision": cmd.precision,
                   "gram_schmidt": gram_schmidt}  # fmt: skip
+
+
+def speed_rows_interleaved(cmd: Speed, variants: list[tuple]) -> list[dict]:
+    """Time the variants of one size in this process (a fresh one), one act() and one update() of each in turn, the
+    order rotated every round. Rows have median plan, update and agent step, and vs_mlp: the median over rounds of
+    this variant's plan + update over the mlp's in the same round (with its quartiles)."""
+    if cmd.threads:
+        torch.set_num_threads(cmd.threads)
+    device, env, rng = resolve_device(cmd.device), envs.make_env(cmd.task, 0), np.random.default_rng(0)
+    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+    timed = []
+    for size, name, family, num_experts, mlp_dim in variants:
+        cfg = speed_config(cmd, size, family, num_experts, mlp_dim)
+        torch.manual_seed(0)
+        agent, gram_schmidt = speed_agent(cmd, cfg, env, device)
+        buffer, obs = speed_buffer(cmd, cfg, env), env.reset()
+        calls = {"plan_s": lambda a=agent, o=obs: a.act(o, t0=False),
+                 "update_s": lambda a=agent, b=buffer, c=cfg: a.update(*b.sample(c.batch_size, device)[:3])}  # fmt: skip
+        for _ in range(5):  # warm-up, and compilation
+            for call in calls.values():
+                call()
+        timed.append(({"model_size": size, "model": name, "mlp_dim": cfg.mlp_dim or tdmpc.MODEL_SIZES[size][1],
+                       "gram_schmidt": gram_schmidt}, calls, {k: [] for k in calls}))  # fmt: skip
+    for r in range(cmd.repeats):
+        for i in range(len(timed)):
+            _, calls, times = timed[(i + r) % len(timed)]
+            for key, call in calls.items():
+                sync()
+                start = time.perf_counter()
+                call()
+                sync()
+                times[key].append(time.perf_counter() - start)
+    env_s = median_seconds(lambda: env.step(rng.uniform(-1, 1, env.action_dim)), cmd.repeats, device)
+    mlp = next((t for row, _, t in timed if row["model"] == "mlp"), None)
+    rows = []
+    for row, _, times in timed:
+        step = [p + u for p, u in zip(times["plan_s"], times["update_s"])]  # per round
+        row |= {k: statistics.median(v) for k, v in times.items()}
+        row |= {"env_s": env_s, "agent_step_s": row["plan_s"] + row["update_s"] + env_s, "rounds": cmd.repeats}
+        if mlp is not None:
+            ratios = [s / (p + u) for s, p, u in zip(step, mlp["plan_s"], mlp["update_s"])]
+            row["vs_mlp"], (row["vs_mlp_q1"], _, row["vs_mlp_q3"]) = statistics.median(ratios), statistics.quantiles(ratios)
+        rows.append(row | {"device": device, "threads": torch.get_num_threads(), "compile": cmd.compile,
+                           "precision": cmd.precision, "interleaved": True})  # fmt: skip
+    return rows
 
 
 def official_row(cmd: Speed, size: int, env_s: float) -> dict:
@@ -1222,6 +1277,8 @@ def run_speed(cmd: Speed) -> None:
             raise UsageError(f"--official-python {cmd.official_python} is not an executable: give the Python of official's venv")
         if not cmd.official_harness.is_file():
             raise UsageError(f"--official-harness {cmd.official_harness} does not exist (../shared/bench/official_tdmpc2.py)")
+        if cmd.interleave:
+            raise UsageError("--official and --interleave do not mix (official runs in its own environment): drop one")
         if (cmd.num_samples, cmd.iterations) != (512, 6) or device != "cpu":
             raise UsageError("--official times official's default planner on the CPU: keep --num-samples 512, "
                              "--iterations 6 and use --device cpu")  # fmt: skip
@@ -1236,6 +1293,18 @@ def run_speed(cmd: Speed) -> None:
     rows = []
     fresh = multiprocessing.get_context("forkserver")  # a fresh process per variant, forked from one that only imported
     fresh.set_forkserver_preload(["torch", "torch._dynamo", "envs", "tdmpc"])  # torch._dynamo: imported by optimisers, 2-4 s
+    if cmd.interleave:  # a fresh process per size, its variants in turn
+        with concurrent.futures.ProcessPoolExecutor(1, mp_context=fresh, max_tasks_per_child=1) as pool:
+            for size in cmd.sizes:
+                rows += pool.submit(speed_rows_interleaved, cmd, [v for v in variants if v[0] == size]).result()
+        for r in rows:
+            r["plan_ms"] = r["plan_s"] * 1e3
+        cmd.out.parent.mkdir(parents=True, exist_ok=True)
+        write_csv(cmd.out, rows)
+        print_table(rows, ["model_size", "model", "plan_ms", "update_s", "agent_step_s", "vs_mlp", "vs_mlp_q1", "vs_mlp_q3"])
+        print(f"vs_mlp: median over {cmd.repeats} rounds of (plan + update) / the mlp's in the same round, with its "
+              f"quartiles -> {cmd.out}")
+        return
     with concurrent.futures.ProcessPoolExecutor(1, mp_context=fresh, max_tasks_per_child=1) as pool:
         for i, variant in enumerate(variants):  # one at a time, nothing else running beside it
             row = pool.submit(speed_row, cmd, *variant).result()

@@ -1528,6 +1528,25 @@ def test_speed_beside_official(tmp_path):
     assert result.returncode == 2 and "has no tdmpc2.py" in result.stderr
     result = run(*args[:-2], "--official-python", "/nonexistent/python", check=False)
     assert result.returncode == 2 and "is not an executable" in result.stderr and result.stderr.strip().count("\n") == 0
+    result = run(*args, "--interleave", check=False)
+    assert result.returncode == 2 and "do not mix" in result.stderr and result.stderr.strip().count("\n") == 0
+
+
+@pytest.mark.slow
+def test_speed_interleaved(tmp_path):
+    """--interleave times a size's variants in one process, in turn: every round times each once, so vs_mlp (the median
+    of per-round ratios to the mlp) sits inside its quartiles and is exactly 1 for the mlp itself."""
+    out = tmp_path / "speed.csv"
+    run("eval.py", "speed", "--interleave", "--sizes", 1, "--dynamics", "mlp", "prism", "--num-experts", 2, "--match-k", 0,
+        "--mlp-dim", 16, "--num-samples", 16, "--iterations", 1, "--repeats", 3, "--threads", 1, "--out", out)  # fmt: skip
+    rows = {r["model"]: r for r in read_csv(out)}
+    assert list(rows) == ["mlp", "prism K=2"] and {r["rounds"] for r in rows.values()} == {"3"}
+    assert float(rows["mlp"]["vs_mlp"]) == 1 and rows["prism K=2"]["gram_schmidt"] == "loop"
+    prism_row = rows["prism K=2"]
+    assert float(prism_row["vs_mlp_q1"]) <= float(prism_row["vs_mlp"]) <= float(prism_row["vs_mlp_q3"])
+    for r in rows.values():
+        step = float(r["plan_s"]) + float(r["update_s"]) + float(r["env_s"])
+        assert float(r["agent_step_s"]) == pytest.approx(step, rel=1e-4) and float(r["plan_s"]) > 0
 
 
 def test_analysis_helpers():
