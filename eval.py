@@ -1077,7 +1077,7 @@ class Speed:
     interleave: bool = False
     """time the variants of a size in one process, one call of each in turn (a rotating order), instead of one after
     another in fresh processes: a slow drift of the machine then hits all of them alike, and vs_mlp is the median of
-    the per-round ratios of agent step to the mlp's (for PRISM / mlp ratios on a noisy machine; no memory columns)"""
+    the per-round ratios of plan + update to the mlp's (for PRISM / mlp ratios on a noisy machine; no memory columns)"""
     official: Path | None = None
     """also time official TD-MPC2 at each size in the same sitting: the tdmpc2/ directory of a CPU-patched checkout
     (../shared/bench/README.md has the recipe); adds its rows (eager, its own code via the shared harness) and vs_official,
@@ -1235,6 +1235,7 @@ def speed_rows_interleaved(cmd: Speed, variants: list[tuple]) -> list[dict]:
     for row, _, times in timed:
         step = [p + u for p, u in zip(times["plan_s"], times["update_s"])]  # per round
         row |= {k: statistics.median(v) for k, v in times.items()}
+        row["plan_ms"] = row["plan_s"] * 1e3
         row |= {"env_s": env_s, "agent_step_s": row["plan_s"] + row["update_s"] + env_s, "rounds": cmd.repeats}
         if mlp is not None:
             ratios = [s / (p + u) for s, p, u in zip(step, mlp["plan_s"], mlp["update_s"])]
@@ -1282,6 +1283,8 @@ def run_speed(cmd: Speed) -> None:
         if (cmd.num_samples, cmd.iterations) != (512, 6) or device != "cpu":
             raise UsageError("--official times official's default planner on the CPU: keep --num-samples 512, "
                              "--iterations 6 and use --device cpu")  # fmt: skip
+    if cmd.interleave and cmd.repeats < 2:
+        raise UsageError("--interleave needs --repeats of at least 2 (vs_mlp has quartiles over the rounds)")
     env, variants = envs.make_env(cmd.task, 0), []
     for size in cmd.sizes:
         for family in cmd.dynamics:
@@ -1297,8 +1300,6 @@ def run_speed(cmd: Speed) -> None:
         with concurrent.futures.ProcessPoolExecutor(1, mp_context=fresh, max_tasks_per_child=1) as pool:
             for size in cmd.sizes:
                 rows += pool.submit(speed_rows_interleaved, cmd, [v for v in variants if v[0] == size]).result()
-        for r in rows:
-            r["plan_ms"] = r["plan_s"] * 1e3
         cmd.out.parent.mkdir(parents=True, exist_ok=True)
         write_csv(cmd.out, rows)
         print_table(rows, ["model_size", "model", "plan_ms", "update_s", "agent_step_s", "vs_mlp", "vs_mlp_q1", "vs_mlp_q3"])

@@ -1547,6 +1547,8 @@ def test_speed_interleaved(tmp_path):
     for r in rows.values():
         step = float(r["plan_s"]) + float(r["update_s"]) + float(r["env_s"])
         assert float(r["agent_step_s"]) == pytest.approx(step, rel=1e-4) and float(r["plan_s"]) > 0
+    result = run("eval.py", "speed", "--interleave", "--repeats", 1, "--out", out, check=False)
+    assert result.returncode == 2 and "at least 2" in result.stderr and result.stderr.strip().count("\n") == 0
 
 
 def test_analysis_helpers():
