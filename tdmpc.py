@@ -394,9 +394,13 @@ class TDMPC2:
         Gram-Schmidt and the mixture (prism.gram_schmidt_coefficients). On CUDA, mode reduce-overhead adds CUDA graphs,
         as official TD-MPC2 does. On the CPU, inductor draws torch's own random numbers (fallback_random): its own CPU
         kernels draw them one element at a time, and the Q ensemble's dropout masks (~2M numbers per update at size 1)
-        cost ~10% of a compiled update; compiled and eager then also share the random stream."""
+        cost ~10% of a compiled update; compiled and eager then also share the random stream. Also on the CPU, a
+        LayerNorm's output is recomputed inside the Mish that reads it twice (realize_reads_threshold 8, inductor's
+        default 4 writes it to memory in float32 and reads it back): 33-38% off the LayerNorm + Mish kernels, which
+        are the largest elementwise cost of a plan."""
         on_cuda = self.device.type == "cuda"
-        options = dict(mode="reduce-overhead") if on_cuda else dict(options={"fallback_random": True})
+        cpu_options = {"fallback_random": True, "realize_reads_threshold": 8}
+        options = dict(mode="reduce-overhead") if on_cuda else dict(options=cpu_options)
         for block in self.model.moe_blocks():  # Gram-Schmidt and the mixture without the (N, K, h) basis
             block.fused = True
         for name in ("plan", "world_model_loss", "policy_loss"):  # fullgraph: a graph break is an error, not a slowdown
