@@ -1100,6 +1100,17 @@ def median_seconds(fn, repeats: int, device: str, warmup: int = 0) -> float:
     return statistics.median(times)
 
 
+def machine(device: str) -> str:
+    """The hardware a speed row was timed on: the GPU's name, or the CPU's model, vector ISA and whether oneDNN finds
+    bf16 units on it (AVX512-BF16 / AMX; without them --precision bf16 is emulated and not expected to pay)."""
+    if device.startswith("cuda"):
+        return torch.cuda.get_device_name(device)
+    cpuinfo = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").is_file() else ""
+    model = next((line.split(":", 1)[1].strip() for line in cpuinfo.splitlines() if line.startswith("model name")), "")
+    bf16 = "bf16 units" if tdmpc.cpu_has_bf16_units() else "no bf16 units"
+    return f"{model or 'unknown CPU'} ({os.cpu_count()} cores, {torch.backends.cpu.get_cpu_capability()}, {bf16})"
+
+
 def speed_config(cmd: Speed, size: int, family: str, num_experts: int, mlp_dim: int | None) -> tdmpc.AgentConfig:
     n = cmd.num_samples
     return tdmpc.AgentConfig(
@@ -1195,8 +1206,8 @@ def speed_row(cmd: Speed, size: int, name: str, family: str, num_experts: int, m
     row["update_s"] = median_seconds(lambda: agent.update(*buffer.sample(cfg.batch_size, device)[:3]), cmd.repeats, device, 5)
     row["env_s"] = median_seconds(lambda: env.step(rng.uniform(-1, 1, env.action_dim)), cmd.repeats, device)
     row["agent_step_s"] = plan_s + row["update_s"] + row["env_s"]
-    return row | {"device": device, "threads": torch.get_num_threads(), "compile": cmd.compile, "precision": cmd.precision,
-                  "gram_schmidt": gram_schmidt}  # fmt: skip
+    return row | {"device": device, "machine": machine(device), "threads": torch.get_num_threads(), "compile": cmd.compile,
+                  "precision": cmd.precision, "gram_schmidt": gram_schmidt}  # fmt: skip
 
 
 def speed_rows_interleaved(cmd: Speed, variants: list[tuple]) -> list[dict]:
@@ -1240,8 +1251,8 @@ def speed_rows_interleaved(cmd: Speed, variants: list[tuple]) -> list[dict]:
         if mlp is not None:
             ratios = [s / (p + u) for s, p, u in zip(step, mlp["plan_s"], mlp["update_s"])]
             row["vs_mlp"], (row["vs_mlp_q1"], _, row["vs_mlp_q3"]) = statistics.median(ratios), statistics.quantiles(ratios)
-        rows.append(row | {"device": device, "threads": torch.get_num_threads(), "compile": cmd.compile,
-                           "precision": cmd.precision, "interleaved": True})  # fmt: skip
+        rows.append(row | {"device": device, "machine": machine(device), "threads": torch.get_num_threads(),
+                           "compile": cmd.compile, "precision": cmd.precision, "interleaved": True})  # fmt: skip
     return rows
 
 
@@ -1259,8 +1270,8 @@ def official_row(cmd: Speed, size: int, env_s: float) -> dict:
     plan_s, update_s = timing["plan_s"], timing["update_s"]
     return {"model_size": size, "model": "official TD-MPC2", "params": timing["params"], "plan_s": plan_s,
             "plan_ms": plan_s * 1e3, "plans_per_s": 1 / plan_s, "update_s": update_s, "env_s": env_s,
-            "agent_step_s": plan_s + update_s + env_s, "device": "cpu", "threads": int(threads), "compile": False,
-            "precision": "fp32"}  # fmt: skip
+            "agent_step_s": plan_s + update_s + env_s, "device": "cpu", "machine": machine("cpu"), "threads": int(threads),
+            "compile": False, "precision": "fp32"}  # fmt: skip
 
 
 def run_speed(cmd: Speed) -> None:
@@ -1283,6 +1294,8 @@ def run_speed(cmd: Speed) -> None:
         if (cmd.num_samples, cmd.iterations) != (512, 6) or device != "cpu":
             raise UsageError("--official times official's default planner on the CPU: keep --num-samples 512, "
                              "--iterations 6 and use --device cpu")  # fmt: skip
+    if warning := tdmpc.bf16_warning(device, cmd.precision):
+        print(warning, file=sys.stderr)
     if cmd.interleave and cmd.repeats < 2:
         raise UsageError("--interleave needs --repeats of at least 2 (vs_mlp has quartiles over the rounds)")
     env, variants = envs.make_env(cmd.task, 0), []

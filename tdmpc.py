@@ -320,10 +320,17 @@ class WorldModel(nn.Module):
 
 @torch.no_grad()
 def effective_rank(z: torch.Tensor) -> torch.Tensor:
-    """exp(H(p)) of a batch z (B, L) centred over B, p its normalised singular values: 1 for a line, L for a ball."""
-    s = torch.linalg.svdvals(z - z.mean(0))
-    p = s / (s.sum() + 1e-12)
-    return torch.exp(-(p * torch.log(p + 1e-12)).sum())
+    """exp(H(p)) of a batch z (B, L) centred over B, p its normalised singular values: 1 for a line, L for a ball.
+
+    The singular values are the square roots of the eigenvalues of the smaller Gram matrix (B x B or L x L), formed in
+    float64 so that squaring loses no digits that float32 kept. Every update logs it: on a 2-core AVX2 CPU this takes
+    6.2 ms at size 5's (256, 512) against svdvals' 12.7 ms (1.5% of a compiled update), 1.1 against 1.3 ms at size 1's
+    (256, 128); the number is svdvals' to ~1e-6 (a test)."""
+    with torch.autocast(z.device.type, enabled=False):
+        x = (z - z.mean(0)).double()
+        s = torch.linalg.eigvalsh(x @ x.T if x.shape[0] < x.shape[1] else x.T @ x).clamp_min(0).sqrt()
+        p = s / (s.sum() + 1e-12)
+        return torch.exp(-(p * torch.log(p + 1e-12)).sum()).to(z.dtype)
 
 
 @torch.no_grad()
@@ -784,6 +791,24 @@ def resolve_device(device: str) -> str:
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise UsageError(f"--device {device} asked for CUDA, which this torch build or machine lacks: use --device cpu")
     return device
+
+
+def cpu_has_bf16_units() -> bool:
+    """Whether oneDNN finds bf16 arithmetic on this CPU (x86: AVX512-BF16 or AMX; Arm: the BF16 extension)."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):  # a torch build without oneDNN
+        return torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+
+
+def bf16_warning(device: str, precision: str) -> str | None:
+    """A one-line warning for --precision bf16 on a CPU without bf16 units (AVX512-BF16 or AMX), else None. There torch
+    falls back to a reference bf16 matmul: on a 2-core AMD EPYC (AVX2) a 512 x 384 x 384 matmul took 66 ms under
+    autocast against 1.3 ms in float32, and a size-1 agent step 13-15x fp32's (RESULTS.md, issue 14)."""
+    if precision != "bf16" or torch.device(device).type != "cpu" or cpu_has_bf16_units():
+        return None
+    return ("warning: --precision bf16 on a CPU without bf16 units (AVX512-BF16 / AMX): its matmuls are emulated, "
+            "10-50x slower than float32 here; use --precision fp32 on this machine")  # fmt: skip
 
 
 def save_checkpoint(state: dict, path: Path) -> None:

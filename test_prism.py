@@ -542,6 +542,12 @@ def test_latent_health_against_hand_computation():
     torch.testing.assert_close(tdmpc.effective_rank(square), torch.tensor(2.0))
     line = torch.randn(16, 1) * torch.ones(1, 8)  # one direction: effective rank 1
     torch.testing.assert_close(tdmpc.effective_rank(line), torch.tensor(1.0), atol=1e-3, rtol=0)
+    for shape in [(256, 128), (64, 512)]:  # both Gram sides, against the SVD in float64
+        latent = F.softmax(torch.randn(shape[0], shape[1] // 8, 8) * 3, dim=-1).view(shape)  # SimNorm-like, as z is
+        s = torch.linalg.svdvals((latent - latent.mean(0)).double())
+        p = s / s.sum()
+        reference = torch.exp(-(p * torch.log(p + 1e-12)).sum())
+        torch.testing.assert_close(tdmpc.effective_rank(latent).double(), reference, rtol=1e-6, atol=0)
 
 
 @pytest.mark.slow
@@ -1481,6 +1487,7 @@ def test_speed_table_ii(tmp_path):
         model = tdmpc.WorldModel(tdmpc.AgentConfig("mlp", model_size=1, mlp_dim=int(r["mlp_dim"])), env.obs_dim, env.action_dim)
         assert int(r["params"]) == sum(p.numel() for p in model.parameters()) - sum(p.numel() for p in model.target_qs.parameters())
         assert float(r["plan_ms"]) > 0 and float(r["wm_steps_per_s"]) > 0
+        assert r["machine"] == ev.machine("cpu") and "cores" in r["machine"]  # the hardware each row was timed on
     prism4 = tdmpc.WorldModel(tdmpc.AgentConfig(model_size=1, mlp_dim=32, num_experts=4), env.obs_dim, env.action_dim)
     target = sum(p.numel() for net in (prism4.dynamics, prism4.reward) for p in net.parameters())
     matched = rows["mlp matched to prism K=4"]
@@ -1530,6 +1537,20 @@ def test_speed_beside_official(tmp_path):
     assert result.returncode == 2 and "is not an executable" in result.stderr and result.stderr.strip().count("\n") == 0
     result = run(*args, "--interleave", check=False)
     assert result.returncode == 2 and "do not mix" in result.stderr and result.stderr.strip().count("\n") == 0
+
+
+def test_bf16_warning_only_without_bf16_units(monkeypatch):
+    """--precision bf16 on a CPU without bf16 units gets one warning line (its matmuls fall back to a reference kernel,
+    10-50x slower than float32); fp32, CUDA and a CPU with the units get none."""
+    import tdmpc
+
+    monkeypatch.setattr(tdmpc, "cpu_has_bf16_units", lambda: False)
+    warning = tdmpc.bf16_warning("cpu", "bf16")
+    assert warning.startswith("warning: --precision bf16") and "use --precision fp32" in warning and "\n" not in warning
+    assert tdmpc.bf16_warning("cpu", "fp32") is None and tdmpc.bf16_warning("cuda", "bf16") is None
+    monkeypatch.setattr(tdmpc, "cpu_has_bf16_units", lambda: True)
+    assert tdmpc.bf16_warning("cpu", "bf16") is None
+    assert ("no bf16 units" in ev.machine("cpu")) == (not tdmpc.cpu_has_bf16_units())
 
 
 @pytest.mark.slow

@@ -390,6 +390,8 @@ def build(args: Args, run_dir: Path) -> Run:
     if args.threads:
         torch.set_num_threads(args.threads)
     device = tdmpc.resolve_device(args.device)
+    if warning := tdmpc.bf16_warning(device, args.precision):
+        print(warning, file=sys.stderr)
     cfg, task_names = args.agent, args.tasks or [args.task]
     train_envs = envs.make_envs(task_names, args.seed, args.episode_length)
     eval_envs = envs.make_envs(task_names, args.seed + 10_000, args.episode_length)
