@@ -804,11 +804,11 @@ def cpu_has_bf16_units() -> bool:
 def bf16_warning(device: str, precision: str) -> str | None:
     """A one-line warning for --precision bf16 on a CPU without bf16 units (AVX512-BF16 or AMX), else None. There torch
     falls back to a reference bf16 matmul: on a 2-core AMD EPYC (AVX2) a 512 x 384 x 384 matmul took 66 ms under
-    autocast against 1.3 ms in float32, and a size-1 agent step 13-15x fp32's (RESULTS.md, issue 14)."""
+    autocast against 1.3 ms in float32, and a size-1 agent step 13-19x fp32's, eager or compiled (RESULTS.md, issue 14)."""
     if precision != "bf16" or torch.device(device).type != "cpu" or cpu_has_bf16_units():
         return None
-    return ("warning: --precision bf16 on a CPU without bf16 units (AVX512-BF16 / AMX): its matmuls are emulated, "
-            "10-50x slower than float32 here; use --precision fp32 on this machine")  # fmt: skip
+    return ("warning: --precision bf16 on a CPU without bf16 units (AVX512-BF16 / AMX): its matmuls fall back to a "
+            "reference kernel, an agent step ~15x slower than float32; use --precision fp32 on this machine")  # fmt: skip
 
 
 def save_checkpoint(state: dict, path: Path) -> None:

@@ -1541,7 +1541,7 @@ def test_speed_beside_official(tmp_path):
 
 def test_bf16_warning_only_without_bf16_units(monkeypatch):
     """--precision bf16 on a CPU without bf16 units gets one warning line (its matmuls fall back to a reference kernel,
-    10-50x slower than float32); fp32, CUDA and a CPU with the units get none."""
+    an agent step 13-19x slower than float32); fp32, CUDA and a CPU with the units get none."""
     import tdmpc
 
     monkeypatch.setattr(tdmpc, "cpu_has_bf16_units", lambda: False)
