@@ -42,6 +42,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 import tyro
+from torch.utils.flop_counter import FlopCounterMode
 
 import envs
 import prism
@@ -1078,6 +1079,11 @@ class Speed:
     """time the variants of a size in one process, one call of each in turn (a rotating order), instead of one after
     another in fresh processes: a slow drift of the machine then hits all of them alike, and vs_mlp is the median of
     the per-round ratios of plan + update to the mlp's (for PRISM / mlp ratios on a noisy machine; no memory columns)"""
+    sittings: int = 1
+    """repeat the whole sitting (every variant in a fresh process, official after each size) this many times, the
+    variants' order rotated each time; rows give the median over sittings and vs_official, vs_mlp and rel_speed the
+    median of the per-sitting ratios. For noisy machines: on a 2-core VM 3 of 29 fresh processes planned 1.25-1.4x slower for
+    their whole life (RESULTS.md, issue 14), so one sitting's ratio can be that far off"""
     official: Path | None = None
     """also time official TD-MPC2 at each size in the same sitting: the tdmpc2/ directory of a CPU-patched checkout
     (../shared/bench/README.md has the recipe); adds its rows (eager, its own code via the shared harness) and vs_official,
@@ -1098,6 +1104,24 @@ def median_seconds(fn, repeats: int, device: str, warmup: int = 0) -> float:
         sync()
         times += [time.perf_counter() - start] if i >= warmup else []
     return statistics.median(times)
+
+
+def gflop(fn) -> float:
+    """GFLOP of the matmuls in one fn() call (torch's FlopCounterMode: 2 per multiply-add, backward included). The
+    elementwise work (LayerNorm, Mish, softmax, Gram-Schmidt's products) is not counted: this is the floor that a
+    perfect matmul kernel would leave, the figure to divide by a CPU's or GPU's matmul rate."""
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops() / 1e9
+
+
+def flop_columns(cmd: Speed, cfg: tdmpc.AgentConfig, env, buffer, device: str, gram_schmidt: str) -> dict:
+    """plan_gflop and update_gflop of one act() and one update() of cfg's agent, counted on an eager copy (the FLOPs
+    of the compiled graph are the same; PRISM blocks in the timed form of Gram-Schmidt)."""
+    form = "auto" if gram_schmidt == "none" else gram_schmidt
+    agent, _ = speed_agent(dataclasses.replace(cmd, compile=False, gram_schmidt=form), cfg, env, device)
+    batch, obs = buffer.sample(cfg.batch_size, device)[:3], env.reset()
+    return {"plan_gflop": gflop(lambda: agent.act(obs, t0=False)), "update_gflop": gflop(lambda: agent.update(*batch))}
 
 
 def machine(device: str) -> str:
@@ -1206,6 +1230,8 @@ def speed_row(cmd: Speed, size: int, name: str, family: str, num_experts: int, m
     row["update_s"] = median_seconds(lambda: agent.update(*buffer.sample(cfg.batch_size, device)[:3]), cmd.repeats, device, 5)
     row["env_s"] = median_seconds(lambda: env.step(rng.uniform(-1, 1, env.action_dim)), cmd.repeats, device)
     row["agent_step_s"] = plan_s + row["update_s"] + row["env_s"]
+    row |= flop_columns(cmd, cfg, env, buffer, device, gram_schmidt)  # after the timings: its memory is not counted
+    row["gflop_per_s"] = (row["plan_gflop"] + row["update_gflop"]) / (plan_s + row["update_s"])
     return row | {"device": device, "machine": machine(device), "threads": torch.get_num_threads(), "compile": cmd.compile,
                   "precision": cmd.precision, "gram_schmidt": gram_schmidt}  # fmt: skip
 
@@ -1230,7 +1256,8 @@ def speed_rows_interleaved(cmd: Speed, variants: list[tuple]) -> list[dict]:
             for call in calls.values():
                 call()
         timed.append(({"model_size": size, "model": name, "mlp_dim": cfg.mlp_dim or tdmpc.MODEL_SIZES[size][1],
-                       "gram_schmidt": gram_schmidt}, calls, {k: [] for k in calls}))  # fmt: skip
+                       "gram_schmidt": gram_schmidt} | flop_columns(cmd, cfg, env, buffer, device, gram_schmidt),
+                      calls, {k: [] for k in calls}))  # fmt: skip
     for r in range(cmd.repeats):
         for i in range(len(timed)):
             _, calls, times = timed[(i + r) % len(timed)]
@@ -1248,6 +1275,7 @@ def speed_rows_interleaved(cmd: Speed, variants: list[tuple]) -> list[dict]:
         row |= {k: statistics.median(v) for k, v in times.items()}
         row["plan_ms"] = row["plan_s"] * 1e3
         row |= {"env_s": env_s, "agent_step_s": row["plan_s"] + row["update_s"] + env_s, "rounds": cmd.repeats}
+        row["gflop_per_s"] = (row["plan_gflop"] + row["update_gflop"]) / (row["plan_s"] + row["update_s"])
         if mlp is not None:
             ratios = [s / (p + u) for s, p, u in zip(step, mlp["plan_s"], mlp["update_s"])]
             row["vs_mlp"], (row["vs_mlp_q1"], _, row["vs_mlp_q3"]) = statistics.median(ratios), statistics.quantiles(ratios)
@@ -1274,9 +1302,47 @@ def official_row(cmd: Speed, size: int, env_s: float) -> dict:
             "compile": False, "precision": "fp32"}  # fmt: skip
 
 
+def speed_sitting(cmd: Speed, variants: list[tuple], pool, turn: int) -> list[dict]:
+    """One sitting: every variant in a fresh process from `pool`, one at a time, each size's in an order rotated by
+    `turn`, official right after them; rel_speed, vs_mlp and vs_official are ratios within this sitting."""
+    rows = []
+    for size in dict.fromkeys(v[0] for v in variants):
+        group = [v for v in variants if v[0] == size]
+        for variant in group[turn % len(group) :] + group[: turn % len(group)]:  # nothing else running beside it
+            rows.append(pool.submit(speed_row, cmd, *variant).result())
+            print(", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in rows[-1].items()), flush=True)
+        if cmd.official is not None:  # official right after our variants of this size
+            env_s = statistics.median(r["env_s"] for r in rows if r["model_size"] == size)
+            rows.append(official_row(cmd, size, env_s))
+            print(f"official TD-MPC2, size {size}: plan {rows[-1]['plan_ms']:.4g} ms, "
+                  f"update {rows[-1]['update_s'] * 1e3:.4g} ms", flush=True)  # fmt: skip
+    mlp = {r["model_size"]: r for r in rows[::-1] if r["model"] == "mlp"}
+    official = {r["model_size"]: r["agent_step_s"] for r in rows if r["model"] == "official TD-MPC2"}
+    for r in rows:
+        base = mlp.get(r["model_size"])
+        r["rel_speed"] = base["plan_s"] / r["plan_s"] if base else None
+        r["vs_mlp"] = (r["plan_s"] + r["update_s"]) / (base["plan_s"] + base["update_s"]) if base else None
+        if official:
+            r["vs_official"] = r["agent_step_s"] / official[r["model_size"]]
+    return rows
+
+
+def median_of_sittings(sittings: list[list[dict]]) -> list[dict]:
+    """The rows of several sittings merged per (size, model), in the first sitting's order: every float is its median
+    over the sittings (so the ratios are medians of per-sitting ratios), with their count in `sittings`."""
+    keyed = [{(r["model_size"], r["model"]): r for r in rows} for rows in sittings]
+    merged = []
+    for key, first in keyed[0].items():
+        same = [sitting[key] for sitting in keyed]
+        merged.append({c: statistics.median(r[c] for r in same) if isinstance(v, float) else v for c, v in first.items()})
+        merged[-1]["sittings"] = len(sittings)
+    return merged
+
+
 def run_speed(cmd: Speed) -> None:
     require_positive(
         repeats=cmd.repeats,
+        sittings=cmd.sittings,
         num_samples=cmd.num_samples,
         iterations=cmd.iterations,
         num_experts=min(cmd.num_experts, default=1),
@@ -1296,6 +1362,8 @@ def run_speed(cmd: Speed) -> None:
                              "--iterations 6 and use --device cpu")  # fmt: skip
     if warning := tdmpc.bf16_warning(device, cmd.precision):
         print(warning, file=sys.stderr)
+    if cmd.interleave and cmd.sittings != 1:
+        raise UsageError("--sittings repeats the sitting of separate processes; --interleave alternates in one: drop one")
     if cmd.interleave and cmd.repeats < 2:
         raise UsageError("--interleave needs --repeats of at least 2 (vs_mlp has quartiles over the rounds)")
     env, variants = envs.make_env(cmd.task, 0), []
@@ -1320,22 +1388,8 @@ def run_speed(cmd: Speed) -> None:
               f"quartiles -> {cmd.out}")
         return
     with concurrent.futures.ProcessPoolExecutor(1, mp_context=fresh, max_tasks_per_child=1) as pool:
-        for i, variant in enumerate(variants):  # one at a time, nothing else running beside it
-            row = pool.submit(speed_row, cmd, *variant).result()
-            rows.append(row)
-            print(", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in row.items()), flush=True)
-            last_of_size = i + 1 == len(variants) or variants[i + 1][0] != variant[0]
-            if cmd.official is not None and last_of_size:  # official right after our variants of this size
-                env_s = statistics.median(r["env_s"] for r in rows if r["model_size"] == row["model_size"])
-                rows.append(official_row(cmd, row["model_size"], env_s))
-                print(f"official TD-MPC2, size {row['model_size']}: plan {rows[-1]['plan_ms']:.4g} ms, "
-                      f"update {rows[-1]['update_s'] * 1e3:.4g} ms", flush=True)
-    baseline = {r["model_size"]: r["plan_s"] for r in rows[::-1] if r["model"] == "mlp"}
-    official = {r["model_size"]: r["agent_step_s"] for r in rows if r["model"] == "official TD-MPC2"}
-    for r in rows:
-        r["rel_speed"] = baseline[r["model_size"]] / r["plan_s"] if r["model_size"] in baseline else None
-        if official:
-            r["vs_official"] = r["agent_step_s"] / official[r["model_size"]]
+        sittings = [speed_sitting(cmd, variants, pool, turn) for turn in range(cmd.sittings)]
+    rows = sittings[0] if cmd.sittings == 1 else median_of_sittings(sittings)
     cmd.out.parent.mkdir(parents=True, exist_ok=True)
     write_csv(cmd.out, rows)
     print_table(
@@ -1351,14 +1405,18 @@ def run_speed(cmd: Speed) -> None:
             "param_mb",
             "peak_mem_mb",
             "rel_speed",
+            "vs_mlp",
+            "gflop_per_s",
         ]
         + (["update_s", "agent_step_s", "vs_official"] if cmd.official is not None else []),
     )
     memory = "peak CUDA memory allocated" if rows[0]["device"].startswith("cuda") else "growth of the process's peak RSS"
     print(
         f"peak_mem_mb: {memory} while building the agent and planning (param_mb: its weights and buffers); "
-        f"rel_speed: mlp plan time / this one"
+        f"rel_speed: mlp plan time / this one; vs_mlp: plan + update / the mlp's; "
+        f"gflop_per_s: matmul GFLOP of plan + update / their time"
         + ("; vs_official: agent step (plan + update + env step) / official TD-MPC2's" if cmd.official is not None else "")
+        + (f"; medians over {cmd.sittings} sittings" if cmd.sittings > 1 else "")
         + f" -> {cmd.out}"
     )
 

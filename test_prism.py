@@ -1453,6 +1453,20 @@ def test_transfer(checkpoints, tmp_path):
 
 
 @pytest.mark.slow
+def test_gflop_against_hand_count():
+    """eval.gflop counts 2 FLOPs per multiply-add of every matmul, forward and backward, and nothing elementwise: a
+    PRISM block (experts, gate, head; Eq. 5's loop has no matmul) and TD-MPC2's mlp dynamics, counted by hand."""
+    n, d, k, h, out = 7, 10, 3, 8, 5
+    block = prism.PrismBlock(d, out, num_experts=k, expert_dim=h)
+    x = torch.randn(n, d, requires_grad=True)
+    forward = 2 * n * (k * d * h + k * h * h + d * k + h * out)
+    assert ev.gflop(lambda: block(x)) * 1e9 == forward
+    assert ev.gflop(lambda: block(x).sum().backward()) * 1e9 == 3 * forward  # grad of input and weight per matmul
+    model = tdmpc.WorldModel(tdmpc.AgentConfig("mlp", model_size=1, mlp_dim=24, latent_dim=16), 9, 2)
+    z, a = torch.randn(n, 16), torch.randn(n, 2)
+    assert ev.gflop(lambda: model.next(z, a)) * 1e9 == 2 * n * (18 * 24 + 24 * 24 + 24 * 16)
+
+
 def test_speed_table_ii(tmp_path):
     import envs
     import tdmpc
@@ -1488,10 +1502,16 @@ def test_speed_table_ii(tmp_path):
         assert int(r["params"]) == sum(p.numel() for p in model.parameters()) - sum(p.numel() for p in model.target_qs.parameters())
         assert float(r["plan_ms"]) > 0 and float(r["wm_steps_per_s"]) > 0
         assert r["machine"] == ev.machine("cpu") and "cores" in r["machine"]  # the hardware each row was timed on
+        gflop = float(r["plan_gflop"]) + float(r["update_gflop"])
+        assert float(r["gflop_per_s"]) == pytest.approx(gflop / (float(r["plan_s"]) + float(r["update_s"])), rel=1e-4)
     prism4 = tdmpc.WorldModel(tdmpc.AgentConfig(model_size=1, mlp_dim=32, num_experts=4), env.obs_dim, env.action_dim)
     target = sum(p.numel() for net in (prism4.dynamics, prism4.reward) for p in net.parameters())
     matched = rows["mlp matched to prism K=4"]
     assert int(matched["mlp_dim"]) > 32 and abs(int(matched["dyn_reward_params"]) - target) / target < 0.05
+    assert float(matched["plan_gflop"]) > float(rows["mlp"]["plan_gflop"]) > 0  # a wider mlp: more FLOPs per plan
+    step = {name: float(r["plan_s"]) + float(r["update_s"]) for name, r in rows.items()}
+    assert float(rows["mlp"]["vs_mlp"]) == 1
+    assert float(matched["vs_mlp"]) == pytest.approx(step["mlp matched to prism K=4"] / step["mlp"], rel=1e-4)
 
 
 @pytest.mark.slow
@@ -1517,7 +1537,9 @@ def test_speed_beside_official(tmp_path):
         "import json, os, sys\n"
         "assert os.path.isfile(os.path.join(os.environ['OFFICIAL_TDMPC2'], 'tdmpc2.py'))\n"
         "size, threads, repeats = map(int, sys.argv[1:])\n"
-        "print(json.dumps(dict(impl='official', size=size, threads=threads, plan_s=0.5 * size, update_s=0.25, params=1)))\n"
+        f"calls = open({str(tmp_path / 'calls')!r}, 'a+')\n"  # its n-th call (from 0) plans in [0.5, 2.5, 1.0][n % 3] s
+        "calls.write('.'); calls.seek(0); plan_s = [0.5, 2.5, 1.0][(len(calls.read()) - 1) % 3] * size\n"
+        "print(json.dumps(dict(impl='official', size=size, threads=threads, plan_s=plan_s, update_s=0.25, params=1)))\n"
     )
     out = tmp_path / "speed.csv"
     args = ["eval.py", "speed", "--sizes", 1, "--dynamics", "mlp", "--match-k", 0, "--mlp-dim", 16, "--repeats", 1,
@@ -1531,6 +1553,13 @@ def test_speed_beside_official(tmp_path):
     assert float(off["agent_step_s"]) == pytest.approx(0.75 + float(off["env_s"]), rel=1e-4)
     assert float(mlp["vs_official"]) == pytest.approx(float(mlp["agent_step_s"]) / float(off["agent_step_s"]), rel=1e-4)
     assert float(off["vs_official"]) == 1
+    run(*args, "--sittings", 3)  # official plans in 2.5, 1.0, 0.5 s: medians of each number and of per-sitting ratios
+    rows = {r["model"]: r for r in read_csv(out)}
+    assert list(rows) == ["mlp", "official TD-MPC2"] and {r["sittings"] for r in rows.values()} == {"3"}
+    mlp, off = rows["mlp"], rows["official TD-MPC2"]
+    assert float(off["plan_s"]) == 1.0 and float(off["vs_official"]) == 1 and float(mlp["vs_mlp"]) == 1
+    middle = float(mlp["agent_step_s"]) / (1.25 + float(off["env_s"]))  # the mlp over official's middle sitting
+    assert 0.5 < float(mlp["vs_official"]) / middle < 2  # not over the 0.75 s (3x off) or 2.75 s (1/2.2) sitting
     result = run(*args[:-6], "--official", tmp_path, check=False)  # the checkout's root, not its tdmpc2/
     assert result.returncode == 2 and "has no tdmpc2.py" in result.stderr
     result = run(*args[:-2], "--official-python", "/nonexistent/python", check=False)
@@ -1568,8 +1597,11 @@ def test_speed_interleaved(tmp_path):
     for r in rows.values():
         step = float(r["plan_s"]) + float(r["update_s"]) + float(r["env_s"])
         assert float(r["agent_step_s"]) == pytest.approx(step, rel=1e-4) and float(r["plan_s"]) > 0
+        assert float(r["plan_gflop"]) > 0 and float(r["update_gflop"]) > 0 and float(r["gflop_per_s"]) > 0
     result = run("eval.py", "speed", "--interleave", "--repeats", 1, "--out", out, check=False)
     assert result.returncode == 2 and "at least 2" in result.stderr and result.stderr.strip().count("\n") == 0
+    result = run("eval.py", "speed", "--interleave", "--sittings", 2, "--out", out, check=False)
+    assert result.returncode == 2 and "drop one" in result.stderr and result.stderr.strip().count("\n") == 0
 
 
 def test_analysis_helpers():
