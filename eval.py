@@ -1082,8 +1082,8 @@ class Speed:
     sittings: int = 1
     """repeat the whole sitting (every variant in a fresh process, official after each size) this many times, the
     variants' order rotated each time; rows give the median over sittings and vs_official, vs_mlp and rel_speed the
-    median of the per-sitting ratios. For noisy machines: on a 2-core VM 3 of 29 fresh processes planned 1.25-1.4x slower for
-    their whole life (RESULTS.md, issue 14), so one sitting's ratio can be that far off"""
+    median of the per-sitting ratios. For noisy machines: on a 2-core VM the host slowed the cores 1.25-1.4x for
+    seconds to minutes at a time (RESULTS.md, issue 14), so one sitting's ratio can be that far off"""
     official: Path | None = None
     """also time official TD-MPC2 at each size in the same sitting: the tdmpc2/ directory of a CPU-patched checkout
     (../shared/bench/README.md has the recipe); adds its rows (eager, its own code via the shared harness) and vs_official,
