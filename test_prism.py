@@ -1452,7 +1452,6 @@ def test_transfer(checkpoints, tmp_path):
     assert (tmp_path / "transfer.png").stat().st_size > 5000
 
 
-@pytest.mark.slow
 def test_gflop_against_hand_count():
     """eval.gflop counts 2 FLOPs per multiply-add of every matmul, forward and backward, and nothing elementwise: a
     PRISM block (experts, gate, head; Eq. 5's loop has no matmul) and TD-MPC2's mlp dynamics, counted by hand."""
@@ -1467,6 +1466,7 @@ def test_gflop_against_hand_count():
     assert ev.gflop(lambda: model.next(z, a)) * 1e9 == 2 * n * (18 * 24 + 24 * 24 + 24 * 16)
 
 
+@pytest.mark.slow
 def test_speed_table_ii(tmp_path):
     import envs
     import tdmpc
