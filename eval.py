@@ -20,84 +20,29 @@ its flags (its docstring is the subcommand's --help) and a run_* function; the c
 """
 
 import concurrent.futures
-import contextlib
 import csv
 import dataclasses
-import io
 import json
 import multiprocessing
-import os
 import resource
-import shutil
 import statistics
-import subprocess
 import sys
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 import tyro
-from torch.utils.flop_counter import FlopCounterMode
 
 import envs
 import prism
 import tdmpc
 from tdmpc import UsageError, resolve_device
+from train import evaluate, parse_cli
 
 PUBLISHED = Path(__file__).resolve().parent / "published"  # shipped with the repository (published/README.md)
-
-
-def evaluate(
-    agent: tdmpc.TDMPC2,
-    env: envs.DMCEnv,
-    episodes: int,
-    task: int | None = None,
-    video_path: Path | None = None,
-    record: list | None = None,
-    push: tuple[int, int, np.ndarray] | None = None,
-    log=None,
-) -> list[float]:
-    """Returns of `episodes` episodes with the planner in eval mode (no exploration noise); optionally an MP4 of the first.
-
-    record: a list that receives one dict per episode: obs (L+1, O), action (L, A), reward (L,) and contacts (L, C) (the
-    contacts at obs_t). push: (first agent step, agent steps, world-frame force (3,) in N) on the root body, every episode.
-    log: called with a line as each episode ends (train.py prints them: an evaluation at size 5 on a CPU takes minutes)."""
-    returns, start = [], time.perf_counter()
-    for i in range(episodes):
-        obs, done, t, ret, frames = env.reset(), False, 0, 0.0, []
-        trajectory = {"obs": [obs], "action": [], "reward": [], "contacts": []}
-        while not done:
-            if video_path is not None and i == 0:
-                frames.append(env.render())
-            if push is not None and t in (push[0], push[0] + push[1]):
-                env.push(push[2] if t == push[0] else np.zeros(3))
-            if record is not None:
-                trajectory["contacts"].append(env.contacts())
-            action = agent.act(obs, t0=t == 0, eval_mode=True, task=task)
-            obs, reward, done, _ = env.step(action)
-            ret, t = ret + reward, t + 1
-            for key, value in zip(("obs", "action", "reward"), (obs, action, reward)):
-                trajectory[key].append(value)
-        returns.append(ret)
-        if log is not None:
-            log(f"  eval episode {i + 1}/{episodes}: return {ret:7.1f} ({time.perf_counter() - start:.0f} s)")
-        if record is not None:
-            record.append({k: np.array(v, dtype=bool if k == "contacts" else np.float32) for k, v in trajectory.items()})
-        if frames:
-            write_video(frames, Path(video_path))
-    return returns
-
-
-def write_video(frames: list[np.ndarray], path: Path, fps: int = 30) -> None:
-    import imageio  # needed only for videos
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    imageio.mimsave(path, frames, fps=fps, macro_block_size=1)
 
 
 def config_tasks(config: dict) -> list[str]:
@@ -134,6 +79,7 @@ def load_agent(checkpoint: Path, device: str = "cpu", seed: int = 0) -> tuple[td
     return agent, config, task_envs
 
 
+
 def label(config: dict, seed: bool = True) -> str:
     """The block and run of a stored config, e.g. 'prism K=4, h=64 (size 1, mlp_dim 128, s1)'."""
     a = config["agent"]
@@ -141,11 +87,6 @@ def label(config: dict, seed: bool = True) -> str:
     update = f", {a['policy_update']} policy" if a.get("policy_update", "tdmpc2") != "tdmpc2" else ""
     update += ", no mpc" if not a.get("mpc", True) else ""
     return f"{tdmpc.agent_config(a).describe()} (size {a['model_size']}{width}{update}" + (f", s{config['seed']})" if seed else ")")
-
-
-def rss_mb() -> float:
-    """Resident memory of this process in MB (train.csv's rss_mb; flat over a run unless something leaks)."""
-    return int(Path("/proc/self/statm").read_text().split()[1]) * resource.getpagesize() / 2**20 if sys.platform == "linux" else 0.0
 
 
 # -------------------------------------------------------------------------- helpers of the analyses
@@ -256,6 +197,7 @@ def embed_2d(x: np.ndarray, seed: int = 0) -> tuple[np.ndarray, str]:
 
 
 def write_csv(path: Path, rows: list[dict]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for row in rows for k in row)))
         writer.writeheader()
@@ -895,153 +837,12 @@ def run_transfer(cmd: Transfer) -> None:
     print(f"{rule} -> {out / 'transfer.png'}, {out / 'transfer.csv'}")
 
 
-# ------------------------------------------------------------- sweep: aggregation of train.py sweep
-@dataclass
-class SweepResults:
-    """Aggregate a train.py sweep: the final return of every finished run under --sweep-dir; mean and IQM with 95%
-    stratified bootstrap CIs per dynamics x K x horizon (tasks pooled) in sweep.csv, each run in cells.csv, and the
-    figures return_vs_k.png, return_vs_horizon.png and curves.png. train.py sweep runs this when its cells end."""
-
-    sweep_dir: Path = Path("runs/sweep")
-    """folder of the run directories (train.py sweep --sweep-dir); the outputs are written there"""
-    fidelity: bool = False
-    """also run `fidelity` on the finished runs of the first seed (one figure per task and horizon, in fidelity/)"""
-
-
-@dataclass(frozen=True)
-class SweepRun:
-    run_dir: Path
-    task: str
-    dynamics: str
-    num_experts: int | str  # "" for mlp
-    horizon: int
-    seed: int
-
-
-def finished_runs(sweep_dir: Path) -> list[SweepRun]:
-    """The run directories under sweep_dir whose final evaluation (at >= their --steps) is in eval.csv."""
-    done = []
-    for run_dir in sorted(p for p in Path(sweep_dir).iterdir() if (p / "config.json").is_file() and (p / "eval.csv").is_file()):
-        config, curve = json.loads((run_dir / "config.json").read_text()), read_curve(run_dir / "eval.csv")
-        if config.get("tasks") or not curve or max(curve) < config["steps"]:
-            continue  # multi-task runs are not sweep cells; a run that has not finished is not counted
-        a = config["agent"]
-        k = a["num_experts"] if a["dynamics"] != "mlp" else ""
-        done.append(SweepRun(run_dir, config["task"], a["dynamics"], k, a["horizon"], config["seed"]))
-    return done
-
-
-def weights_file(run_dir: Path) -> Path:
-    """model.pt (weights only, written at a run's end), else the run's checkpoint.pt."""
-    return run_dir / "model.pt" if (run_dir / "model.pt").is_file() else run_dir / "checkpoint.pt"
-
-
-def iqm(x: np.ndarray) -> np.ndarray:
-    """Interquartile mean over the last axis: the mean of the middle 50% (rliable's IQM, scipy's trim_mean(x, 0.25))."""
-    cut = x.shape[-1] // 4
-    return np.sort(x, axis=-1)[..., cut : x.shape[-1] - cut].mean(-1)
-
-
-def stratified_bootstrap(scores: dict[str, np.ndarray], resamples: int = 2000, seed: int = 0) -> dict[str, float]:
-    """Mean and IQM of the pooled final returns, each with a 95% percentile CI from resampling the seeds of each task
-    (stratified by task, as rliable; a plain bootstrap over seeds with one task)."""
-    rng = np.random.default_rng(seed)
-    samples = np.concatenate([x[rng.integers(0, len(x), (resamples, len(x)))] for x in scores.values()], axis=1)  # (B, N)
-    pooled, out = np.concatenate(list(scores.values())), {}
-    for name, statistic in (("mean", lambda x: x.mean(-1)), ("iqm", iqm)):
-        low, high = np.percentile(statistic(samples), [2.5, 97.5])
-        out |= {name: float(statistic(pooled)), f"{name}_lo": float(low), f"{name}_hi": float(high)}
-    return out
-
-
-def run_sweep_results(cmd: SweepResults) -> None:
-    if not Path(cmd.sweep_dir).is_dir():
-        raise UsageError(f"--sweep-dir {cmd.sweep_dir} is not a directory: give the --sweep-dir of a train.py sweep")
-    done = finished_runs(cmd.sweep_dir)
-    print(f"aggregating {len(done)} finished runs in {cmd.sweep_dir}")
-    if not done:
-        return
-    curves = {r: read_curve(r.run_dir / "eval.csv") for r in done}  # step -> [reward]
-    final = {r: curve[max(curve)][0] for r, curve in curves.items()}  # the final evaluation
-    groups: dict[tuple, dict[str, list[float]]] = {}  # (dynamics, K, horizon) -> task -> final return of each seed
-    for r in done:
-        groups.setdefault((r.dynamics, r.num_experts, r.horizon), {}).setdefault(r.task, []).append(final[r])
-    rows = []
-    for (dynamics, k, horizon), by_task in sorted(groups.items(), key=lambda g: (g[0][0], str(g[0][1]), g[0][2])):
-        stats = stratified_bootstrap({task: np.array(v) for task, v in by_task.items()})
-        runs = sum(map(len, by_task.values()))
-        rows.append(dict(dynamics=dynamics, num_experts=k, horizon=horizon, tasks=len(by_task), runs=runs) | stats)
-    write_csv(cmd.sweep_dir / "sweep.csv", rows)
-    cell_rows = [{"run": r.run_dir.name, **dataclasses.asdict(r), "final_return": final[r]} for r in done]
-    write_csv(cmd.sweep_dir / "cells.csv", [{k: v for k, v in row.items() if k != "run_dir"} for row in cell_rows])
-    print_table(rows, list(rows[0]))
-    sweep_figures(cmd.sweep_dir, rows, curves)
-    if cmd.fidelity:
-        sweep_fidelity(cmd.sweep_dir, done)
-
-
-def errorbar_iqm(ax, x: str, rows: list[dict], **style) -> None:
-    """IQM of the final return against rows' column x, with its 95% CI as error bars."""
-    y, low, high = (np.array([r[k] for r in rows]) for k in ("iqm", "iqm_lo", "iqm_hi"))
-    ax.errorbar([r[x] for r in rows], y, [y - low, high - y], capsize=3, **style)
-
-
-def sweep_figures(out: Path, rows: list[dict], curves: dict[SweepRun, dict[int, list[float]]]) -> None:
-    """return_vs_k.png, return_vs_horizon.png (sweep.csv's IQM and CI) and curves.png (eval.csv, a panel per group)."""
-    plt = pyplot()
-    horizons, families = sorted({r["horizon"] for r in rows}), dict.fromkeys((r["dynamics"], r["num_experts"]) for r in rows)
-    fig_k, ax_k = plt.subplots(figsize=(6, 4))  # a line per family (prism, moe) and horizon; mlp a horizontal band
-    for i, h in enumerate(horizons):
-        for dynamics, fmt in (("prism", "-o"), ("moe", "--s")):
-            line = [r for r in rows if (r["dynamics"], r["horizon"]) == (dynamics, h)]
-            if line:
-                errorbar_iqm(ax_k, "num_experts", line, fmt=fmt, color=f"C{i}", label=f"{dynamics} H={h}")
-        for r in (r for r in rows if (r["dynamics"], r["horizon"]) == ("mlp", h)):
-            ax_k.axhline(r["iqm"], color=f"C{i}", ls=":", label=f"mlp H={h}")
-            ax_k.axhspan(r["iqm_lo"], r["iqm_hi"], color=f"C{i}", alpha=0.1)
-    ax_k.set(xlabel="experts K", xticks=sorted({r["num_experts"] for r in rows if r["num_experts"] != ""}))
-    fig_h, ax_h = plt.subplots(figsize=(6, 4))  # a line per family and K
-    for dynamics, k in families:
-        line = [r for r in rows if (r["dynamics"], r["num_experts"]) == (dynamics, k)]
-        errorbar_iqm(ax_h, "horizon", line, fmt="-o", label=dynamics + (f" K={k}" if k != "" else ""))
-    ax_h.set(xlabel="horizon H", xticks=horizons)
-    for fig, ax, name in ((fig_k, ax_k, "return_vs_k.png"), (fig_h, ax_h, "return_vs_horizon.png")):
-        ax.set(ylabel="final return")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-        fig.text(0.01, 0.01, "IQM over seeds (tasks pooled) and 95% stratified bootstrap CI", fontsize=6, color="gray")
-        save_figure(fig, out / name)
-    groups = list(dict.fromkeys((r.dynamics, r.num_experts, r.horizon) for r in curves))
-    columns, lines = min(4, len(groups)), -(-len(groups) // 4)
-    fig, axes = plt.subplots(lines, columns, figsize=(3.5 * columns, 2.8 * lines), squeeze=False, sharey=True)
-    for ax, (dynamics, k, h) in zip(axes.flat, groups):
-        for run in (r for r in curves if (r.dynamics, r.num_experts, r.horizon) == (dynamics, k, h)):
-            curve = curves[run]
-            ax.plot(list(curve), [v[0] for v in curve.values()], marker="o", ms=2, label=f"{run.task} s{run.seed}")
-        ax.set_title(dynamics + (f" K={k}" if k != "" else "") + f" H={h}", fontsize=9)
-        ax.set(xlabel="environment steps", ylabel="episode return")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=6)
-    for ax in axes.flat[len(groups) :]:
-        ax.set_visible(False)
-    save_figure(fig, out / "curves.png")
-    print(f"wrote {out}/: sweep.csv, cells.csv, return_vs_k.png, return_vs_horizon.png, curves.png")
-
-
-def sweep_fidelity(sweep_dir: Path, done: list[SweepRun]) -> None:
-    """`fidelity` on the finished runs of the first seed, one figure per task and horizon (its lines: families and K)."""
-    for task, horizon in dict.fromkeys((r.task, r.horizon) for r in done):
-        picked = [r for r in done if (r.task, r.horizon) == (task, horizon)]
-        first_seed = min(r.seed for r in picked)
-        checkpoints = [weights_file(r.run_dir) for r in picked if r.seed == first_seed]
-        run_fidelity(Fidelity(checkpoints, out=sweep_dir / "fidelity" / f"{task}__h{horizon}"))
-
-
 # ---------------------------------------------------------------------------- speed: paper Table II
 @dataclass
 class Speed:
-    """Paper Table II and per-step costs: act() (plan) latency, plans/s, batched world-model steps/s, update and env-step
-    time and peak memory per model size and variant. Each variant runs in a fresh process, so its memory is its own."""
+    """Paper Table II: plan latency (one act()), plans/s, world-model steps/s (batched dynamics + reward), update time and
+    peak memory per model size, family and K, each variant in a fresh process; rel_speed = the mlp's plan time / this
+    one's. Timings beside official TD-MPC2, over several sittings or interleaved, are in bench/speed.py."""
 
     out: Path = Path("results/speed.csv")
     """output CSV"""
@@ -1051,11 +852,6 @@ class Speed:
     """families (prism and moe once per --num-experts); a size's mlp is the baseline of rel_speed"""
     num_experts: list[int] = field(default_factory=lambda: [2, 4, 6])
     """K of the prism/moe variants"""
-    match_k: int = 4
-    """also time an mlp whose mlp_dim gives dynamics + reward the parameter count of PRISM K=match_k's (0: none); as
-    with train.py --mlp-dim, the policy and Q ensemble widen with it"""
-    mlp_dim: int | None = None
-    """override the preset's mlp width (experts get mlp_dim // 2, as in training)"""
     num_samples: int = 512
     """MPPI samples per plan, also the batch of the timed world-model rollout"""
     iterations: int = 6
@@ -1063,7 +859,7 @@ class Speed:
     task: str = "walker-run"
     """task whose observation and action sizes are used (and whose env is stepped)"""
     repeats: int = 50
-    """timed calls of each kind (after warm-up)"""
+    """timed calls of each kind (after 5 warm-up calls)"""
     threads: int = 0
     """torch threads (0: default)"""
     device: str = "auto"
@@ -1072,26 +868,6 @@ class Speed:
     """torch.compile the planner and the losses (TDMPC2.compile), as train.py --compile"""
     precision: tdmpc.Precision = "fp32"
     """bf16: matmuls in bfloat16 (torch.autocast), as train.py --precision"""
-    gram_schmidt: Literal["auto", "loop", "fused"] = "auto"
-    """PRISM's Gram-Schmidt and mixture: auto as in training (fused when compiled, Eq. 5's loop in eager); loop or
-    fused forces one form, to time the fused form's effect on its own"""
-    interleave: bool = False
-    """time the variants of a size in one process, one call of each in turn (a rotating order), instead of one after
-    another in fresh processes: a slow drift of the machine then hits all of them alike, and vs_mlp is the median of
-    the per-round ratios of plan + update to the mlp's (for PRISM / mlp ratios on a noisy machine; no memory columns)"""
-    sittings: int = 1
-    """repeat the whole sitting (every variant in a fresh process, official after each size) this many times, the
-    variants' order rotated each time; rows give the median over sittings and vs_official, vs_mlp and rel_speed the
-    median of the per-sitting ratios. For noisy machines: on a 2-core VM the host slowed the cores 1.25-1.4x for
-    seconds to minutes at a time (RESULTS.md, issue 14), so one sitting's ratio can be that far off"""
-    official: Path | None = None
-    """also time official TD-MPC2 at each size in the same sitting: the tdmpc2/ directory of a CPU-patched checkout
-    (../shared/bench/README.md has the recipe); adds its rows (eager, its own code via the shared harness) and vs_official,
-    each row's agent step / official's at that size"""
-    official_python: str = "python"
-    """the Python of official's environment (a venv with tensordict, torchrl, hydra-core)"""
-    official_harness: Path = Path("../shared/bench/official_tdmpc2.py")
-    """the shared harness that times official's act() and update() (prints one JSON line)"""
 
 
 def median_seconds(fn, repeats: int, device: str, warmup: int = 0) -> float:
@@ -1106,100 +882,36 @@ def median_seconds(fn, repeats: int, device: str, warmup: int = 0) -> float:
     return statistics.median(times)
 
 
-def gflop(fn) -> float:
-    """GFLOP of the matmuls in one fn() call (torch's FlopCounterMode: 2 per multiply-add, backward included). The
-    elementwise work (LayerNorm, Mish, softmax, Gram-Schmidt's products) is not counted: this is the floor that a
-    perfect matmul kernel would leave, the figure to divide by a CPU's or GPU's matmul rate."""
-    with FlopCounterMode(display=False) as counter:
-        fn()
-    return counter.get_total_flops() / 1e9
-
-
-def flop_columns(cmd: Speed, cfg: tdmpc.AgentConfig, env, buffer, device: str, gram_schmidt: str) -> dict:
-    """plan_gflop and update_gflop of one act() and one update() of cfg's agent, counted on an eager copy (the FLOPs
-    of the compiled graph are the same; PRISM blocks in the timed form of Gram-Schmidt)."""
-    form = "auto" if gram_schmidt == "none" else gram_schmidt
-    agent, _ = speed_agent(dataclasses.replace(cmd, compile=False, gram_schmidt=form), cfg, env, device)
-    batch, obs = buffer.sample(cfg.batch_size, device)[:3], env.reset()
-    return {"plan_gflop": gflop(lambda: agent.act(obs, t0=False)), "update_gflop": gflop(lambda: agent.update(*batch))}
-
-
-def machine(device: str) -> str:
-    """The hardware a speed row was timed on: the GPU's name, or the CPU's model, vector ISA and whether oneDNN finds
-    bf16 units on it (AVX512-BF16 / AMX; without them --precision bf16 is emulated and not expected to pay)."""
-    if device.startswith("cuda"):
-        return torch.cuda.get_device_name(device)
-    cpuinfo = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").is_file() else ""
-    model = next((line.split(":", 1)[1].strip() for line in cpuinfo.splitlines() if line.startswith("model name")), "")
-    bf16 = "bf16 units" if tdmpc.cpu_has_bf16_units() else "no bf16 units"
-    return f"{model or 'unknown CPU'} ({os.cpu_count()} cores, {torch.backends.cpu.get_cpu_capability()}, {bf16})"
-
-
-def speed_config(cmd: Speed, size: int, family: str, num_experts: int, mlp_dim: int | None) -> tdmpc.AgentConfig:
+def speed_agent(cmd: Speed, size: int, family: str, num_experts: int, env, mlp_dim: int | None = None) -> tdmpc.TDMPC2:
+    """The timed agent: the model-size preset with --num-samples x --iterations planning, compiled with --compile."""
     n = cmd.num_samples
-    return tdmpc.AgentConfig(
-        dynamics=family,
-        num_experts=num_experts,
-        model_size=size,
-        mlp_dim=mlp_dim,
-        num_samples=n,
-        iterations=cmd.iterations,
-        num_pi_trajs=min(24, n // 4),
-        num_elites=min(64, n // 4),
-    )
-
-
-def matched_mlp_dim(cfg: tdmpc.AgentConfig, obs_dim: int, action_dim: int) -> int:
-    """The mlp_dim at which mlp dynamics + reward have the parameter count nearest that of cfg's (PRISM) two nets."""
-
-    def count(config):
-        model = tdmpc.WorldModel(config, obs_dim, action_dim)
-        return prism.count_parameters(model.dynamics) + prism.count_parameters(model.reward)
-
-    target, mlp = count(cfg), lambda width: count(dataclasses.replace(cfg, dynamics="mlp", mlp_dim=width))
-    lo, hi = 1, 2
-    while mlp(hi) < target:  # the count grows with the width: double, then bisect
-        lo, hi = hi, 2 * hi
-    while hi - lo > 1:
-        lo, hi = (lo, (lo + hi) // 2) if mlp((lo + hi) // 2) >= target else ((lo + hi) // 2, hi)
-    return min((lo, hi), key=lambda width: abs(mlp(width) - target))
-
-
-def speed_buffer(cmd: Speed, cfg: tdmpc.AgentConfig, env) -> tdmpc.ReplayBuffer:
-    """A replay buffer of 4 episodes of uniform random actions, for the timed updates to sample from."""
-    buffer = tdmpc.ReplayBuffer(5000, env.obs_dim, env.action_dim, cfg.horizon, env.episode_length)
-    for episode in random_episodes(cmd.task, 4, seed=0):
-        buffer.add(*episode)
-    return buffer
-
-
-def speed_agent(cmd: Speed, cfg: tdmpc.AgentConfig, env, device: str) -> tuple[tdmpc.TDMPC2, str]:
-    """The timed agent, compiled with --compile, with --gram-schmidt's form; returns it and the form's name."""
-    agent = tdmpc.TDMPC2(cfg, env.obs_dim, env.action_dim, device=device, precision=cmd.precision)
+    cfg = tdmpc.AgentConfig(dynamics=family, num_experts=num_experts, model_size=size, mlp_dim=mlp_dim, num_samples=n,
+                            iterations=cmd.iterations, num_pi_trajs=min(24, n // 4), num_elites=min(64, n // 4))  # fmt: skip
+    agent = tdmpc.TDMPC2(cfg, env.obs_dim, env.action_dim, device=resolve_device(cmd.device), precision=cmd.precision)
     if cmd.compile:
         agent.compile()
-    blocks = agent.model.moe_blocks()
-    if cmd.gram_schmidt != "auto":  # compilation is lazy: the form set here is the one traced
-        for block in blocks:
-            block.fused = cmd.gram_schmidt == "fused"
-    return agent, ("fused" if blocks[0].fused else "loop") if cfg.dynamics == "prism" else "none"
+    return agent
 
 
-def speed_row(cmd: Speed, size: int, name: str, family: str, num_experts: int, mlp_dim: int | None) -> dict:
-    """Time one variant (run in a fresh process): act(), a (num_samples x horizon) world-model rollout, update, env step."""
+def speed_row(cmd: Speed, size: int, name: str, family: str, num_experts: int, mlp_dim: int | None = None,
+              fused: bool | None = None) -> dict:  # fmt: skip
+    """Time one variant (call it in a fresh process: peak memory is the process's): act(), a (num_samples x horizon)
+    world-model rollout, an update and an env step. fused: force PRISM's form of Gram-Schmidt (None: as in training)."""
     if cmd.threads:
         torch.set_num_threads(cmd.threads)
     device, env, rng = resolve_device(cmd.device), envs.make_env(cmd.task, 0), np.random.default_rng(0)
-    cfg = speed_config(cmd, size, family, num_experts, mlp_dim)
-    buffer = speed_buffer(cmd, cfg, env)
     torch.manual_seed(0)
-    small = dataclasses.replace(cfg, model_size=1, mlp_dim=16, expert_dim=None, num_samples=8, num_pi_trajs=2, num_elites=2)
-    tdmpc.TDMPC2(small, env.obs_dim, env.action_dim, device=device).act(env.reset(), t0=True)  # torch's one-time set-up
-    rss0, cuda = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, device.startswith("cuda")  # ru_maxrss: KiB on Linux
+    speed_agent(dataclasses.replace(cmd, num_samples=8, compile=False), 1, family, 2, env, 16).act(env.reset(), t0=True)
+    rss0, cuda = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, device.startswith("cuda")  # KiB on Linux
     if cuda:
         torch.cuda.reset_peak_memory_stats()
-    agent, gram_schmidt = speed_agent(cmd, cfg, env, device)
-    m, obs = agent.model, env.reset()
+    agent = speed_agent(cmd, size, family, num_experts, env, mlp_dim)
+    for block in agent.model.moe_blocks() if fused is not None else []:  # compilation is lazy: this form is traced
+        block.fused = fused
+    m, cfg, obs = agent.model, agent.cfg, env.reset()
+    buffer = tdmpc.ReplayBuffer(5000, env.obs_dim, env.action_dim, cfg.horizon, env.episode_length)
+    for episode in random_episodes(cmd.task, 4, seed=0):
+        buffer.add(*episode)
     z = m.encode(torch.as_tensor(obs, device=device)).expand(cfg.num_samples, -1)  # (N, latent)
     actions = torch.rand(cfg.horizon, cfg.num_samples, env.action_dim, device=device) * 2 - 1  # (H, N, A)
 
@@ -1214,306 +926,54 @@ def speed_row(cmd: Speed, size: int, name: str, family: str, num_experts: int, m
     plan_s = median_seconds(lambda: agent.act(obs, t0=False), cmd.repeats, device, warmup=5)  # warm-up: also compilation
     rollout_s = median_seconds(rollout, cmd.repeats, device, warmup=5)
     peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0
-    row = {
-        "model_size": size,
-        "model": name,
-        "mlp_dim": cfg.mlp_dim or tdmpc.MODEL_SIZES[size][1],
-        "params": prism.count_parameters(m) - prism.count_parameters(m.target_qs),
-        "dyn_reward_params": prism.count_parameters(m.dynamics) + prism.count_parameters(m.reward),
-        "plan_s": plan_s,
-        "plan_ms": plan_s * 1e3,
-        "plans_per_s": 1 / plan_s,
-        "wm_steps_per_s": cfg.num_samples * cfg.horizon / rollout_s,
-        "param_mb": sum(t.numel() * t.element_size() for t in m.state_dict().values()) / 2**20,
-        "peak_mem_mb": torch.cuda.max_memory_allocated() / 2**20 if cuda else peak_kib / 1024,
-    }
-    row["update_s"] = median_seconds(lambda: agent.update(*buffer.sample(cfg.batch_size, device)[:3]), cmd.repeats, device, 5)
-    row["env_s"] = median_seconds(lambda: env.step(rng.uniform(-1, 1, env.action_dim)), cmd.repeats, device)
-    row["agent_step_s"] = plan_s + row["update_s"] + row["env_s"]
-    row |= flop_columns(cmd, cfg, env, buffer, device, gram_schmidt)  # after the timings: its memory is not counted
-    row["gflop_per_s"] = (row["plan_gflop"] + row["update_gflop"]) / (plan_s + row["update_s"])
-    return row | {"device": device, "machine": machine(device), "threads": torch.get_num_threads(), "compile": cmd.compile,
-                  "precision": cmd.precision, "gram_schmidt": gram_schmidt}  # fmt: skip
-
-
-def speed_rows_interleaved(cmd: Speed, variants: list[tuple]) -> list[dict]:
-    """Time the variants of one size in this process (a fresh one), one act() and one update() of each in turn, the
-    order rotated every round. Rows have median plan, update and agent step, and vs_mlp: the median over rounds of
-    this variant's plan + update over the mlp's in the same round (with its quartiles)."""
-    if cmd.threads:
-        torch.set_num_threads(cmd.threads)
-    device, env, rng = resolve_device(cmd.device), envs.make_env(cmd.task, 0), np.random.default_rng(0)
-    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
-    timed = []
-    for size, name, family, num_experts, mlp_dim in variants:
-        cfg = speed_config(cmd, size, family, num_experts, mlp_dim)
-        torch.manual_seed(0)
-        agent, gram_schmidt = speed_agent(cmd, cfg, env, device)
-        buffer, obs = speed_buffer(cmd, cfg, env), env.reset()
-        calls = {"plan_s": lambda a=agent, o=obs: a.act(o, t0=False),
-                 "update_s": lambda a=agent, b=buffer, c=cfg: a.update(*b.sample(c.batch_size, device)[:3])}  # fmt: skip
-        for _ in range(5):  # warm-up, and compilation
-            for call in calls.values():
-                call()
-        timed.append(({"model_size": size, "model": name, "mlp_dim": cfg.mlp_dim or tdmpc.MODEL_SIZES[size][1],
-                       "gram_schmidt": gram_schmidt} | flop_columns(cmd, cfg, env, buffer, device, gram_schmidt),
-                      calls, {k: [] for k in calls}))  # fmt: skip
-    for r in range(cmd.repeats):
-        for i in range(len(timed)):
-            _, calls, times = timed[(i + r) % len(timed)]
-            for key, call in calls.items():
-                sync()
-                start = time.perf_counter()
-                call()
-                sync()
-                times[key].append(time.perf_counter() - start)
+    update_s = median_seconds(lambda: agent.update(*buffer.sample(cfg.batch_size, device)[:3]), cmd.repeats, device, 5)
     env_s = median_seconds(lambda: env.step(rng.uniform(-1, 1, env.action_dim)), cmd.repeats, device)
-    mlp = next((t for row, _, t in timed if row["model"] == "mlp"), None)
-    rows = []
-    for row, _, times in timed:
-        step = [p + u for p, u in zip(times["plan_s"], times["update_s"])]  # per round
-        row |= {k: statistics.median(v) for k, v in times.items()}
-        row["plan_ms"] = row["plan_s"] * 1e3
-        row |= {"env_s": env_s, "agent_step_s": row["plan_s"] + row["update_s"] + env_s, "rounds": cmd.repeats}
-        row["gflop_per_s"] = (row["plan_gflop"] + row["update_gflop"]) / (row["plan_s"] + row["update_s"])
-        if mlp is not None:
-            ratios = [s / (p + u) for s, p, u in zip(step, mlp["plan_s"], mlp["update_s"])]
-            row["vs_mlp"], (row["vs_mlp_q1"], _, row["vs_mlp_q3"]) = statistics.median(ratios), statistics.quantiles(ratios)
-        rows.append(row | {"device": device, "machine": machine(device), "threads": torch.get_num_threads(),
-                           "compile": cmd.compile, "precision": cmd.precision, "interleaved": True})  # fmt: skip
-    return rows
+    return {"model_size": size, "model": name, "mlp_dim": cfg.widths()["mlp"],
+            "params": prism.count_parameters(m) - prism.count_parameters(m.target_qs),
+            "dyn_reward_params": prism.count_parameters(m.dynamics) + prism.count_parameters(m.reward),
+            "plan_s": plan_s, "plan_ms": plan_s * 1e3, "plans_per_s": 1 / plan_s,
+            "wm_steps_per_s": cfg.num_samples * cfg.horizon / rollout_s,
+            "peak_mem_mb": torch.cuda.max_memory_allocated() / 2**20 if cuda else peak_kib / 1024,
+            "update_s": update_s, "env_s": env_s, "agent_step_s": plan_s + update_s + env_s, "device": device,
+            "threads": torch.get_num_threads(), "compile": cmd.compile, "precision": cmd.precision}  # fmt: skip
 
 
-def official_row(cmd: Speed, size: int, env_s: float) -> dict:
-    """Official TD-MPC2's plan and update at `size` (walker-run, its default planner and batch), timed by the shared
-    harness in its own environment; its agent step adds the env step time measured here (the same dm_control task)."""
-    threads = str(cmd.threads or torch.get_num_threads())
-    command = [cmd.official_python, str(cmd.official_harness.resolve()), str(size), threads, str(cmd.repeats)]
-    env = {**os.environ, "OFFICIAL_TDMPC2": str(cmd.official.resolve())}
-    result = subprocess.run(command, capture_output=True, text=True, env=env, cwd=tempfile.gettempdir())
-    if result.returncode != 0:
-        tail = (result.stderr.strip().splitlines() or ["no output"])[-1]
-        raise UsageError(f"official TD-MPC2's harness failed at size {size} ({tail}); check --official and --official-python")
-    timing = json.loads(result.stdout.strip().splitlines()[-1])
-    plan_s, update_s = timing["plan_s"], timing["update_s"]
-    return {"model_size": size, "model": "official TD-MPC2", "params": timing["params"], "plan_s": plan_s,
-            "plan_ms": plan_s * 1e3, "plans_per_s": 1 / plan_s, "update_s": update_s, "env_s": env_s,
-            "agent_step_s": plan_s + update_s + env_s, "device": "cpu", "machine": machine("cpu"), "threads": int(threads),
-            "compile": False, "precision": "fp32"}  # fmt: skip
+def speed_variants(cmd: Speed) -> list[tuple]:
+    """(size, name, family, K) of every row: the mlp once per size, prism and moe once per K."""
+    return [(size, family if family == "mlp" else f"{family} K={k}", family, k)
+            for size in cmd.sizes for family in cmd.dynamics for k in ([4] if family == "mlp" else cmd.num_experts)]  # fmt: skip
 
 
-def speed_sitting(cmd: Speed, variants: list[tuple], pool, turn: int) -> list[dict]:
-    """One sitting: every variant in a fresh process from `pool`, one at a time, each size's in an order rotated by
-    `turn`, official right after them; rel_speed, vs_mlp and vs_official are ratios within this sitting."""
-    rows = []
-    for size in dict.fromkeys(v[0] for v in variants):
-        group = [v for v in variants if v[0] == size]
-        for variant in group[turn % len(group) :] + group[: turn % len(group)]:  # nothing else running beside it
-            rows.append(pool.submit(speed_row, cmd, *variant).result())
-            print(", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in rows[-1].items()), flush=True)
-        if cmd.official is not None:  # official right after our variants of this size
-            env_s = statistics.median(r["env_s"] for r in rows if r["model_size"] == size)
-            rows.append(official_row(cmd, size, env_s))
-            print(f"official TD-MPC2, size {size}: plan {rows[-1]['plan_ms']:.4g} ms, "
-                  f"update {rows[-1]['update_s'] * 1e3:.4g} ms", flush=True)  # fmt: skip
-    mlp = {r["model_size"]: r for r in rows[::-1] if r["model"] == "mlp"}
-    official = {r["model_size"]: r["agent_step_s"] for r in rows if r["model"] == "official TD-MPC2"}
+def fresh_processes():
+    """A pool that runs each call in a fresh process forked from one that only imported torch (peak memory per row)."""
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(["torch", "torch._dynamo", "envs", "tdmpc"])
+    return concurrent.futures.ProcessPoolExecutor(1, mp_context=context, max_tasks_per_child=1)
+
+
+def with_rel_speed(rows: list[dict]) -> list[dict]:
+    """rel_speed (the size's mlp plan time / this one's) and vs_mlp (plan + update over the mlp's) of every row."""
+    mlp = {r["model_size"]: r for r in rows if r["model"] == "mlp"}
     for r in rows:
         base = mlp.get(r["model_size"])
         r["rel_speed"] = base["plan_s"] / r["plan_s"] if base else None
         r["vs_mlp"] = (r["plan_s"] + r["update_s"]) / (base["plan_s"] + base["update_s"]) if base else None
-        if official:
-            r["vs_official"] = r["agent_step_s"] / official[r["model_size"]]
     return rows
 
 
-def median_of_sittings(sittings: list[list[dict]]) -> list[dict]:
-    """The rows of several sittings merged per (size, model), in the first sitting's order: every float is its median
-    over the sittings (so the ratios are medians of per-sitting ratios), with their count in `sittings`."""
-    keyed = [{(r["model_size"], r["model"]): r for r in rows} for rows in sittings]
-    merged = []
-    for key, first in keyed[0].items():
-        same = [sitting[key] for sitting in keyed]
-        merged.append({c: statistics.median(r[c] for r in same) if isinstance(v, float) else v for c, v in first.items()})
-        merged[-1]["sittings"] = len(sittings)
-    return merged
-
-
 def run_speed(cmd: Speed) -> None:
-    require_positive(
-        repeats=cmd.repeats,
-        sittings=cmd.sittings,
-        num_samples=cmd.num_samples,
-        iterations=cmd.iterations,
-        num_experts=min(cmd.num_experts, default=1),
-    )
-    device = resolve_device(cmd.device)
-    if cmd.official is not None:
-        if not (cmd.official / "tdmpc2.py").is_file():
-            raise UsageError(f"--official {cmd.official} has no tdmpc2.py: give the tdmpc2/ directory of the checkout")
-        if shutil.which(cmd.official_python) is None:
-            raise UsageError(f"--official-python {cmd.official_python} is not an executable: give the Python of official's venv")
-        if not cmd.official_harness.is_file():
-            raise UsageError(f"--official-harness {cmd.official_harness} does not exist (../shared/bench/official_tdmpc2.py)")
-        if cmd.interleave:
-            raise UsageError("--official and --interleave do not mix (official runs in its own environment): drop one")
-        if (cmd.num_samples, cmd.iterations) != (512, 6) or device != "cpu":
-            raise UsageError("--official times official's default planner on the CPU: keep --num-samples 512, "
-                             "--iterations 6 and use --device cpu")  # fmt: skip
-    if warning := tdmpc.bf16_warning(device, cmd.precision):
+    require_positive(repeats=cmd.repeats, num_samples=cmd.num_samples, iterations=cmd.iterations,
+                     num_experts=min(cmd.num_experts, default=1))  # fmt: skip
+    if warning := tdmpc.bf16_warning(resolve_device(cmd.device), cmd.precision):
         print(warning, file=sys.stderr)
-    if cmd.interleave and cmd.sittings != 1:
-        raise UsageError("--sittings repeats the sitting of separate processes; --interleave alternates in one: drop one")
-    if cmd.interleave and cmd.repeats < 2:
-        raise UsageError("--interleave needs --repeats of at least 2 (vs_mlp has quartiles over the rounds)")
-    env, variants = envs.make_env(cmd.task, 0), []
-    for size in cmd.sizes:
-        for family in cmd.dynamics:
-            ks = [4] if family == "mlp" else cmd.num_experts
-            variants += [(size, family + (f" K={k}" if family != "mlp" else ""), family, k, cmd.mlp_dim) for k in ks]
-        if cmd.match_k:
-            width = matched_mlp_dim(speed_config(cmd, size, "prism", cmd.match_k, cmd.mlp_dim), env.obs_dim, env.action_dim)
-            variants.append((size, f"mlp matched to prism K={cmd.match_k}", "mlp", 4, width))
-    rows = []
-    fresh = multiprocessing.get_context("forkserver")  # a fresh process per variant, forked from one that only imported
-    fresh.set_forkserver_preload(["torch", "torch._dynamo", "envs", "tdmpc"])  # torch._dynamo: imported by optimisers, 2-4 s
-    if cmd.interleave:  # a fresh process per size, its variants in turn
-        with concurrent.futures.ProcessPoolExecutor(1, mp_context=fresh, max_tasks_per_child=1) as pool:
-            for size in cmd.sizes:
-                rows += pool.submit(speed_rows_interleaved, cmd, [v for v in variants if v[0] == size]).result()
-        cmd.out.parent.mkdir(parents=True, exist_ok=True)
-        write_csv(cmd.out, rows)
-        print_table(rows, ["model_size", "model", "plan_ms", "update_s", "agent_step_s", "vs_mlp", "vs_mlp_q1", "vs_mlp_q3"])
-        print(f"vs_mlp: median over {cmd.repeats} rounds of (plan + update) / the mlp's in the same round, with its "
-              f"quartiles -> {cmd.out}")
-        return
-    with concurrent.futures.ProcessPoolExecutor(1, mp_context=fresh, max_tasks_per_child=1) as pool:
-        sittings = [speed_sitting(cmd, variants, pool, turn) for turn in range(cmd.sittings)]
-    rows = sittings[0] if cmd.sittings == 1 else median_of_sittings(sittings)
-    cmd.out.parent.mkdir(parents=True, exist_ok=True)
+    with fresh_processes() as pool:
+        rows = with_rel_speed([pool.submit(speed_row, cmd, *variant).result() for variant in speed_variants(cmd)])
     write_csv(cmd.out, rows)
-    print_table(
-        rows,
-        [
-            "model_size",
-            "model",
-            "mlp_dim",
-            "dyn_reward_params",
-            "plan_ms",
-            "plans_per_s",
-            "wm_steps_per_s",
-            "param_mb",
-            "peak_mem_mb",
-            "rel_speed",
-            "vs_mlp",
-            "gflop_per_s",
-        ]
-        + (["update_s", "agent_step_s", "vs_official"] if cmd.official is not None else []),
-    )
+    print_table(rows, ["model_size", "model", "dyn_reward_params", "plan_ms", "plans_per_s", "wm_steps_per_s",
+                       "update_s", "peak_mem_mb", "rel_speed", "vs_mlp"])  # fmt: skip
     memory = "peak CUDA memory allocated" if rows[0]["device"].startswith("cuda") else "growth of the process's peak RSS"
-    print(
-        f"peak_mem_mb: {memory} while building the agent and planning (param_mb: its weights and buffers); "
-        f"rel_speed: mlp plan time / this one; vs_mlp: plan + update / the mlp's; "
-        f"gflop_per_s: matmul GFLOP of plan + update / their time"
-        + ("; vs_official: agent step (plan + update + env step) / official TD-MPC2's" if cmd.official is not None else "")
-        + (f"; medians over {cmd.sittings} sittings" if cmd.sittings > 1 else "")
-        + f" -> {cmd.out}"
-    )
-
-
-# ------------------------------------------------------------------------------------------- memory
-@dataclass
-class Memory:
-    """Resident memory over many updates and plans (a leak shows as a slope), and the replay buffer's size vs capacity."""
-
-    updates: int = 20_000
-    """gradient updates to run"""
-    every: int = 500
-    """sample the resident set size every this many updates"""
-    plan_every: int = 10
-    """one act() per this many updates"""
-    task: str = "walker-run"
-    """task whose observation and action sizes are used"""
-    model_size: int = 1
-    """model-size preset; the widths below shrink it so that 20k updates take minutes on a CPU (leaks do not depend on width)"""
-    mlp_dim: int | None = 64
-    latent_dim: int | None = 32
-    enc_dim: int | None = 64
-    batch_size: int = 64
-    num_samples: int = 64
-    capacity: int = 500_000
-    """replay capacity (agent steps) whose memory is predicted and then measured by filling it"""
-    out: Path = Path("results/memory.json")
-
-
-def run_memory(cmd: Memory) -> None:
-    require_positive(updates=cmd.updates, every=cmd.every, plan_every=cmd.plan_every, capacity=cmd.capacity)
-    env = envs.make_env(cmd.task, 0)
-    cfg = tdmpc.AgentConfig(
-        model_size=cmd.model_size,
-        mlp_dim=cmd.mlp_dim,
-        latent_dim=cmd.latent_dim,
-        enc_dim=cmd.enc_dim,
-        batch_size=cmd.batch_size,
-        num_samples=cmd.num_samples,
-        num_elites=16,
-    )
-    agent = tdmpc.TDMPC2(cfg, env.obs_dim, env.action_dim)
-    rng = np.random.default_rng(0)
-    buffer = tdmpc.ReplayBuffer(20 * env.episode_length, env.obs_dim, env.action_dim, cfg.horizon, env.episode_length)
-    for _ in range(20):
-        length = env.episode_length
-        buffer.add(
-            rng.normal(size=(length + 1, env.obs_dim)).astype(np.float32),
-            rng.uniform(-1, 1, (length, env.action_dim)).astype(np.float32),
-            rng.random(length).astype(np.float32),
-        )
-    obs, samples = np.zeros(env.obs_dim, np.float32), []
-    start = time.perf_counter()
-    for i in range(1, cmd.updates + 1):
-        agent.update(*buffer.sample(cfg.batch_size, agent.device)[:3])
-        if i % cmd.plan_every == 0:
-            agent.act(obs, t0=False)
-        if i % cmd.every == 0:
-            samples.append((i, rss_mb()))
-    steady = np.array(samples[len(samples) // 5 :])  # skip the allocator's warm-up
-    slope = float(np.polyfit(steady[:, 0], steady[:, 1], 1)[0] * 10_000) if len(steady) > 1 else float("nan")
-
-    # the replay buffer: bytes predicted from its capacity, and the growth of RSS when it is filled
-    before = rss_mb()
-    big = tdmpc.ReplayBuffer(cmd.capacity, env.obs_dim, env.action_dim, cfg.horizon, env.episode_length)
-    length = env.episode_length
-    chunk = (
-        np.zeros((length + 1, env.obs_dim), np.float32),
-        np.zeros((length, env.action_dim), np.float32),
-        np.zeros(length, np.float32),
-    )
-    while big.num_rows + length + 1 <= len(big.obs):
-        big.add(*chunk)
-    rows = len(big.obs)
-    predicted = rows * (4 * (env.obs_dim + env.action_dim + 1) + 8 + 8)  # float32 obs/action/reward, int64 task and start
-    result = {
-        "updates": cmd.updates,
-        "seconds": time.perf_counter() - start,
-        "rss_mb": samples,
-        "rss_slope_mb_per_10k_updates": slope,
-        "rss_first_mb": samples[0][1],
-        "rss_last_mb": samples[-1][1],
-        "buffer_capacity_steps": cmd.capacity,
-        "buffer_bytes_predicted": predicted,
-        "buffer_nbytes": big.nbytes,
-        "buffer_rss_growth_mb": rss_mb() - before,
-        "buffer_mb_per_million_steps": big.nbytes / 2**20 / cmd.capacity * 1e6,
-        "task": cmd.task,
-        "config": dataclasses.asdict(cfg),
-    }
-    cmd.out.parent.mkdir(parents=True, exist_ok=True)
-    cmd.out.write_text(json.dumps(result, indent=2) + "\n")
-    print(
-        f"RSS {samples[0][1]:.1f} -> {samples[-1][1]:.1f} MB over {cmd.updates} updates: {slope:+.2f} MB per 10k updates; "
-        f"replay buffer of {cmd.capacity} steps: {big.nbytes / 2**20:.1f} MB (predicted {predicted / 2**20:.1f}), "
-        f"RSS grew {result['buffer_rss_growth_mb']:.1f} MB when filled -> {cmd.out}"
-    )
+    print(f"peak_mem_mb: {memory} while building the agent and planning; rel_speed: the mlp's plan time / this one; "
+          f"vs_mlp: plan + update / the mlp's -> {cmd.out}")
 
 
 # ---------------------------------------------- probe: the world-model blocks on fixed offline data
@@ -1529,6 +989,11 @@ PROBE_VARIANTS = {  # name -> AgentConfig overrides of the small settings below
     "prism-tau0.25": {"tau_start": 0.25, "tau_end": 0.25},  # a sharper gate from the start (issue 12's uniform gates)
     "prism-tau0.1": {"tau_start": 0.1, "tau_end": 0.1},
     "moe": {"dynamics": "moe"},
+    "prism-layernorm-gate": {"gate": "layernorm"},
+    "prism-layernorm-gate-top2": {"gate": "layernorm", "gate_top_k": 2},
+    "prism-layernorm-gate-balance0.01": {"gate": "layernorm", "gate_balance": 0.01, "gate_balance_warmup": 1000},
+    "prism-layernorm-gate-balance0.1": {"gate": "layernorm", "gate_balance": 0.1, "gate_balance_warmup": 1000},
+    "prism-feedback-tau": {"tau_schedule": "feedback"},
 }
 PROBE_SETTINGS = {"model_size": 1, "mlp_dim": 128, "enc_dim": 128, "latent_dim": 64, "batch_size": 64}
 PROBE_METRICS = (
@@ -1536,8 +1001,10 @@ PROBE_METRICS = (
     "consistency_loss",
     "identity_ratio",
     "gate_entropy",
+    "gate_routing",
     "expert_load_max",
     "reward_gate_entropy",
+    "reward_gate_routing",
     "reward_expert_load_max",
 )
 
@@ -1612,7 +1079,7 @@ def run_probe(cmd: Probe) -> None:
         rows += [{"variant": name, **row} for row in probe_variant(cfg, episodes, cmd.updates, cmd.every, cmd.seed)]
         print(f"{name}: {cmd.updates} updates in {time.perf_counter() - start:.0f} s", flush=True)
     columns = ["variant", "update", "reward_loss", "latent_var", "latent_rank", "identity_ratio", "gate_entropy"]
-    print_table(rows, columns + ["reward_gate_entropy", "reward_expert_load_max"])
+    print_table(rows, columns + ["gate_routing", "expert_load_max", "reward_gate_entropy", "reward_gate_routing"])
     write_csv(cmd.out, rows)
     print(f"-> {cmd.out}")
 
@@ -1626,41 +1093,9 @@ COMMANDS = {
     "tsne": (Tsne, run_tsne),
     "transfer": (Transfer, run_transfer),
     "speed": (Speed, run_speed),
-    "memory": (Memory, run_memory),
     "probe": (Probe, run_probe),
     "gradients": (Gradients, run_gradients),
-    "sweep": (SweepResults, run_sweep_results),
 }
-
-
-def parse_cli(parse):
-    """Run a tyro parse, with tyro's boxed usage error (bad choice, bad value, unknown flag) cut to one line on stderr
-    and exit code 2, as every other error of ours. --help is untouched (it goes to stdout)."""
-    captured = io.StringIO()
-    try:
-        with contextlib.redirect_stderr(captured):
-            return parse()
-    except SystemExit as e:
-        text = captured.getvalue()
-        lines = [line for line in text.splitlines() if line.strip()]
-        if e.code in (0, None) or not lines:
-            sys.stderr.write(text)
-            raise
-        blocks = [[]]  # the box's sections, split at its rules; its first line is the title (rich draws the box
-        for line in lines[1:]:  # with ─ and │ on a terminal, with - and spaces when stderr is captured)
-            inner = line.strip().strip("│|╭╮╰╯").strip()
-            if inner and set(inner) <= {"─", "-"}:
-                if blocks[-1]:
-                    blocks.append([])
-            elif inner:
-                blocks[-1].append(inner)
-        message = " ".join(blocks[0])
-        for block in blocks[1:]:
-            if block and block[0].startswith("Perhaps you meant"):
-                message += "; perhaps you meant " + ", ".join(b.split()[0] for b in block[1:] if b.startswith("-"))
-        hint = next((b[-1] for b in blocks if b and b[-1].startswith("For full helptext")), "")
-        print(f"error: {message}" + (f" ({hint[0].lower() + hint[1:]})" if hint else ""), file=sys.stderr)
-        raise SystemExit(2) from None
 
 
 def cli(argv: list[str]) -> int:

@@ -32,7 +32,8 @@ Family = Literal["prism", "moe", "mlp"]  # orthogonal MoE, the same without Gram
 FAMILIES = get_args(Family)
 Residual = Literal["none", "log", "linear"]
 Mixture = Literal["layernorm", "unit"]
-RESIDUALS, MIXTURES = get_args(Residual), get_args(Mixture)
+GateNet = Literal["linear", "layernorm"]
+RESIDUALS, MIXTURES, GATE_NETS = get_args(Residual), get_args(Mixture), get_args(GateNet)
 
 
 def mish(x: torch.Tensor) -> torch.Tensor:
@@ -163,12 +164,42 @@ def gram_schmidt_coefficients(u: torch.Tensor, eps: float = 1e-6) -> tuple[torch
     return torch.stack(rows, dim=-2), gram
 
 
+class Gate(nn.Module):
+    """The gate network G(c) -> (N, K) logits; the paper leaves it unspecified. 'linear': a Linear on the raw c, init
+    std 0.02 (TD-MPC2's). 'layernorm': a Linear on LayerNorm(c) (no affine: the Linear absorbs it), init std
+    1/sqrt(d_c), so that logits vary by O(1) across a batch from the start. SimNorm latents are mostly a constant
+    vector (||z|| ~ 1.46 against ||z - mean z|| ~ 0.82 on walker), so on the raw c a 0.02-init gate sees logits that
+    differ by ~0.03 between states, and stays uniform. top_k > 0 keeps the top_k largest logits (a softmax over them:
+    the top-k weights renormalised to sum 1)."""
+
+    def __init__(self, in_dim: int, num_experts: int, net: str = "linear", top_k: int = 0):
+        super().__init__()
+        if net not in GATE_NETS:
+            raise ValueError(f"unknown gate {net!r}; choose one of {', '.join(GATE_NETS)}")
+        if not 0 <= top_k <= num_experts:
+            raise ValueError(f"gate top_k={top_k} must be in [0, num_experts={num_experts}] (0 = dense)")
+        self.norm = LayerNorm(in_dim, elementwise_affine=False) if net == "layernorm" else nn.Identity()
+        self.weight = nn.Parameter(torch.empty(num_experts, in_dim))  # not an nn.Linear: init_weights leaves it alone
+        self.bias = nn.Parameter(torch.zeros(num_experts))
+        nn.init.trunc_normal_(self.weight, std=in_dim**-0.5 if net == "layernorm" else 0.02)
+        self.top_k = top_k
+
+    def forward(self, c: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+        """w = softmax(G(c) / tau), (N, K) in float32; with top_k, the weights outside the top_k are exactly 0."""
+        logits = F.linear(self.norm(c), self.weight, self.bias).float() / tau
+        if self.top_k and self.top_k < logits.shape[-1]:
+            kth = logits.topk(self.top_k, dim=-1).values[..., -1:]  # (N, 1), the k-th largest logit
+            logits = logits.masked_fill(logits < kth, float("-inf"))
+        return F.softmax(logits, dim=-1)
+
+
 class PrismBlock(nn.Module):
     """The PRISM block: K experts, Gram-Schmidt (Eq. 5), a softmax gate with temperature, a shared head. With
     orthogonal=False it is the `moe` family, the paper's vanilla-MoE ablation: the same block without Gram-Schmidt.
 
     forward(x) maps (..., in_dim) -> (..., out_dim); forward(x, diagnostics=True) also returns a dict of detached
-    per-call statistics (gate weights, gate entropy, orthogonality error, per-expert load). Nothing is kept
+    per-call statistics (gate weights, gate entropy, routing information, orthogonality error, per-expert load) and
+    `routing_objective`, the routing information with a graph that reaches the gate's parameters only (--gate-balance). Nothing is kept
     between calls except the temperature buffer `tau`, which the learner sets from its schedule. `fused` (set by
     TDMPC2.compile) computes Gram-Schmidt and the mixture as gram_schmidt_coefficients and (w^T C) u, without the
     (N, K, h) basis; the default is Eq. 5 as written, the reference.
@@ -183,6 +214,8 @@ class PrismBlock(nn.Module):
         orthogonal: bool = True,
         eps: float = 1e-6,
         mixture: str = "layernorm",
+        gate: str = "linear",
+        top_k: int = 0,
     ):
         super().__init__()
         if mixture not in MIXTURES:
@@ -194,7 +227,7 @@ class PrismBlock(nn.Module):
         self.num_experts, self.orthogonal, self.eps = num_experts, orthogonal, eps
         self.expert1 = StackedLinear(num_experts, in_dim, expert_dim)  # Linear -> LayerNorm -> Mish, per expert
         self.expert2 = StackedLinear(num_experts, expert_dim, expert_dim)
-        self.gate = nn.Linear(in_dim, num_experts)
+        self.gate = Gate(in_dim, num_experts, gate, top_k)
         # LayerNorm(m): the head's input gets norm ~sqrt(h) whatever the gate does ("unit": the raw mixture, ||m|| <= 1)
         self.mixture_norm = LayerNorm(expert_dim) if mixture == "layernorm" else nn.Identity()
         self.head = nn.Linear(expert_dim, out_dim)
@@ -205,7 +238,7 @@ class PrismBlock(nn.Module):
         lead = x.shape[:-1]
         x = x.reshape(-1, x.shape[-1])  # (N, in)
         u = self.expert2(self.expert1(x)).transpose(0, 1)  # (N, K, h)
-        w = F.softmax(self.gate(x).float() / self.tau, dim=-1)  # (N, K)
+        w = self.gate(x, self.tau)  # (N, K)
         fused = self.fused and self.orthogonal  # the moe family has no Gram-Schmidt to fuse
         if fused:  # its products are matmuls, which bf16 autocast would run in bfloat16: Eq. 5 stays float32
             with torch.autocast(x.device.type, enabled=False):
@@ -219,7 +252,9 @@ class PrismBlock(nn.Module):
             return y
         with torch.no_grad(), torch.autocast(x.device.type, enabled=False):  # V V^T (N, K, K) in float32
             gram = coef @ gram_u @ coef.transpose(-1, -2) if fused else v @ v.transpose(-1, -2)
-        return y, moe_diagnostics(w, gram)
+        # --gate-balance's objective trains the gate alone: from a detached c, so it cannot reshape the latent to route
+        routing = routing_information(self.gate(x.detach(), self.tau))
+        return y, moe_diagnostics(w, gram) | {"routing_objective": routing}
 
 
 def gate_entropy(w: torch.Tensor) -> torch.Tensor:
@@ -227,14 +262,22 @@ def gate_entropy(w: torch.Tensor) -> torch.Tensor:
     return -(w * torch.log(w + 1e-12)).sum(-1)
 
 
+def routing_information(w: torch.Tensor) -> torch.Tensor:
+    """H(mean_N w) - mean_N H(w) of gate weights w (N, K): the mutual information between a sample and its expert
+    under the gate. 0 for a gate that gives every sample the same weights, however sharp; log K for a one-hot gate
+    that uses every expert equally often. Differentiable: --gate-balance maximises it."""
+    return gate_entropy(w.mean(0)) - gate_entropy(w).mean()
+
+
 @torch.no_grad()
 def moe_diagnostics(w: torch.Tensor, gram: torch.Tensor) -> dict[str, torch.Tensor]:
-    """Gate weights w (N, K), mean gate entropy H(w) in nats, mean ||V V^T - I||_F from the basis' Gram matrix V V^T
-    (N, K, K), per-expert load (mean w, (K,))."""
+    """Gate weights w (N, K), mean gate entropy H(w) in nats, routing information H(mean w) - mean H(w), mean
+    ||V V^T - I||_F from the basis' Gram matrix V V^T (N, K, K), per-expert load (mean w, (K,))."""
     eye = torch.eye(gram.shape[-1], device=gram.device)
     return {
         "w": w.detach(),  # no_grad does not detach an input: an undetached w would keep the update's graph alive
         "entropy": gate_entropy(w).mean(),
+        "routing": routing_information(w),
         "ortho_error": torch.linalg.matrix_norm(gram - eye).mean(),
         "load": w.mean(0),
     }
@@ -247,14 +290,14 @@ def make_head(
     mlp_dim: int,
     num_experts: int,
     expert_dim: int,
-    eps: float,
-    mixture: str = "layernorm",
+    **block,
 ) -> nn.Module:
-    """The dynamics or reward network of one family: `mlp` is TD-MPC2's 2-hidden-layer MLP of width mlp_dim."""
+    """The dynamics or reward network of one family: `mlp` is TD-MPC2's 2-hidden-layer MLP of width mlp_dim; `block`
+    holds the PrismBlock's options (eps, mixture, gate, top_k)."""
     if family == "mlp":
         return mlp(in_dim, [mlp_dim, mlp_dim], out_dim)
     if family in ("prism", "moe"):
-        return PrismBlock(in_dim, out_dim, num_experts, expert_dim, orthogonal=family == "prism", eps=eps, mixture=mixture)
+        return PrismBlock(in_dim, out_dim, num_experts, expert_dim, orthogonal=family == "prism", **block)
     raise ValueError(f"unknown dynamics family {family!r}; choose one of {', '.join(FAMILIES)}")
 
 
@@ -293,6 +336,17 @@ def tau_schedule(update: int, tau_start: float, tau_end: float, decay_updates: i
     """Gate temperature after `update` gradient steps: linear from tau_start to tau_end over decay_updates, then flat."""
     frac = min(max(update, 0) / max(decay_updates, 1), 1.0)
     return tau_start + frac * (tau_end - tau_start)
+
+
+# the authors' entropy feedback (from their code; the paper only says tau_t is scheduled): start, bounds, target
+FEEDBACK_TAU_START, FEEDBACK_TAU_MIN, FEEDBACK_TAU_MAX, FEEDBACK_TARGET = 1.8, 0.5, 2.0, 0.75
+
+
+def tau_feedback(tau: torch.Tensor, entropy: torch.Tensor, num_experts: int, step: float) -> torch.Tensor:
+    """One step of entropy feedback: tau + step * tanh(0.75 ln K - H), clipped to [0.5, 2]. A gate sharper than the
+    target (H below 0.75 ln K) is softened, a flatter one sharpened. Tensors in, a tensor out: no host sync."""
+    target = FEEDBACK_TARGET * torch.log(torch.tensor(float(num_experts)))
+    return (tau + step * torch.tanh(target - entropy)).clamp(FEEDBACK_TAU_MIN, FEEDBACK_TAU_MAX)
 
 
 def count_parameters(module: nn.Module) -> int:

@@ -30,10 +30,9 @@ MODEL_SIZES = {
 }
 ENCODER_LAYERS = {1: 1, 5: 1, 19: 2, 48: 3}  # hidden layers of the encoder (TD-MPC2: max(num_enc_layers - 1, 1))
 PolicyUpdate = Literal["tdmpc2", "imagined", "imagined-return"]
+TauSchedule = Literal["linear", "feedback"]
 Precision = Literal["fp32", "bf16"]  # bf16: matmuls under torch.autocast; normalisations, softmaxes and losses in float32
 POLICY_UPDATES = get_args(PolicyUpdate)
-# values of settings added since the first runs, for a saved config that lacks them: the block those runs trained
-LEGACY_DEFAULTS = {"residual": "log", "mixture": "unit"}
 
 
 @dataclass
@@ -54,12 +53,28 @@ class AgentConfig:
     mixture: prism.Mixture = "layernorm"
     """what the prism/moe output head reads: layernorm (LayerNorm(m), norm ~sqrt(h), default) or unit (m itself, ||m||
     <= 1: the earlier block)"""
+    gate: prism.GateNet = "linear"
+    """the gate network G(c): linear (a Linear on the raw c, init std 0.02) or layernorm (a Linear on LayerNorm(c), init
+    std 1/sqrt(d_c))"""
+    gate_top_k: int = 0
+    """keep the N largest gate weights of each sample, renormalised to sum 1 (0 = dense, the paper's gate)"""
+    gate_balance: float = 0.0
+    """coefficient of the routing objective added to the world-model loss: minus the routing information H(mean_B w) -
+    mean_B H(w) of each gate (sharp per sample, balanced over the batch); 0 = off"""
+    gate_balance_warmup: int = 10_000
+    """updates over which the --gate-balance coefficient ramps linearly from 0 (experts first, then routing)"""
+    tau_schedule: TauSchedule = "linear"
+    """gate temperature schedule: linear (--tau-start to --tau-end over --tau-decay-updates) or feedback (the authors'
+    code: from 1.8, tau += --tau-feedback-step * tanh(0.75 ln K - H) per update, in [0.5, 2], each gate from its own
+    entropy H, frozen for the first 5% of --tau-decay-updates)"""
     tau_start: float = 1.0
-    """gate temperature at the first update"""
+    """gate temperature at the first update (linear schedule)"""
     tau_end: float = 0.5
     """gate temperature after --tau-decay-updates updates (linear schedule)"""
     tau_decay_updates: int = 100_000
-    """number of gradient updates over which the gate temperature anneals"""
+    """number of gradient updates over which the gate temperature anneals (feedback: 5% of it is the freeze)"""
+    tau_feedback_step: float = 0.01
+    """beta, the step of the feedback schedule"""
     model_size: Literal[1, 5, 19, 48] = 5
     """TD-MPC2 model-size preset: 1, 5, 19 or 48 (million parameters, roughly)"""
     mlp_dim: int | None = None
@@ -124,23 +139,32 @@ class AgentConfig:
                     num_q=num_q, task=task)  # fmt: skip
 
     def block_options(self) -> list[tuple[str, str]]:
-        """The prism/moe block's settings that differ from the default, e.g. [("log", "residual"), ("unit", "mixture")]."""
-        options = [(self.residual, "residual", "none"), (self.mixture, "mixture", "layernorm")]
-        return [(value, name) for value, name, default in options if value != default]
+        """The prism/moe block's settings that differ from the default, as (run-name part, description) pairs, e.g.
+        [("layernorm-gate", "layernorm gate"), ("top2", "top-2 gate")]."""
+        d = AgentConfig.__dataclass_fields__
+        options = [
+            (self.residual != d["residual"].default, f"{self.residual}-residual", f"{self.residual} residual"),
+            (self.mixture != d["mixture"].default, f"{self.mixture}-mixture", f"{self.mixture} mixture"),
+            (self.gate != d["gate"].default, f"{self.gate}-gate", f"{self.gate} gate"),
+            (self.gate_top_k > 0, f"top{self.gate_top_k}", f"top-{self.gate_top_k} gate"),
+            (self.gate_balance > 0, f"balance{self.gate_balance:g}", f"gate balance {self.gate_balance:g}"),
+            (self.tau_schedule != "linear", f"{self.tau_schedule}-tau", f"{self.tau_schedule} tau"),
+        ]
+        return [(name, text) for differs, name, text in options if differs]
 
     def family(self) -> str:
         """Run-name part: 'mlp', 'prism-k4', 'moe-k2', and a suffix for a block other than the default
-        ('prism-k4-log-residual-unit-mixture')."""
+        ('prism-k4-layernorm-gate-top2')."""
         if self.dynamics == "mlp":
             return "mlp"
-        return f"{self.dynamics}-k{self.num_experts}" + "".join(f"-{v}-{name}" for v, name in self.block_options())
+        return f"{self.dynamics}-k{self.num_experts}" + "".join(f"-{name}" for name, _ in self.block_options())
 
     def describe(self) -> str:
-        """Human-readable block: 'mlp' or 'prism K=4, h=64' with the residual and mixture when not the default."""
+        """Human-readable block: 'mlp' or 'prism K=4, h=64' with the block's options when not the default."""
         if self.dynamics == "mlp":
             return "mlp"
         text = f"{self.dynamics} K={self.num_experts}, h={self.widths()['expert']}"
-        return text + "".join(f", {v} {name}" for v, name in self.block_options())
+        return text + "".join(f", {text}" for _, text in self.block_options())
 
 
 def symlog(x):
@@ -188,10 +212,10 @@ class RunningScale(nn.Module):
 
 
 def agent_config(saved: dict) -> AgentConfig:
-    """The AgentConfig of a saved run (config.json's "agent"): a setting it lacks takes its LEGACY_DEFAULTS value if it
-    has one (the run predates it and trained that block), else the current default; unknown keys are dropped."""
+    """The AgentConfig of a saved run (config.json's "agent"); a setting it lacks (older than the run) takes its default,
+    unknown keys are dropped."""
     fields = {f.name for f in dataclasses.fields(AgentConfig)}
-    return AgentConfig(**{**LEGACY_DEFAULTS, **{k: v for k, v in saved.items() if k in fields}})
+    return AgentConfig(**{k: v for k, v in saved.items() if k in fields})
 
 
 class WorldModel(nn.Module):
@@ -227,27 +251,10 @@ class WorldModel(nn.Module):
             act=prism.SimNorm(cfg.simnorm_dim),
         )
         xa_dim = latent_dim + action_dim + task_dim
-        head = prism.make_head(
-            cfg.dynamics,
-            xa_dim,
-            latent_dim,
-            mlp_dim,
-            cfg.num_experts,
-            expert_dim,
-            cfg.gs_eps,
-            cfg.mixture,
-        )
+        block = dict(eps=cfg.gs_eps, mixture=cfg.mixture, gate=cfg.gate, top_k=cfg.gate_top_k)
+        head = prism.make_head(cfg.dynamics, xa_dim, latent_dim, mlp_dim, cfg.num_experts, expert_dim, **block)
         self.dynamics = prism.Dynamics(head, cfg.simnorm_dim, cfg.residual)
-        self.reward = prism.make_head(
-            cfg.dynamics,
-            xa_dim,
-            cfg.num_bins,
-            mlp_dim,
-            cfg.num_experts,
-            expert_dim,
-            cfg.gs_eps,
-            cfg.mixture,
-        )
+        self.reward = prism.make_head(cfg.dynamics, xa_dim, cfg.num_bins, mlp_dim, cfg.num_experts, expert_dim, **block)
         self.pi = prism.mlp(latent_dim + task_dim, [mlp_dim, mlp_dim], 2 * action_dim)
         self.qs = nn.ModuleList(  # the Q ensemble as stacked weights: num_q members in each layer
             [
@@ -262,6 +269,13 @@ class WorldModel(nn.Module):
         prism.zero_last_layer(self.reward)
         nn.init.zeros_(self.qs[-1].weight)
         self.target_qs = copy.deepcopy(self.qs).requires_grad_(False)
+
+    def train(self, mode: bool = True):
+        """Train or eval mode for every module but the target Qs, which stay in eval mode: their first-layer dropout
+        would make the TD target random (official TD-MPC2 keeps them in eval mode too)."""
+        super().train(mode)
+        self.target_qs.train(False)
+        return self
 
     def moe_blocks(self) -> list[prism.PrismBlock]:
         return [m for m in (self.dynamics.head, self.reward) if isinstance(m, prism.PrismBlock)]
@@ -391,6 +405,7 @@ class TDMPC2:
         self.discounts = ((lengths / 5 - 1) / (lengths / 5)).clamp(0.95, 0.995).to(self.device)  # (num_tasks,)
         self.num_updates = 0
         self.prev_mean = torch.zeros(cfg.horizon, action_dim, device=self.device)
+        self.balance_coef = torch.zeros((), device=self.device)  # --gate-balance x its warm-up ramp, set by set_tau
         self.set_tau()
 
     def compile(self) -> None:
@@ -418,16 +433,27 @@ class TDMPC2:
         LayerNorm, SimNorm, the gate's softmax, two-hot decoding and the losses stay float32 (see prism.LayerNorm)."""
         return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16")
 
-    def set_tau(self) -> float:
-        tau = prism.tau_schedule(
-            self.num_updates,
-            self.cfg.tau_start,
-            self.cfg.tau_end,
-            self.cfg.tau_decay_updates,
-        )
-        for block in self.model.moe_blocks():
-            block.tau.fill_(tau)
-        return tau
+    def set_tau(self) -> None:
+        """The schedules that follow num_updates: the linear gate temperature (the feedback one lives in the blocks' tau
+        buffers, moved by update() and restored with the model) and the --gate-balance coefficient's warm-up."""
+        cfg = self.cfg
+        if cfg.tau_schedule == "linear":
+            tau = prism.tau_schedule(self.num_updates, cfg.tau_start, cfg.tau_end, cfg.tau_decay_updates)
+            for block in self.model.moe_blocks():
+                block.tau.fill_(tau)
+        elif self.num_updates == 0:
+            for block in self.model.moe_blocks():
+                block.tau.fill_(prism.FEEDBACK_TAU_START)
+        ramp = min(self.num_updates / max(cfg.gate_balance_warmup, 1), 1.0)
+        self.balance_coef.fill_(cfg.gate_balance * ramp)
+
+    def tau_feedback(self, entropies: list[torch.Tensor]) -> None:
+        """The feedback schedule's step after an update, each gate from its own entropy; frozen for 5% of
+        --tau-decay-updates."""
+        if self.cfg.tau_schedule != "feedback" or self.num_updates < 0.05 * self.cfg.tau_decay_updates:
+            return
+        for block, entropy in zip(self.model.moe_blocks(), entropies):
+            block.tau.copy_(prism.tau_feedback(block.tau, entropy, block.num_experts, self.cfg.tau_feedback_step))
 
     # ---------------------------------------------------------------- planning
     @torch.no_grad()
@@ -515,7 +541,7 @@ class TDMPC2:
         The losses are world_model_loss() and policy_loss(), which compile() compiles; the optimiser steps and the
         finite checks stay eager."""
         cfg, m = self.cfg, self.model
-        tau = m.moe_blocks()[0].tau.clone() if m.moe_blocks() else torch.ones(())  # schedule(num_updates), set below
+        tau = m.moe_blocks()[0].tau.clone() if m.moe_blocks() else torch.ones(())  # the dynamics gate's, used below
         m.train()
         with self.autocast():  # the forward pass only; backward runs each op in its forward's dtype
             loss, out, zs = self.world_model_loss(obs, action, reward, task)
@@ -533,6 +559,8 @@ class TDMPC2:
                 p_target.lerp_(p, cfg.polyak)
         m.eval()
         self.num_updates += 1
+        if "gate_entropy" in out:
+            self.tau_feedback([out["gate_entropy"], out["reward_gate_entropy"]])
         self.set_tau()  # planning between updates, and a resumed run, see the same temperature
         return out | {"pi_loss": pi_loss, "pi_entropy": pi_entropy, "grad_norm": grad_norm.detach(),
                       "q_scale": self.scale.value.clone(), "tau": tau}  # fmt: skip
@@ -564,10 +592,15 @@ class TDMPC2:
         out = {"consistency_loss": consistency.detach(), "reward_loss": reward_loss.detach(), "value_loss": value_loss.detach()}
         out.update(latent_health(zs[0].detach(), next_z, consistency.detach(), rho))
         if infos[0]:
+            if cfg.gate_balance > 0:  # maximise each gate's routing information (dynamics: per step, averaged over H)
+                routing = torch.stack([i["routing_objective"] for i in infos]).mean() + reward_info["routing_objective"]
+                loss = loss - self.balance_coef * routing
             out["gate_entropy"] = torch.stack([i["entropy"] for i in infos]).mean()
+            out["gate_routing"] = torch.stack([i["routing"] for i in infos]).mean()
             out["ortho_error"] = torch.stack([i["ortho_error"] for i in infos]).mean()
             out["expert_load_max"] = torch.stack([i["load"] for i in infos]).mean(0).max()
             out["reward_gate_entropy"] = reward_info["entropy"]
+            out["reward_gate_routing"] = reward_info["routing"]
             out["reward_expert_load_max"] = reward_info["load"].max()
             if task is not None:  # per-task sums over the batch (index_add: no host sync); the caller divides
                 w = torch.stack([i["w"] for i in infos])  # (H, B, K)

@@ -218,7 +218,7 @@ def test_batched_experts_match_a_loop():
     for k in range(1, K):  # plain Eq. 5, one vector at a time
         r = u[:, k] - ((v * u[:, k : k + 1]).sum(-1, keepdim=True) * v).sum(1)
         v = torch.cat([v, (r / (r.norm(dim=-1, keepdim=True) + 1e-6)).unsqueeze(1)], 1)
-    w = torch.softmax(block.gate(x) / 0.7, -1)
+    w = torch.softmax((x @ block.gate.weight.T + block.gate.bias) / 0.7, -1)  # the linear gate on the raw x
     m = (w.unsqueeze(-1) * v).sum(1)  # (N, h), the mixture; the head reads its LayerNorm (affine included)
     ln = block.mixture_norm
     m_normed = (m - m.mean(-1, keepdim=True)) / (m.var(-1, unbiased=False, keepdim=True) + ln.eps).sqrt()
@@ -273,7 +273,7 @@ def test_dynamics_residual_is_identity_for_a_zero_update():
     dyn = prism.Dynamics(head, simplex_dim=8, residual="log")
     z = prism.SimNorm(8)(torch.randn(5, 16) * 3)
     torch.testing.assert_close(dyn(z, torch.randn(5, 18)), z, rtol=1e-5, atol=1e-6)
-    mlp_dyn = prism.Dynamics(prism.make_head("mlp", 18, 16, 32, 4, 8, 1e-6))
+    mlp_dyn = prism.Dynamics(prism.make_head("mlp", 18, 16, 32, 4, 8))
     out = mlp_dyn(z, torch.randn(5, 18))
     torch.testing.assert_close(out.view(5, 2, 8).sum(-1), torch.ones(5, 2))
 
@@ -304,7 +304,130 @@ def test_tau_schedule():
     assert prism.tau_schedule(10**6, 1.0, 0.5, 100) == 0.5
 
 
+def test_layernorm_gate_matches_its_formula():
+    torch.manual_seed(0)
+    gate = prism.Gate(10, 4, "layernorm")
+    c, tau = torch.randn(7, 10) * 3 + 5, torch.tensor(0.7)
+    normed = (c - c.mean(-1, keepdim=True)) / torch.sqrt(c.var(-1, unbiased=False, keepdim=True) + 1e-5)
+    logits = normed @ gate.weight.T + gate.bias
+    torch.testing.assert_close(gate(c, tau), torch.softmax(logits / 0.7, -1))
+    assert abs(float(gate.weight.detach().std()) - 10**-0.5) < 0.1  # init scaled to the input width, not 0.02
+    assert abs(float(prism.Gate(10, 4, "linear").weight.detach().std()) - 0.02) < 0.01
+    with pytest.raises(ValueError, match="unknown gate"):
+        prism.Gate(10, 4, "mlp")
+
+
+def test_top_k_gate_keeps_the_k_largest_weights_renormalised():
+    torch.manual_seed(0)
+    dense, sparse = prism.Gate(6, 5), prism.Gate(6, 5, top_k=2)
+    sparse.load_state_dict(dense.state_dict())
+    c = torch.randn(9, 6) * 50  # logits far apart enough to have no ties
+    w_dense = dense(c, torch.tensor(1.0)).detach().numpy()
+    expected = np.zeros_like(w_dense)
+    for i, row in enumerate(w_dense):  # an independent per-sample reference
+        keep = np.argsort(row)[-2:]
+        expected[i, keep] = row[keep] / row[keep].sum()
+    np.testing.assert_allclose(sparse(c, torch.tensor(1.0)).detach().numpy(), expected, rtol=1e-5, atol=1e-7)
+    with pytest.raises(ValueError, match="top_k=6"):
+        prism.Gate(6, 5, top_k=6)
+
+
+def test_routing_information_against_a_hand_count():
+    K = 4
+    sharp_constant = torch.eye(K)[[1] * 8]  # one expert for every sample: sharp, not state-dependent
+    assert float(prism.routing_information(sharp_constant)) == pytest.approx(0.0, abs=1e-6)
+    balanced_one_hot = torch.eye(K)[[0, 1, 2, 3] * 2]
+    assert float(prism.routing_information(balanced_one_hot)) == pytest.approx(math.log(K), abs=1e-6)
+    w = torch.tensor([[0.7, 0.1, 0.1, 0.1], [0.1, 0.1, 0.1, 0.7]])
+    h = lambda p: -sum(x * math.log(x) for x in p)  # noqa: E731
+    expected = h([0.4, 0.1, 0.1, 0.4]) - h([0.7, 0.1, 0.1, 0.1])
+    assert float(prism.routing_information(w)) == pytest.approx(expected, rel=1e-5)
+
+
+def test_routing_objective_trains_the_gate_alone():
+    torch.manual_seed(0)
+    block = prism.PrismBlock(6, 3, num_experts=4, expert_dim=8, gate="layernorm")
+    x = torch.randn(10, 6, requires_grad=True)
+    _, info = block(x, diagnostics=True)
+    info["routing_objective"].backward()
+    grads = {n: p.grad for n, p in block.named_parameters()}
+    assert grads["gate.weight"].abs().sum() > 0
+    assert all(g is None for n, g in grads.items() if not n.startswith("gate."))
+    assert x.grad is None  # the latent cannot be reshaped to make routing easy
+
+
+def test_tau_feedback_against_its_formula():
+    tau, K = torch.tensor(1.8), 4
+    target = 0.75 * math.log(K)
+    for h in (0.0, 0.5, target, 1.386):
+        expected = min(max(1.8 + 0.01 * math.tanh(target - h), 0.5), 2.0)
+        assert float(prism.tau_feedback(tau, torch.tensor(h), K, 0.01)) == pytest.approx(expected, rel=1e-6)
+    assert float(prism.tau_feedback(torch.tensor(0.5), torch.tensor(1.386), K, 1.0)) == 0.5  # the floor
+
+
+def test_feedback_tau_moves_after_its_freeze_and_survives_a_checkpoint():
+    torch.manual_seed(0)
+    agent, buffer = tiny_agent(tau_schedule="feedback", tau_decay_updates=40), filled_buffer()
+    blocks = agent.model.moe_blocks()
+    start = float(torch.tensor(1.8))  # in float32
+    assert [float(b.tau) for b in blocks] == [start, start]
+    agent.update(*buffer.sample(8, "cpu")[:3])  # update 1 < 5% of 40 = 2: frozen
+    assert [float(b.tau) for b in blocks] == [start, start]
+    agent.update(*buffer.sample(8, "cpu")[:3])
+    before = [b.tau.clone() for b in blocks]
+    out = agent.update(*buffer.sample(8, "cpu")[:3])
+    for block, old, entropy in zip(blocks, before, (out["gate_entropy"], out["reward_gate_entropy"])):
+        expected = old + 0.01 * math.tanh(0.75 * math.log(4) - float(entropy))
+        assert float(block.tau) == pytest.approx(float(expected), rel=1e-6)
+    other = tiny_agent(tau_schedule="feedback", tau_decay_updates=40)
+    other.load_state_dict(agent.state_dict())
+    assert [float(b.tau) for b in other.model.moe_blocks()] == [float(b.tau) for b in blocks]
+
+
+def test_gate_balance_adds_minus_the_routing_information_after_its_warm_up():
+    torch.manual_seed(0)
+    buffer = filled_buffer()
+    batch = buffer.sample(8, "cpu")[:3]
+    plain, balanced = tiny_agent(), tiny_agent(gate_balance=0.5, gate_balance_warmup=4)
+    balanced.model.load_state_dict(plain.model.state_dict())
+    balanced.num_updates = 2
+    balanced.set_tau()
+    assert float(balanced.balance_coef) == 0.25  # halfway through the ramp
+    torch.manual_seed(1)
+    loss0, out0, _ = plain.world_model_loss(*batch)
+    torch.manual_seed(1)
+    loss1, out1, _ = balanced.world_model_loss(*batch)
+    expected = 0.25 * (float(out0["gate_routing"]) + float(out0["reward_gate_routing"]))
+    assert float((loss0 - loss1).detach()) == pytest.approx(expected, rel=1e-4, abs=1e-7)
+
+
+def test_block_options_name_the_run():
+    cfg = tdmpc.AgentConfig(gate="layernorm", gate_top_k=2, gate_balance=0.01, tau_schedule="feedback")
+    assert cfg.family() == "prism-k4-layernorm-gate-top2-balance0.01-feedback-tau"
+    assert tdmpc.AgentConfig().family() == "prism-k4"
+    assert "layernorm gate, top-2 gate" in cfg.describe()
+
+
 # -------------------------------------------------------------------- tdmpc.py
+def test_target_qs_stay_deterministic_in_train_mode():
+    torch.manual_seed(0)
+    agent = tiny_agent()
+    with torch.no_grad():  # zero-initialised last layers would hide dropout: give the target Qs real weights
+        for p in agent.model.target_qs.parameters():
+            p.add_(torch.randn_like(p) * 0.5)
+    z = prism.SimNorm(8)(torch.randn(3, 6, 16))
+    reward = torch.rand(3, 6, 1)
+    targets = []
+    for train_mode in (True, False):
+        agent.model.train(train_mode)
+        torch.manual_seed(1)  # the same policy sample and the same 2 members
+        targets.append(agent.td_target(z, reward, None))
+    assert agent.model.qs[0].training is False and agent.model.target_qs[0].training is False
+    agent.model.train()
+    assert agent.model.qs[0].training and not agent.model.target_qs[0].training
+    torch.testing.assert_close(targets[0], targets[1], rtol=0, atol=0)  # no dropout mask drawn in train mode
+
+
 def test_two_hot_round_trip():
     x = torch.cat([torch.linspace(-2000, 2000, 1001), torch.tensor([0.0, 1e-3, -7.5])]).unsqueeze(-1)
     target = tdmpc.two_hot(x, -10, 10, 101)
@@ -797,20 +920,6 @@ def test_resume_continues_the_run(tiny_run, tmp_path):
     assert steps == ["0", "400", "800", "1200", "1600"]
 
 
-@pytest.mark.slow
-def test_resume_of_a_run_from_an_older_version(tiny_run, tmp_path):
-    """Settings added since a run was saved take their defaults on resume (--episode-length), or the value the run trained
-    with where the default changed since (--residual log and --mixture unit: tdmpc.LEGACY_DEFAULTS)."""
-    config = json.loads((tiny_run / "config.json").read_text())
-    del config["agent"]["residual"], config["agent"]["mixture"], config["episode_length"]
-    (tmp_path / "config.json").write_text(json.dumps(config))
-    (tmp_path / "checkpoint.pt").write_bytes(b"")  # resolve_resume only checks that it is there
-    args = train.resolve_resume(train.Args(resume=str(tmp_path)))
-    assert args.agent.residual == "log" and args.agent.mixture == "unit" and args.episode_length == 500
-    assert tdmpc.agent_config(config["agent"]) == args.agent  # what eval.py builds for the same run
-    assert args.agent.mlp_dim == config["agent"]["mlp_dim"] and args.steps == config["steps"]
-
-
 def test_small_preset():
     args = train.apply_preset(train.Args(preset="small", agent=tdmpc.AgentConfig(num_samples=128)))
     assert args.agent.mlp_dim == 128 and args.agent.latent_dim == 64 and args.agent.batch_size == 64
@@ -818,21 +927,6 @@ def test_small_preset():
     assert (args.steps, args.eval_episodes) == (100_000, 3)  # the run's length and evaluation of the committed results
     assert train.apply_preset(train.Args(preset="small", steps=20_000)).steps == 20_000
     assert train.apply_preset(train.Args()) == train.Args()
-
-
-def test_csv_log_upgrades_an_older_header(tmp_path):
-    """A run directory from an older version (fewer train.csv columns) is rewritten under the current header on resume,
-    so every row parses with the header and no value moves to another column."""
-    path = tmp_path / "train.csv"
-    path.write_text("step,sps,loss\n1000,2.5,0.3\n")
-    log = train.CSVLog(path, ["step", "sps", "rss_mb", "loss"])
-    log.write({"step": 2000, "sps": 3.0, "rss_mb": 700.0, "loss": 0.2})
-    assert read_csv(path) == [
-        {"step": "1000", "sps": "2.5", "rss_mb": "", "loss": "0.3"},
-        {"step": "2000", "sps": "3.0", "rss_mb": "700.0", "loss": "0.2"},
-    ]
-    train.CSVLog(path, ["step", "sps", "rss_mb", "loss"]).write({"step": 3000})  # same header: appended, not rewritten
-    assert [r["step"] for r in read_csv(path)] == ["1000", "2000", "3000"]
 
 
 @pytest.mark.slow
@@ -1121,14 +1215,6 @@ def test_nan_batches_can_be_skipped(tmp_path, tiny_run):
     assert int(last["skipped_updates"]) > 0 and np.isfinite(float(last["consistency_loss"]))
 
 
-@pytest.mark.slow
-def test_memory_command(tmp_path):
-    out = tmp_path / "memory.json"
-    run("eval.py", "memory", "--updates", 200, "--every", 50, "--capacity", 5000, "--out", out)
-    result = json.loads(out.read_text())
-    assert result["buffer_nbytes"] == result["buffer_bytes_predicted"] and len(result["rss_mb"]) == 4
-
-
 # -------------------------------------------------------------------- sweeps (train.py sweep)
 SWEEP = [sys.executable, str(ROOT / "train.py"), "sweep"]
 # 4 episodes of random actions (--seed-steps beyond --steps: no updates, the cheapest run that checkpoints part-way),
@@ -1149,7 +1235,10 @@ def test_sweep_dry_run_grid(tmp_path, capsys):
     args = ["--num-experts", "2", "4", "--horizon", "3", "5", "--dynamics", "prism", "mlp", "--seed", "1", "2",
             "--task", "cartpole-swingup", "--sweep-dir", str(tmp_path), "--workers", "2", "--dry-run",
             "--", "--steps", "20000", "--model-size", "1"]  # fmt: skip
-    assert train.sweep_main(tyro.cli(train.Sweep, args=args)) == 0
+    sys.path.insert(0, str(ROOT / "bench"))
+    import sweep
+
+    assert sweep.sweep_main(tyro.cli(sweep.Sweep, args=args)) == 0
     lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("python train.py")]
     assert len(lines) == 12
     names = sorted(ln.split("--run-dir ")[1].split()[0].rsplit("/", 1)[1] for ln in lines)
@@ -1159,114 +1248,6 @@ def test_sweep_dry_run_grid(tmp_path, capsys):
     threads = max(1, len(os.sched_getaffinity(0)) // 2)
     assert all(f"--threads {threads}" in ln for ln in lines)
     assert not any("--num-experts" in ln for ln in lines if "--dynamics mlp" in ln)
-
-
-@pytest.mark.parametrize(
-    "args, message",
-    [
-        (["--task", "cartpole-swing"], "unknown task"),
-        (["--num-experts", "2", "0"], "--num-experts 0"),
-        (["--seed"], "--seed needs at least one value"),
-        (["--", "--horizon", "5"], "--horizon after --"),
-        (["--workers", "0"], "--workers"),
-    ],
-)
-def test_sweep_usage_errors(args, message):
-    with pytest.raises(train.UsageError, match=message):
-        train.sweep_main(tyro.cli(train.Sweep, args=[*args, "--dry-run"]))
-
-
-@pytest.mark.slow
-def test_sweep_usage_error_is_one_line():
-    proc = sweep("--num-experts", "0", "--dry-run", check=False)
-    assert proc.returncode == 2 and proc.stderr.strip().count("\n") == 0 and proc.stderr.startswith("error: --num-experts 0")
-    for args, message in ((["--dynamics", "prism", "transformer"], "invalid choice 'transformer' for argument '--dynamics'"),
-                          (["--", "--stepz", "5"], "Unrecognized options: --stepz, 5; perhaps you meant --steps")):  # fmt: skip
-        proc = sweep("--dry-run", *args, check=False)
-        assert proc.returncode == 2 and proc.stderr.strip().count("\n") == 0 and message in proc.stderr, proc.stderr
-
-
-@pytest.mark.slow
-def test_sweep_pool_kill_resume_skip(tmp_path):
-    """Local pool, 2 cells: the first is SIGKILLed after its first checkpoint; it is reported with its log and the other
-    cell still runs. A rerun resumes the killed cell (--resume, its log says so), skips the finished one, and
-    aggregates both into sweep.csv (mean, IQM, CI) and the figures."""
-    grid = ["--task", "cartpole-swingup", "--dynamics", "prism", "mlp", "--num-experts", "2", "--sweep-dir", tmp_path,
-            "--workers", "1"]  # fmt: skip
-    args = [*grid, "--", *CELL]
-    prism, mlp = tmp_path / "cartpole-swingup__prism-k2__h3__s1", tmp_path / "cartpole-swingup__mlp__h3__s1"
-    proc = subprocess.Popen([*SWEEP, *map(str, args)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV,
-                            cwd=ROOT)  # fmt: skip
-    try:
-        deadline = time.time() + 300
-        while not (prism / "checkpoint.pt").exists() and time.time() < deadline and proc.poll() is None:
-            time.sleep(0.05)
-        log = (prism / "sweep.log").read_text()
-        pid = int(log.split("# sweep: pid ")[1].split()[0])  # the cell's train.py process
-        os.kill(pid, signal.SIGKILL)
-        out, _ = proc.communicate(timeout=300)
-    finally:
-        proc.kill()
-    assert "(final)" not in log and proc.returncode == 1, out
-    assert f"FAILED {prism.name}: killed by signal 9; log {prism / 'sweep.log'}" in out
-    assert f"finished {mlp.name}" in out and "1 of 2 cells failed" in out
-    assert int(read_csv(prism / "eval.csv")[-1]["step"]) < 800 and read_csv(mlp / "eval.csv")[-1]["step"] == "800"
-
-    out = sweep(*args).stdout
-    assert "2 cells" in out and "0 to start, 1 to resume, 1 finished" in out
-    log = (prism / "sweep.log").read_text()
-    assert "resume " in log and "--resume" in log and "resumed at env step 400" in log and "(final)" in log
-    assert (mlp / "sweep.log").read_text().count("# sweep 20") == 1  # skipped: never started again
-    steps = [int(r["step"]) for r in read_csv(prism / "eval.csv")]
-    assert steps == [0, 400, 800]  # the killed attempt's rows after its checkpoint were dropped, none repeated
-    rows = read_csv(tmp_path / "sweep.csv")
-    assert [r["dynamics"] for r in rows] == ["mlp", "prism"]
-    assert {"mean", "mean_lo", "mean_hi", "iqm", "iqm_lo", "iqm_hi", "runs"} <= set(rows[0])
-    assert all(float(r["iqm_lo"]) <= float(r["iqm"]) <= float(r["iqm_hi"]) for r in rows)
-    for name in ("return_vs_k.png", "return_vs_horizon.png", "curves.png", "cells.csv"):
-        assert (tmp_path / name).stat().st_size > 0
-    assert "0 to start, 0 to resume, 2 finished" in sweep(*grid, "--aggregate-only", "--", *CELL).stdout
-    # a clone keeps model.pt, not checkpoint.pt: the cell is still finished; eval.py sweep aggregates the same numbers
-    (mlp / "checkpoint.pt").unlink()
-    assert "0 to start, 0 to resume, 2 finished" in sweep(*grid, "--dry-run", "--", *CELL).stdout
-    (tmp_path / "sweep.csv").unlink()
-    run("eval.py", "sweep", "--sweep-dir", tmp_path)
-    assert read_csv(tmp_path / "sweep.csv") == rows
-
-
-@pytest.mark.slow
-def test_sweep_submitit_local_executor_and_failing_cell(tmp_path):
-    """The --slurm path through submitit's LocalExecutor (one job array running run_cell): a cell with an unreadable
-    checkpoint fails (train.py exits 2) and is reported; the other cell finishes and is aggregated."""
-    bad = tmp_path / "cartpole-swingup__prism-k3__h3__s1"
-    bad.mkdir(parents=True)
-    (bad / "checkpoint.pt").write_bytes(b"not a checkpoint")
-    args = ["--task", "cartpole-swingup", "--num-experts", "2", "3", "--sweep-dir", tmp_path, "--slurm",
-            "--executor", "local", "--cpus-per-task", "1", "--gpus-per-task", "0", "--time", "10",
-            "--", *CELL[:2], "--seed-steps", "1600", *TINY]  # fmt: skip
-    proc = sweep(*args, check=False)
-    assert proc.returncode == 1, proc.stdout + proc.stderr
-    assert "submitted 2 jobs (local" in proc.stdout
-    assert f"FAILED {bad.name}: exit code 2; log {bad / 'sweep.log'}" in proc.stdout
-    assert "error: --resume" in (bad / "sweep.log").read_text()  # a damaged run directory
-    good = tmp_path / "cartpole-swingup__prism-k2__h3__s1"
-    assert f"finished {good.name}" in proc.stdout and "--threads 1" in (good / "sweep.log").read_text()
-    assert read_csv(good / "eval.csv")[-1]["step"] == "800"
-    rows = read_csv(tmp_path / "sweep.csv")
-    assert len(rows) == 1 and rows[0]["num_experts"] == "2" and rows[0]["runs"] == "1"
-
-
-def test_iqm_and_stratified_bootstrap():
-    import numpy as np
-    from scipy.stats import trim_mean
-
-    x = np.array([5.0, 1.0, 9.0, 3.0, 7.0, 100.0, -50.0, 4.0])
-    assert np.isclose(ev.iqm(x), trim_mean(x, 0.25))
-    stats = ev.stratified_bootstrap({"a": np.array([1.0, 2.0, 3.0]), "b": np.array([10.0, 10.0])})
-    assert np.isclose(stats["mean"], 26 / 5)
-    assert stats["mean_lo"] <= stats["mean"] <= stats["mean_hi"]
-    # stratified: every resample keeps 3 seeds of a and 2 of b, so the mean stays within [(3*1+20)/5, (3*3+20)/5]
-    assert 23 / 5 <= stats["mean_lo"] and stats["mean_hi"] <= 29 / 5
 
 
 # -------------------------------------------------------------------- eval.py analyses
@@ -1369,7 +1350,7 @@ def test_fidelity_on_shared_episodes(checkpoints, tmp_path, monkeypatch):
     """--shared-episodes: only the prism agent collects, and the mlp is scored on its episode as open_loop_fidelity
     scores it directly. (Untrained agents with zero-initialised reward and Q plan the same actions, so the episodes
     alone cannot tell the agents apart: the collecting calls are counted.)"""
-    paths, collectors, evaluate = [checkpoints["prism"], checkpoints["mlp"]], [], ev.evaluate
+    paths, collectors, evaluate = [checkpoints["prism"], checkpoints["mlp"]], [], train.evaluate
     monkeypatch.setattr(
         ev, "evaluate", lambda agent, *a, **k: collectors.append(agent.cfg.dynamics) or evaluate(agent, *a, **k)
     )
@@ -1440,7 +1421,7 @@ def test_transfer(checkpoints, tmp_path):
     for shift, physics in (("source", {}), ("friction x0.5", {"friction_scale": 0.5})):
         torch.manual_seed(0)
         env = envs.make_env("walker-walk", config["seed"] + 20_000, episode_length=config["episode_length"], **physics)
-        returns[shift] = np.array(ev.evaluate(agent, env, 2))
+        returns[shift] = np.array(train.evaluate(agent, env, 2))
         friction = env.physics.model.geom_friction[:, 0]
         assert np.allclose(friction, envs.make_env("walker-walk", 0).physics.model.geom_friction[:, 0] * (0.5 if physics else 1))
     source = returns["source"].mean()
@@ -1453,119 +1434,54 @@ def test_transfer(checkpoints, tmp_path):
 
 
 def test_gflop_against_hand_count():
-    """eval.gflop counts 2 FLOPs per multiply-add of every matmul, forward and backward, and nothing elementwise: a
+    """bench/speed.py's gflop counts 2 FLOPs per multiply-add of every matmul, forward and backward, and nothing elementwise: a
     PRISM block (experts, gate, head; Eq. 5's loop has no matmul) and TD-MPC2's mlp dynamics, counted by hand."""
     n, d, k, h, out = 7, 10, 3, 8, 5
     block = prism.PrismBlock(d, out, num_experts=k, expert_dim=h)
     x = torch.randn(n, d, requires_grad=True)
     forward = 2 * n * (k * d * h + k * h * h + d * k + h * out)
-    assert ev.gflop(lambda: block(x)) * 1e9 == forward
-    assert ev.gflop(lambda: block(x).sum().backward()) * 1e9 == 3 * forward  # grad of input and weight per matmul
+    sys.path.insert(0, str(ROOT / "bench"))
+    from speed import gflop
+
+    assert gflop(lambda: block(x)) * 1e9 == forward
+    assert gflop(lambda: block(x).sum().backward()) * 1e9 == 3 * forward  # grad of input and weight per matmul
     model = tdmpc.WorldModel(tdmpc.AgentConfig("mlp", model_size=1, mlp_dim=24, latent_dim=16), 9, 2)
     z, a = torch.randn(n, 16), torch.randn(n, 2)
-    assert ev.gflop(lambda: model.next(z, a)) * 1e9 == 2 * n * (18 * 24 + 24 * 24 + 24 * 16)
+    assert gflop(lambda: model.next(z, a)) * 1e9 == 2 * n * (18 * 24 + 24 * 24 + 24 * 16)
 
 
 @pytest.mark.slow
 def test_speed_table_ii(tmp_path):
-    import envs
-    import tdmpc
-
     out = tmp_path / "speed.csv"
-    run(
-        "eval.py",
-        "speed",
-        "--sizes",
-        1,
-        "--dynamics",
-        "mlp",
-        "--match-k",
-        4,
-        "--mlp-dim",
-        32,
-        "--num-samples",
-        16,
-        "--iterations",
-        1,
-        "--repeats",
-        2,
-        "--threads",
-        1,
-        "--out",
-        out,
-    )
+    run("eval.py", "speed", "--sizes", 1, "--dynamics", "mlp", "prism", "--num-experts", 2, "--num-samples", 16,
+        "--iterations", 1, "--repeats", 2, "--threads", 1, "--out", out)  # fmt: skip
     rows = {r["model"]: r for r in read_csv(out)}
-    assert list(rows) == ["mlp", "mlp matched to prism K=4"]
+    assert list(rows) == ["mlp", "prism K=2"]
     env = envs.make_env("walker-run", 0)
-    for r in rows.values():  # the parameters counted here, on a model built from the row's own widths
-        model = tdmpc.WorldModel(tdmpc.AgentConfig("mlp", model_size=1, mlp_dim=int(r["mlp_dim"])), env.obs_dim, env.action_dim)
+    for name, r in rows.items():  # the parameters counted here, on a model built from the row's own settings
+        cfg = tdmpc.AgentConfig(name.split()[0], num_experts=2, model_size=1)
+        model = tdmpc.WorldModel(cfg, env.obs_dim, env.action_dim)
         assert int(r["params"]) == sum(p.numel() for p in model.parameters()) - sum(p.numel() for p in model.target_qs.parameters())
-        assert float(r["plan_ms"]) > 0 and float(r["wm_steps_per_s"]) > 0
-        assert r["machine"] == ev.machine("cpu") and "cores" in r["machine"]  # the hardware each row was timed on
-        gflop = float(r["plan_gflop"]) + float(r["update_gflop"])
-        assert float(r["gflop_per_s"]) == pytest.approx(gflop / (float(r["plan_s"]) + float(r["update_s"])), rel=1e-4)
-    prism4 = tdmpc.WorldModel(tdmpc.AgentConfig(model_size=1, mlp_dim=32, num_experts=4), env.obs_dim, env.action_dim)
-    target = sum(p.numel() for net in (prism4.dynamics, prism4.reward) for p in net.parameters())
-    matched = rows["mlp matched to prism K=4"]
-    assert int(matched["mlp_dim"]) > 32 and abs(int(matched["dyn_reward_params"]) - target) / target < 0.05
-    assert float(matched["plan_gflop"]) > float(rows["mlp"]["plan_gflop"]) > 0  # a wider mlp: more FLOPs per plan
-    step = {name: float(r["plan_s"]) + float(r["update_s"]) for name, r in rows.items()}
-    assert float(rows["mlp"]["vs_mlp"]) == 1
-    assert float(matched["vs_mlp"]) == pytest.approx(step["mlp matched to prism K=4"] / step["mlp"], rel=1e-4)
+        assert float(r["plans_per_s"]) == pytest.approx(1 / float(r["plan_s"]), rel=1e-4) and float(r["wm_steps_per_s"]) > 0
+    mlp, moe = rows["mlp"], rows["prism K=2"]
+    assert float(moe["rel_speed"]) == pytest.approx(float(mlp["plan_s"]) / float(moe["plan_s"]), rel=1e-3)
+    step = {k: float(r["plan_s"]) + float(r["update_s"]) for k, r in rows.items()}
+    assert float(moe["vs_mlp"]) == pytest.approx(step["prism K=2"] / step["mlp"], rel=1e-3)
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("form, expected", [("auto", "loop"), ("fused", "fused")])
-def test_speed_gram_schmidt_form(tmp_path, form, expected):
-    """--gram-schmidt forces PRISM's form (auto: Eq. 5's loop in eager, as in training), and the row records it."""
-    out = tmp_path / "speed.csv"
-    run("eval.py", "speed", "--sizes", 1, "--dynamics", "prism", "--num-experts", 2, "--match-k", 0, "--mlp-dim", 16,
-        "--num-samples", 16, "--iterations", 1, "--repeats", 1, "--threads", 1, "--gram-schmidt", form, "--out", out)  # fmt: skip
-    (row,) = read_csv(out)
-    assert (row["model"], row["gram_schmidt"], row["compile"]) == ("prism K=2", expected, "False")
+def test_bench_matched_mlp_has_prisms_parameter_count():
+    sys.path.insert(0, str(ROOT / "bench"))
+    import speed as bench_speed
 
+    cmd = bench_speed.BenchSpeed(mlp_dim=32)
+    width = bench_speed.matched_mlp_dim(cmd, 1, 24, 6)
+    def count(family, w):  # an independent count: dynamics + reward of a model built at that width
+        model = tdmpc.WorldModel(tdmpc.AgentConfig(family, model_size=1, mlp_dim=w), 24, 6)
+        return sum(p.numel() for net in (model.dynamics, model.reward) for p in net.parameters())
 
-@pytest.mark.slow
-def test_speed_beside_official(tmp_path):
-    """--official runs the shared harness after each size's variants and adds vs_official; here a stand-in harness
-    (the real one needs official's venv) prints fixed timings, so the ratios can be checked."""
-    official = tmp_path / "tdmpc2"
-    official.mkdir()
-    (official / "tdmpc2.py").write_text("")
-    harness = tmp_path / "harness.py"
-    harness.write_text(
-        "import json, os, sys\n"
-        "assert os.path.isfile(os.path.join(os.environ['OFFICIAL_TDMPC2'], 'tdmpc2.py'))\n"
-        "size, threads, repeats = map(int, sys.argv[1:])\n"
-        f"calls = open({str(tmp_path / 'calls')!r}, 'a+')\n"  # its n-th call (from 0) plans in [0.5, 2.5, 1.0][n % 3] s
-        "calls.write('.'); calls.seek(0); plan_s = [0.5, 2.5, 1.0][(len(calls.read()) - 1) % 3] * size\n"
-        "print(json.dumps(dict(impl='official', size=size, threads=threads, plan_s=plan_s, update_s=0.25, params=1)))\n"
-    )
-    out = tmp_path / "speed.csv"
-    args = ["eval.py", "speed", "--sizes", 1, "--dynamics", "mlp", "--match-k", 0, "--mlp-dim", 16, "--repeats", 1,
-            "--threads", 1, "--out", out, "--official", official, "--official-harness", os.path.relpath(harness, ROOT),
-            "--official-python", sys.executable]  # fmt: skip
-    run(*args)
-    rows = {r["model"]: r for r in read_csv(out)}
-    assert list(rows) == ["mlp", "official TD-MPC2"]
-    mlp, off = rows["mlp"], rows["official TD-MPC2"]
-    assert float(off["plan_s"]) == 0.5 and float(off["env_s"]) == pytest.approx(float(mlp["env_s"]), rel=1e-4)
-    assert float(off["agent_step_s"]) == pytest.approx(0.75 + float(off["env_s"]), rel=1e-4)
-    assert float(mlp["vs_official"]) == pytest.approx(float(mlp["agent_step_s"]) / float(off["agent_step_s"]), rel=1e-4)
-    assert float(off["vs_official"]) == 1
-    run(*args, "--sittings", 3)  # official plans in 2.5, 1.0, 0.5 s: medians of each number and of per-sitting ratios
-    rows = {r["model"]: r for r in read_csv(out)}
-    assert list(rows) == ["mlp", "official TD-MPC2"] and {r["sittings"] for r in rows.values()} == {"3"}
-    mlp, off = rows["mlp"], rows["official TD-MPC2"]
-    assert float(off["plan_s"]) == 1.0 and float(off["vs_official"]) == 1 and float(mlp["vs_mlp"]) == 1
-    middle = float(mlp["agent_step_s"]) / (1.25 + float(off["env_s"]))  # the mlp over official's middle sitting
-    assert 0.5 < float(mlp["vs_official"]) / middle < 2  # not over the 0.75 s (3x off) or 2.75 s (1/2.2) sitting
-    result = run(*args[:-6], "--official", tmp_path, check=False)  # the checkout's root, not its tdmpc2/
-    assert result.returncode == 2 and "has no tdmpc2.py" in result.stderr
-    result = run(*args[:-2], "--official-python", "/nonexistent/python", check=False)
-    assert result.returncode == 2 and "is not an executable" in result.stderr and result.stderr.strip().count("\n") == 0
-    result = run(*args, "--interleave", check=False)
-    assert result.returncode == 2 and "do not mix" in result.stderr and result.stderr.strip().count("\n") == 0
+    target = count("prism", 32)
+    assert width > 32 and count("mlp", width - 1) < target <= count("mlp", width + 1)
+    assert abs(count("mlp", width) - target) <= min(abs(count("mlp", width - 1) - target), abs(count("mlp", width + 1) - target))
 
 
 def test_bf16_warning_only_without_bf16_units(monkeypatch):
@@ -1579,29 +1495,6 @@ def test_bf16_warning_only_without_bf16_units(monkeypatch):
     assert tdmpc.bf16_warning("cpu", "fp32") is None and tdmpc.bf16_warning("cuda", "bf16") is None
     monkeypatch.setattr(tdmpc, "cpu_has_bf16_units", lambda: True)
     assert tdmpc.bf16_warning("cpu", "bf16") is None
-    assert ("no bf16 units" in ev.machine("cpu")) == (not tdmpc.cpu_has_bf16_units())
-
-
-@pytest.mark.slow
-def test_speed_interleaved(tmp_path):
-    """--interleave times a size's variants in one process, in turn: every round times each once, so vs_mlp (the median
-    of per-round ratios to the mlp) sits inside its quartiles and is exactly 1 for the mlp itself."""
-    out = tmp_path / "speed.csv"
-    run("eval.py", "speed", "--interleave", "--sizes", 1, "--dynamics", "mlp", "prism", "--num-experts", 2, "--match-k", 0,
-        "--mlp-dim", 16, "--num-samples", 16, "--iterations", 1, "--repeats", 3, "--threads", 1, "--out", out)  # fmt: skip
-    rows = {r["model"]: r for r in read_csv(out)}
-    assert list(rows) == ["mlp", "prism K=2"] and {r["rounds"] for r in rows.values()} == {"3"}
-    assert float(rows["mlp"]["vs_mlp"]) == 1 and rows["prism K=2"]["gram_schmidt"] == "loop"
-    prism_row = rows["prism K=2"]
-    assert float(prism_row["vs_mlp_q1"]) <= float(prism_row["vs_mlp"]) <= float(prism_row["vs_mlp_q3"])
-    for r in rows.values():
-        step = float(r["plan_s"]) + float(r["update_s"]) + float(r["env_s"])
-        assert float(r["agent_step_s"]) == pytest.approx(step, rel=1e-4) and float(r["plan_s"]) > 0
-        assert float(r["plan_gflop"]) > 0 and float(r["update_gflop"]) > 0 and float(r["gflop_per_s"]) > 0
-    result = run("eval.py", "speed", "--interleave", "--repeats", 1, "--out", out, check=False)
-    assert result.returncode == 2 and "at least 2" in result.stderr and result.stderr.strip().count("\n") == 0
-    result = run("eval.py", "speed", "--interleave", "--sittings", 2, "--out", out, check=False)
-    assert result.returncode == 2 and "drop one" in result.stderr and result.stderr.strip().count("\n") == 0
 
 
 def test_analysis_helpers():
@@ -1961,7 +1854,7 @@ def test_tsne_and_task_choice_on_a_multitask_checkpoint(mt_run, tmp_path):
     result = json.loads((tmp_path / "returns.json").read_text())
     agent, config, task_envs = ev.load_agent(checkpoint)
     torch.manual_seed(0)
-    assert result["task"] == "walker-stand" and result["returns"] == ev.evaluate(agent, task_envs[2], 1, task=2)
+    assert result["task"] == "walker-stand" and result["returns"] == train.evaluate(agent, task_envs[2], 1, task=2)
     ev.run_gating(
         ev.Gating(checkpoints=[checkpoint], task="walker-stand", push_at=20, window=10, permutations=5, out=tmp_path)
     )

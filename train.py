@@ -22,18 +22,17 @@ padded ones masked to 0). eval.csv gains a task column (one row per task per eva
 step,score,seed and each task's return, score being the mean normalised return (return / 1000, the paper's 0-1 scale).
 """
 
-import concurrent.futures
+import contextlib
 import csv
 import dataclasses
 import errno
 import fcntl
-import itertools
+import io
 import json
 import os
-import shlex
+import resource
 import signal
 import socket
-import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
@@ -48,7 +47,6 @@ from tqdm import tqdm
 import envs
 import prism
 import tdmpc
-from eval import SweepResults, evaluate, parse_cli, rss_mb, run_sweep_results
 from tdmpc import UsageError
 
 TRAIN_PY = Path(__file__).resolve()
@@ -184,6 +182,10 @@ def check_args(args: Args) -> None:
         raise UsageError(
             f"--num-experts {a.num_experts} must be between 1 and the expert width {expert_dim} (raise --expert-dim)"
         )
+    if a.dynamics != "mlp" and not 0 <= a.gate_top_k <= a.num_experts:
+        raise UsageError(f"--gate-top-k {a.gate_top_k} must be between 0 (dense) and --num-experts {a.num_experts}")
+    if a.gate_balance < 0 or a.gate_balance_warmup < 0:
+        raise UsageError(f"--gate-balance and --gate-balance-warmup must be >= 0 (got {a.gate_balance}, {a.gate_balance_warmup})")
     positive = {
         "steps": args.steps,
         "eval-freq": args.eval_freq,
@@ -249,7 +251,7 @@ def resolve_resume(args: Args) -> Args:
     default, given = dataclasses.asdict(Args()), dataclasses.asdict(args)
     flat = lambda d: {**{k: v for k, v in d.items() if k != "agent"}, **d["agent"]}  # noqa: E731
     default, given = flat(default), flat(given)
-    merged = {**default, **tdmpc.LEGACY_DEFAULTS, **flat(saved)}  # a setting newer than the saved run: see LEGACY_DEFAULTS
+    merged = {**default, **flat(saved)}
     if given["tasks"] is not None and merged.get("tasks") is None:
         raise UsageError(f"--resume {run_dir} holds a single-task run ({merged['task']}), not a multi-task one: drop --tasks")
     if given["task"] is not None and merged.get("tasks") is not None:
@@ -323,9 +325,11 @@ TRAIN_FIELDS = [
     "latent_rank",
     "identity_ratio",
     "gate_entropy",
+    "gate_routing",
     "ortho_error",
     "expert_load_max",
     "reward_gate_entropy",
+    "reward_gate_routing",
     "reward_expert_load_max",
 ]
 
@@ -527,6 +531,89 @@ class Logs:
             self.wandb.finish()
 
 
+def evaluate(
+    agent: tdmpc.TDMPC2,
+    env: envs.DMCEnv,
+    episodes: int,
+    task: int | None = None,
+    video_path: Path | None = None,
+    record: list | None = None,
+    push: tuple[int, int, np.ndarray] | None = None,
+    log=None,
+) -> list[float]:
+    """Returns of `episodes` episodes with the planner in eval mode (no exploration noise); optionally an MP4 of the first.
+
+    record: a list that receives one dict per episode: obs (L+1, O), action (L, A), reward (L,) and contacts (L, C) (the
+    contacts at obs_t). push: (first agent step, agent steps, world-frame force (3,) in N) on the root body, every episode.
+    log: called with a line as each episode ends (train.py prints them: an evaluation at size 5 on a CPU takes minutes)."""
+    returns, start = [], time.perf_counter()
+    for i in range(episodes):
+        obs, done, t, ret, frames = env.reset(), False, 0, 0.0, []
+        trajectory = {"obs": [obs], "action": [], "reward": [], "contacts": []}
+        while not done:
+            if video_path is not None and i == 0:
+                frames.append(env.render())
+            if push is not None and t in (push[0], push[0] + push[1]):
+                env.push(push[2] if t == push[0] else np.zeros(3))
+            if record is not None:
+                trajectory["contacts"].append(env.contacts())
+            action = agent.act(obs, t0=t == 0, eval_mode=True, task=task)
+            obs, reward, done, _ = env.step(action)
+            ret, t = ret + reward, t + 1
+            for key, value in zip(("obs", "action", "reward"), (obs, action, reward)):
+                trajectory[key].append(value)
+        returns.append(ret)
+        if log is not None:
+            log(f"  eval episode {i + 1}/{episodes}: return {ret:7.1f} ({time.perf_counter() - start:.0f} s)")
+        if record is not None:
+            record.append({k: np.array(v, dtype=bool if k == "contacts" else np.float32) for k, v in trajectory.items()})
+        if frames:
+            write_video(frames, Path(video_path))
+    return returns
+
+
+def write_video(frames: list[np.ndarray], path: Path, fps: int = 30) -> None:
+    import imageio  # needed only for videos
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    imageio.mimsave(path, frames, fps=fps, macro_block_size=1)
+
+
+def rss_mb() -> float:
+    """Resident memory of this process in MB (train.csv's rss_mb; flat over a run unless something leaks)."""
+    return int(Path("/proc/self/statm").read_text().split()[1]) * resource.getpagesize() / 2**20 if sys.platform == "linux" else 0.0
+
+
+def parse_cli(parse):
+    """Run a tyro parse, with tyro's boxed usage error (bad choice, bad value, unknown flag) cut to one line on stderr
+    and exit code 2, as every other error of ours. --help is untouched (it goes to stdout)."""
+    captured = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(captured):
+            return parse()
+    except SystemExit as e:
+        text = captured.getvalue()
+        lines = [line for line in text.splitlines() if line.strip()]
+        if e.code in (0, None) or not lines:
+            sys.stderr.write(text)
+            raise
+        blocks = [[]]  # the box's sections, split at its rules; its first line is the title (rich draws the box
+        for line in lines[1:]:  # with ─ and │ on a terminal, with - and spaces when stderr is captured)
+            inner = line.strip().strip("│|╭╮╰╯").strip()
+            if inner and set(inner) <= {"─", "-"}:
+                if blocks[-1]:
+                    blocks.append([])
+            elif inner:
+                blocks[-1].append(inner)
+        message = " ".join(blocks[0])
+        for block in blocks[1:]:
+            if block and block[0].startswith("Perhaps you meant"):
+                message += "; perhaps you meant " + ", ".join(b.split()[0] for b in block[1:] if b.startswith("-"))
+        hint = next((b[-1] for b in blocks if b and b[-1].startswith("For full helptext")), "")
+        print(f"error: {message}" + (f" ({hint[0].lower() + hint[1:]})" if hint else ""), file=sys.stderr)
+        raise SystemExit(2) from None
+
+
 def evaluate_tasks(run: Run, step: int, logs: Logs, final: bool = False) -> None:
     """--eval-episodes episodes of every task with the planner in eval mode (eval.evaluate), each printed as it ends."""
     env_step, means, returns = step * ACTION_REPEAT, [], []
@@ -673,221 +760,9 @@ def main(args: Args) -> None:
         logs.close()
 
 
-# --------------------------------------------------------------------------- sweeps: a grid of runs
-# set by the sweep for each cell, so not accepted among the train.py flags after --
-SWEEP_SET = ("--task", "--tasks", "--dynamics", "--num-experts", "--horizon", "--seed", "--run-dir", "--resume")
-
-
-@dataclass
-class Sweep:
-    """Train every cell of a grid (the product of the lists; mlp cells ignore K) and aggregate the finished ones.
-    Flags after -- go to every cell's train.py (e.g. -- --steps 100000 --model-size 1). Running the same command again
-    skips the cells that finished and resumes the ones that stopped part-way."""
-
-    task: list[str] = field(default_factory=lambda: ["walker-run"])
-    """DMC tasks"""
-    dynamics: list[prism.Family] = field(default_factory=lambda: ["prism"])
-    """world-model families: prism, moe, mlp"""
-    num_experts: list[int] = field(default_factory=lambda: [4])
-    """expert counts K (prism and moe cells)"""
-    horizon: list[int] = field(default_factory=lambda: [3])
-    """planning and training horizons H"""
-    seed: list[int] = field(default_factory=lambda: [1])
-    """random seeds"""
-    train_args: Annotated[list[str], tyro.conf.Positional, tyro.conf.arg(metavar="-- TRAIN.PY-FLAGS")] = field(
-        default_factory=list
-    )
-    """train.py flags for every cell, after -- (see python train.py --help)"""
-    sweep_dir: Path = Path("runs/sweep")
-    """folder of the cells' run directories ({task}__{dynamics}-k{K}__h{H}__s{seed}), sweep.csv and the figures"""
-    workers: int = 1
-    """cells run at once on this machine, each with (CPU cores // workers) torch threads"""
-    dry_run: bool = False
-    """print the command of every cell and exit"""
-    aggregate_only: bool = False
-    """run nothing: aggregate the finished cells into sweep.csv and the figures (the same as eval.py sweep)"""
-    fidelity: bool = False
-    """also run `eval.py fidelity` on the finished cells of the first seed (one figure per task and horizon)"""
-    slurm: bool = False
-    """submit the unfinished cells as one Slurm job array through submitit instead of running them here"""
-    executor: Literal["slurm", "local"] = "slurm"
-    """with --slurm: slurm, or local (submitit's LocalExecutor runs the same job array on this machine; for tests)"""
-    partition: str | None = None
-    """with --slurm: Slurm partition (default: the cluster's)"""
-    time: int = 1440
-    """with --slurm: time limit per cell in minutes (a cell cut off is resumed by the next sweep)"""
-    gpus_per_task: int = 1
-    """with --slurm: GPUs per cell"""
-    cpus_per_task: int = 4
-    """with --slurm: CPU cores per cell (also its torch threads)"""
-    mem_gb: int = 32
-    """with --slurm: memory per cell in GB (the replay buffer holds all --steps)"""
-    wait: bool = True
-    """with --slurm: wait for the jobs and aggregate (--no-wait: submit and exit; aggregate later with --aggregate-only)"""
-
-
-@dataclass(frozen=True)
-class Cell:
-    task: str
-    dynamics: str
-    num_experts: int | None  # None for mlp
-    horizon: int
-    seed: int
-    run_dir: Path  # absolute, so that a cell runs the same from any working directory (submitit jobs)
-    flags: tuple[str, ...]  # train.py flags, --threads included
-    steps: int
-    threads: int
-
-
-def sweep_cells(sweep: Sweep) -> list[Cell]:
-    """The grid, each cell checked as train.py checks a run: task x dynamics x K x horizon x seed, one cell without K per
-    mlp combination. A mistake the user made in any cell is a UsageError before anything runs."""
-    axes = {"task": sweep.task, "dynamics": sweep.dynamics, "num-experts": sweep.num_experts, "horizon": sweep.horizon}
-    for name, values in {**axes, "seed": sweep.seed}.items():
-        if not values:
-            raise UsageError(f"--{name} needs at least one value")
-    given = {flag.split("=")[0] for flag in sweep.train_args if flag.startswith("--")}
-    for flag in SWEEP_SET:
-        if flag in given:
-            hint = "use --sweep-dir" if flag == "--run-dir" else "give it before -- (it takes a list)"
-            raise UsageError(f"{flag} after -- is set by the sweep for each cell: {hint}")
-    if sweep.workers < 1:
-        raise UsageError(f"--workers must be at least 1 (got {sweep.workers})")
-    base = parse_cli(lambda: tyro.cli(Args, args=sweep.train_args, prog="train.py"))  # unknown flags fail as in train.py
-    threads = base.threads or (sweep.cpus_per_task if sweep.slurm else max(1, len(os.sched_getaffinity(0)) // sweep.workers))
-    cells = {}
-    grid = itertools.product(*(dict.fromkeys(v) for v in (sweep.task, sweep.dynamics, sweep.num_experts, sweep.horizon)))
-    for (task, dynamics, k, horizon), seed in itertools.product(grid, dict.fromkeys(sweep.seed)):
-        k = None if dynamics == "mlp" else k
-        agent = dataclasses.replace(
-            base.agent, dynamics=dynamics, horizon=horizon, num_experts=base.agent.num_experts if k is None else k
-        )
-        check_args(dataclasses.replace(base, task=task, seed=seed, agent=agent))
-        family = dynamics if k is None else f"{dynamics}-k{k}"
-        run_dir = sweep.sweep_dir.resolve() / f"{task}__{family}__h{horizon}__s{seed}"
-        grid_flags = ["--task", task, "--dynamics", dynamics, *(["--num-experts", str(k)] if k is not None else [])]
-        grid_flags += ["--horizon", str(horizon), "--seed", str(seed), "--run-dir", str(run_dir)]
-        thread_flags = [] if base.threads else ["--threads", str(threads)]
-        flags = (*grid_flags, *thread_flags, *sweep.train_args)
-        cells[run_dir] = Cell(task, dynamics, k, horizon, seed, run_dir, flags, base.steps, threads)
-    return list(cells.values())  # mlp cells repeated over K appear once
-
-
-def cell_status(cell: Cell) -> str:
-    """finished, resume (a checkpoint, the run not done) or start. A run's final evaluation (at >= --steps) is the last
-    row it writes, after its last checkpoint, so eval.csv tells; no need to load a checkpoint that holds the buffer.
-    A finished run whose checkpoint.pt was deleted (a clone keeps model.pt only) stays finished."""
-    rows = (cell.run_dir / "eval.csv").read_text().splitlines()[1:] if (cell.run_dir / "eval.csv").is_file() else []
-    ended = bool(rows) and int(rows[-1].split(",")[0]) >= cell.steps
-    if ended and any((cell.run_dir / name).is_file() for name in ("checkpoint.pt", "model.pt")):
-        return "finished"
-    return "resume" if (cell.run_dir / "checkpoint.pt").is_file() else "start"
-
-
-def cell_flags(cell: Cell, status: str) -> list[str]:
-    return [*cell.flags, *(["--resume", str(cell.run_dir)] if status == "resume" else [])]
-
-
-def run_cell(cell: Cell) -> int:
-    """Start, resume or skip one cell: a train.py subprocess that logs to {run_dir}/sweep.log; returns its exit code.
-    The local pool and every submitit job run this same function; it decides start or resume when it runs."""
-    status = cell_status(cell)
-    if status == "finished":
-        return 0
-    cell.run_dir.mkdir(parents=True, exist_ok=True)
-    if status == "start":  # logs of an attempt that died before its first checkpoint would be appended to
-        for name in ("config.json", "eval.csv", "train.csv"):
-            (cell.run_dir / name).unlink(missing_ok=True)
-    command = [sys.executable, str(TRAIN_PY), *cell_flags(cell, status)]
-    # one OpenMP pool of `threads` per cell; PASSIVE: threads sleep at barriers instead of spinning on shared cores
-    env = {**os.environ, "OMP_NUM_THREADS": str(cell.threads), "OMP_WAIT_POLICY": "PASSIVE"}
-    with open(cell.run_dir / "sweep.log", "a") as log:
-        log.write(f"# sweep {time.strftime('%Y-%m-%d %H:%M:%S')} on {socket.gethostname()}: {status} {shlex.join(command)}\n")
-        log.flush()
-        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=env)
-        log.write(f"# sweep: pid {process.pid}\n")
-        log.flush()
-        return process.wait()
-
-
-def exit_text(code: int) -> str:
-    return f"killed by signal {-code}" if code < 0 else f"exit code {code}"
-
-
-def run_pool(cells: list[Cell], workers: int):
-    """(cell, exit code or failure text) as each finishes, `workers` cells at a time on this machine."""
-    pool = concurrent.futures.ThreadPoolExecutor(workers)  # threads that wait on subprocesses
-    try:
-        futures = {pool.submit(run_cell, cell): cell for cell in cells}
-        for future in concurrent.futures.as_completed(futures):
-            yield futures[future], future.result()
-    finally:  # Ctrl-C: start no further cells (the running ones got the SIGINT too and stop at once)
-        pool.shutdown(cancel_futures=True)
-
-
-def run_submitit(sweep: Sweep, cells: list[Cell]):
-    """Submit one job array (one job per cell, each running run_cell); (cell, exit code or failure text) as each ends."""
-    import submitit  # needed only with --slurm
-
-    folder = sweep.sweep_dir / "submitit"
-    if sweep.executor == "slurm" and not any(Path(p, "sbatch").is_file() for p in os.environ["PATH"].split(os.pathsep)):
-        raise UsageError("--slurm: no sbatch on this machine; run the sweep on a Slurm login node, or add --executor local")
-    executor = submitit.AutoExecutor(folder=folder, cluster=sweep.executor)
-    executor.update_parameters(name="prism-sweep", timeout_min=sweep.time, nodes=1, tasks_per_node=1,
-                               cpus_per_task=sweep.cpus_per_task, gpus_per_node=sweep.gpus_per_task, mem_gb=sweep.mem_gb,
-                               slurm_partition=sweep.partition)  # fmt: skip
-    jobs = executor.map_array(run_cell, cells)
-    print(f"submitted {len(jobs)} jobs ({sweep.executor}: {jobs[0].job_id.split('_')[0]}, ...); submitit logs in {folder}")
-    cell_of = {job.job_id: cell for job, cell in zip(jobs, cells)}
-    for job in submitit.helpers.as_completed(jobs) if sweep.wait else []:
-        error = job.exception()  # the job itself failed (time limit, node failure): not the cell's exit code
-        yield cell_of[job.job_id], job.result() if error is None else f"job failed ({str(error).splitlines()[0]})"
-
-
-def sweep_main(sweep: Sweep) -> int:
-    """python train.py sweep: print, run (local pool or submitit) and aggregate the grid; exit code 1 if a cell failed."""
-    cells = sweep_cells(sweep)
-    status = {cell: cell_status(cell) for cell in cells}
-    counts = {s: sum(v == s for v in status.values()) for s in ("start", "resume", "finished")}
-    print(f"{len(cells)} cells in {sweep.sweep_dir}: {counts['start']} to start, {counts['resume']} to resume, "
-          f"{counts['finished']} finished")  # fmt: skip
-    if sweep.dry_run:
-        for cell in cells:
-            line = "python train.py " + shlex.join(cell_flags(cell, status[cell]))
-            print(f"# finished: {line}" if status[cell] == "finished" else line)
-        return 0
-    pending, failed = [c for c in cells if status[c] != "finished"], []
-    if pending and not sweep.aggregate_only:
-        results = run_submitit(sweep, pending) if sweep.slurm else run_pool(pending, sweep.workers)
-        try:
-            for i, (cell, outcome) in enumerate(results, 1):
-                if outcome == 0:
-                    print(f"[{i}/{len(pending)}] finished {cell.run_dir.name}", flush=True)
-                else:
-                    failed.append(cell)
-                    why = exit_text(outcome) if isinstance(outcome, int) else outcome
-                    print(
-                        f"[{i}/{len(pending)}] FAILED {cell.run_dir.name}: {why}; log {cell.run_dir / 'sweep.log'}", flush=True
-                    )
-        except KeyboardInterrupt:
-            print("interrupted: rerun the same command to resume the cells from their checkpoints", file=sys.stderr)
-            return 130
-        if sweep.slurm and not sweep.wait:
-            return 0
-    run_sweep_results(SweepResults(sweep.sweep_dir, sweep.fidelity))  # eval.py sweep: sweep.csv, cells.csv, figures
-    if failed:
-        names = ", ".join(c.run_dir.name for c in failed)
-        print(f"error: {len(failed)} of {len(pending)} cells failed ({names}); see the logs, fix, and rerun the same "
-              "command to resume", file=sys.stderr)  # fmt: skip
-        return 1
-    return 0
-
-
 def cli(argv: list[str]) -> int:
-    """The command line: train (or `sweep ...`), and turn the errors a user can fix into one line and an exit code."""
+    """The command line: train, and turn the errors a user can fix into one line and an exit code."""
     try:
-        if argv[:1] == ["sweep"]:  # python train.py sweep ...: a grid of runs (Sweep)
-            return sweep_main(parse_cli(lambda: tyro.cli(Sweep, args=argv[1:], prog="train.py sweep")))
         main(parse_cli(lambda: tyro.cli(Args, args=argv, prog="train.py")))
         return 0
     except (UsageError, tdmpc.CheckpointError) as e:
