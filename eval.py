@@ -1,22 +1,20 @@
-"""Evaluation of PRISM-WM checkpoints and the paper's analyses that this machine can produce.
+"""Evaluation of PRISM-WM checkpoints and the paper's analyses.
 
     python eval.py returns --checkpoint runs/cartpole-swingup__prism-k4__s1/model.pt --episodes 10 --video ep.mp4
     python eval.py curves --runs runs/a runs/b --out results/curves.png
     python eval.py fidelity --checkpoints runs/a/model.pt runs/b/model.pt  # Fig. 8 / 10: open-loop fidelity vs H
+    python eval.py gradients --checkpoints runs/a/model.pt runs/b/model.pt # §III-D: rollout Jacobians, policy grads
     python eval.py gating --checkpoints runs/a/model.pt --force 60 0 0      # Fig. 9, §III-C: push, gate-contact MI
     python eval.py tsne --checkpoints runs/mt30__prism-k4__s1/model.pt     # Fig. 3: gate weights by task
     python eval.py transfer --checkpoints runs/a/model.pt runs/b/model.pt  # Table I stand-in: shifted physics
     python eval.py speed --sizes 5 --dynamics mlp prism --num-experts 2 4 6 # Table II: latency, throughput, memory
-    python eval.py gradients --checkpoints runs/a/model.pt runs/b/model.pt # §III-D: rollout Jacobians, policy grads
     python eval.py probe --updates 1000                                   # world-model blocks on fixed offline data
-    python eval.py sweep --sweep-dir runs/sweep                           # a train.py sweep: IQM and CIs, figures
 
 The analyses take model.pt files (or checkpoint.pt: both hold the weights; prism, moe and mlp runs compared in one
 figure) and write a PNG and the numbers behind it (CSV or JSON) into --out (default: analysis/ next to the first one).
-
-Reading order: evaluate(), the one evaluation loop (train.py calls it too, so training and offline numbers cannot drift
-apart); load_agent() and label(); the helpers the analyses share; then one section per subcommand, each a dataclass of
-its flags (its docstring is the subcommand's --help) and a run_* function; the command line last.
+Episodes come from train.py's evaluate(), so training and offline numbers cannot drift apart. Reading order: load_agent(),
+the shared helpers, one section per subcommand (a dataclass of its flags, whose docstring is its --help, and a run_*
+function), the command line last.
 """
 
 import concurrent.futures
@@ -30,6 +28,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -50,34 +49,23 @@ def config_tasks(config: dict) -> list[str]:
 
 
 def make_eval_envs(config: dict, seed: int = 0, **physics) -> list:
-    """Every task of a checkpoint's config with an evaluation seed (config seed + 20000 + seed: held out from training's
-    seed and seed + 10000), optionally with shifted physics."""
+    """Every task of a config at an evaluation seed (config seed + 20000 + seed; training's are + 0 and + 10000)."""
     return envs.make_envs(config_tasks(config), config["seed"] + 20_000 + seed, config.get("episode_length"), **physics)
 
 
 def load_agent(checkpoint: Path, device: str = "cpu", seed: int = 0) -> tuple[tdmpc.TDMPC2, dict, list]:
-    """Rebuild the agent a checkpoint was trained with (from the config stored inside it) and load its weights; also
-    returns the evaluation envs of its tasks (make_eval_envs: one for a single-task checkpoint)."""
+    """The agent a checkpoint was trained with (built from the config inside it, its weights loaded), config, eval envs."""
     state = tdmpc.load_checkpoint(checkpoint)
     config = state["config"]
-    cfg = tdmpc.agent_config(config["agent"])
     task_envs = make_eval_envs(config, seed)
     obs_dim, action_dim = task_envs[0].obs_dim, task_envs[0].action_dim
     masks = None  # multi-task: 1 on each task's own action dimensions, 0 on the padding
     if len(task_envs) > 1:
         masks = [[1.0] * e.env.action_dim + [0.0] * (action_dim - e.env.action_dim) for e in task_envs]
-    agent = tdmpc.TDMPC2(
-        cfg,
-        obs_dim,
-        action_dim,
-        num_tasks=len(task_envs),
-        action_masks=masks,
-        episode_lengths=[e.episode_length for e in task_envs],
-        device=device,
-    )
+    agent = tdmpc.TDMPC2(tdmpc.agent_config(config["agent"]), obs_dim, action_dim, num_tasks=len(task_envs),
+                         action_masks=masks, episode_lengths=[e.episode_length for e in task_envs], device=device)  # fmt: skip
     agent.load_state_dict(state["agent"])
     return agent, config, task_envs
-
 
 
 def label(config: dict, seed: bool = True) -> str:
@@ -86,7 +74,8 @@ def label(config: dict, seed: bool = True) -> str:
     width = f", mlp_dim {a['mlp_dim']}" if a.get("mlp_dim") else ""
     update = f", {a['policy_update']} policy" if a.get("policy_update", "tdmpc2") != "tdmpc2" else ""
     update += ", no mpc" if not a.get("mpc", True) else ""
-    return f"{tdmpc.agent_config(a).describe()} (size {a['model_size']}{width}{update}" + (f", s{config['seed']})" if seed else ")")
+    run = f", s{config['seed']}" if seed else ""
+    return f"{tdmpc.agent_config(a).describe()} (size {a['model_size']}{width}{update}{run})"
 
 
 # -------------------------------------------------------------------------- helpers of the analyses
@@ -118,24 +107,26 @@ def load_all(cmd: Analysis) -> tuple[Path, list[tuple[Path, str, tdmpc.TDMPC2, d
     return Path(cmd.out or Path(cmd.checkpoints[0]).parent / "analysis"), loaded  # created by save_figure
 
 
-def task_index(config: dict, index: int = 0) -> int | None:
-    return index if len(config_tasks(config)) > 1 else None
-
-
-def chosen_task(config: dict, task: str | None) -> int:
-    """Position of --task among a checkpoint's tasks (default: its first task)."""
+def chosen_task(config: dict, task: str | None) -> tuple[int, int | None]:
+    """Position of --task among a checkpoint's tasks (default: the first), and the task id its agent takes (None: single)."""
     tasks = config_tasks(config)
-    if task is None:
-        return 0
-    if task not in tasks:
+    if task is not None and task not in tasks:
         raise UsageError(f"--task {task} is not a task of this checkpoint; choose one of: {', '.join(tasks)}")
-    return tasks.index(task)
+    i = 0 if task is None else tasks.index(task)
+    return i, i if len(tasks) > 1 else None
 
 
 def require_positive(**values) -> None:
     for name, value in values.items():
         if not value > 0:
             raise UsageError(f"--{name.replace('_', '-')} must be positive (got {value})")
+
+
+def recorded(agent: tdmpc.TDMPC2, env, episodes: int, task: int | None, seed: int, **kwargs) -> tuple[list[float], list]:
+    """evaluate()'s returns and records (obs, action, reward, contacts of each episode), with the planner noise seeded."""
+    torch.manual_seed(seed)
+    record = []
+    return evaluate(agent, env, episodes, task=task, record=record, **kwargs), record
 
 
 def bootstrap_ci(x: np.ndarray, resamples: int = 1000, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -146,12 +137,13 @@ def bootstrap_ci(x: np.ndarray, resamples: int = 1000, seed: int = 0) -> tuple[n
 
 
 @torch.no_grad()
-def gate_weights(agent: tdmpc.TDMPC2, obs: np.ndarray, action: np.ndarray, task: int | None = None) -> np.ndarray:
-    """Gate weights w (L, K) of the dynamics MoE block at the executed (z_t = encode(obs_t), a_t) of one episode."""
+def gate_weights(agent: tdmpc.TDMPC2, obs: np.ndarray, action: np.ndarray, task: int | None = None, reward: bool = False):
+    """Gate weights w (L, K) of the dynamics (or reward) block at the executed (z_t = encode(obs_t), a_t) of an episode."""
     m, dev = agent.model, agent.device
     task_t = None if task is None else torch.full((len(action),), task, device=dev)
-    z = m.encode(torch.as_tensor(obs[:-1], device=dev), task_t)  # (L, latent)
-    return m.next(z, torch.as_tensor(action, device=dev), task_t, diagnostics=True)[1]["w"].cpu().numpy()
+    z, a = m.encode(torch.as_tensor(obs[:-1], device=dev), task_t), torch.as_tensor(action, device=dev)  # (L, latent)
+    info = m.reward_logits(z, a, task_t, diagnostics=True)[1] if reward else m.next(z, a, task_t, diagnostics=True)[1]
+    return info["w"].cpu().numpy()
 
 
 def mutual_information(x: np.ndarray, y: np.ndarray) -> float:
@@ -169,12 +161,8 @@ def mi_test(x: np.ndarray, y: np.ndarray, permutations: int, seed: int) -> dict:
     """MI with a shuffled-label baseline (y permuted): its mean and 95th percentile, and the permutation p-value."""
     rng = np.random.default_rng(seed)
     mi, shuffled = mutual_information(x, y), np.array([mutual_information(x, rng.permutation(y)) for _ in range(permutations)])
-    return {
-        "mi_bits": mi,
-        "shuffled_mean": float(shuffled.mean()),
-        "shuffled_p95": float(np.percentile(shuffled, 95)),
-        "p_value": float((1 + (shuffled >= mi).sum()) / (1 + permutations)),
-    }
+    return {"mi_bits": mi, "shuffled_mean": float(shuffled.mean()), "shuffled_p95": float(np.percentile(shuffled, 95)),
+            "p_value": float((1 + (shuffled >= mi).sum()) / (1 + permutations))}  # fmt: skip
 
 
 def recovery_steps(x: np.ndarray, push_at: int, push_end: int, window: int, tolerance: float, settle: int) -> int | None:
@@ -226,6 +214,25 @@ def save_figure(fig, path: Path) -> None:
     pyplot().close(fig)
 
 
+def band(ax, x, mean, lo, hi, alpha: float, **style) -> None:
+    """A line and, unless lo is None, a band from lo to hi in its colour."""
+    (line,) = ax.plot(x, mean, **style)
+    if lo is not None:
+        ax.fill_between(x, lo, hi, color=line.get_color(), alpha=alpha)
+
+
+def finish_axes(axes) -> None:
+    """A light grid on every panel and a legend on those with lines."""
+    for ax in axes:
+        ax.grid(alpha=0.3)
+        if ax.get_lines():
+            ax.legend(fontsize=7)
+
+
+def footnote(fig, text: str, y: float = 0.01) -> None:
+    fig.text(0.01, y, text, fontsize=6, color="gray")
+
+
 # ---------------------------------------------------------------------- returns and learning curves
 @dataclass
 class Returns:
@@ -250,24 +257,16 @@ class Returns:
 def run_returns(cmd: Returns) -> None:
     require_positive(episodes=cmd.episodes)
     agent, config, task_envs = load_agent(cmd.checkpoint, resolve_device(cmd.device), cmd.seed)
-    i = chosen_task(config, cmd.task)
+    i, task = chosen_task(config, cmd.task)
     torch.manual_seed(cmd.seed)  # planner noise, as in the other analyses: after building the agent
-    returns = evaluate(agent, task_envs[i], cmd.episodes, task=task_index(config, i), video_path=cmd.video)
-    result = {
-        "task": config_tasks(config)[i],
-        "dynamics": config["agent"]["dynamics"],
-        "checkpoint": str(cmd.checkpoint),
-        "episodes": cmd.episodes,
-        "mean": float(np.mean(returns)),
-        "std": float(np.std(returns)),
-        "returns": returns,
-    }
+    returns = evaluate(agent, task_envs[i], cmd.episodes, task=task, video_path=cmd.video)
+    result = {"task": config_tasks(config)[i], "dynamics": config["agent"]["dynamics"], "checkpoint": str(cmd.checkpoint),
+              "episodes": cmd.episodes, "mean": float(np.mean(returns)), "std": float(np.std(returns)),
+              "returns": returns}  # fmt: skip
     out = cmd.out or Path(cmd.checkpoint).with_name("returns.json")
     out.write_text(json.dumps(result, indent=2) + "\n")
-    print(
-        f"{result['task']} ({config['agent']['dynamics']}): {result['mean']:.1f} +- {result['std']:.1f} over {cmd.episodes} "
-        f"episodes -> {out}" + (f", video {cmd.video}" if cmd.video else "")
-    )
+    print(f"{result['task']} ({config['agent']['dynamics']}): {result['mean']:.1f} +- {result['std']:.1f} over {cmd.episodes} "
+          f"episodes -> {out}" + (f", video {cmd.video}" if cmd.video else ""))  # fmt: skip
 
 
 @dataclass
@@ -284,13 +283,11 @@ class Curves:
     published: Path = PUBLISHED
     """folder of published curves (tdmpc2/, tdmpc/, sac/, dreamerv3/ with {task}.csv)"""
     group_seeds: bool = False
-    """pool the runs that differ only in their seed into one curve: the mean over seeds with a 95% Student-t interval
-    as a band, at the steps every seed has; the numbers also go to the CSV next to --out"""
+    """pool runs that differ only in seed: their mean, a 95% Student-t band, at the steps all have (also a CSV by --out)"""
 
 
 def seed_interval(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mean of x (seeds, steps) over seeds and its 95% Student-t interval (with 2-5 seeds a percentile bootstrap is far
-    too narrow); one seed gives the mean as both bounds."""
+    """Mean of x (seeds, steps) over seeds and its 95% Student-t interval (with 2-5 seeds a bootstrap is far too narrow)."""
     from scipy import stats  # scipy comes with dm-control
 
     mean, n = x.mean(0), len(x)
@@ -311,20 +308,57 @@ def read_curve(path: Path, task: str | None = None, divide: int = 1) -> dict[int
 
 
 def plot_seeds(ax, panel: str, name: str, label: str, seeds: list[dict[int, float]], grouped: bool) -> list[dict]:
-    """One line on ax: the mean over seeds (each a {step: value} curve) at the steps every seed has reached, with a band
-    for the 95% Student-t interval when there are several; returns the rows of the --group-seeds CSV."""
+    """The mean of seeds ({step: value} each) at the steps all have, banded by seed_interval; its --group-seeds CSV rows."""
     steps = sorted(set.intersection(*(set(c) for c in seeds)))
     mean, lo, hi = seed_interval(np.array([[c[s] for s in steps] for c in seeds]))
     pooled = f", {len(seeds)} seed{'s' if len(seeds) > 1 else ''}" if grouped else ""
-    (line,) = ax.plot(steps, mean, marker="o", ms=3, label=label + pooled)
-    if len(seeds) > 1:
-        ax.fill_between(steps, lo, hi, color=line.get_color(), alpha=0.15)
-    return [dict(task=panel, run=name, step=s, seeds=len(seeds), mean=m, lo=a, hi=b)
+    band(ax, steps, mean, lo if len(seeds) > 1 else None, hi, 0.15, marker="o", ms=3, label=label + pooled)
+    return [{"task": panel, "run": name, "step": s, "seeds": len(seeds), "mean": m, "lo": a, "hi": b}
             for s, m, a, b in zip(steps, mean, lo, hi)]  # fmt: skip
 
 
+def plot_task(ax, task: str, runs: list, cmd: Curves, multitask: bool) -> list[dict]:
+    """One task's panel: every run that has it, then the published curves up to the longest run (or --max-step)."""
+    curves = {}  # (name, run or None when pooled) -> one {step: mean reward} per run
+    for name, run_tasks, run in runs:
+        if task in run_tasks:  # a multi-task run's x axis: env steps spent on this task (total / number of tasks)
+            curve = read_curve(run / "eval.csv", task if len(run_tasks) > 1 else None, len(run_tasks))
+            if curve:  # else started, not evaluated yet
+                key = (name, None if cmd.group_seeds else run)
+                curves.setdefault(key, []).append({s: float(np.mean(v)) for s, v in curve.items()})
+    table = [row for (name, _), seeds in curves.items() for row in plot_seeds(ax, task, name, name, seeds, cmd.group_seeds)]
+    max_step = cmd.max_step or max((row["step"] for row in table), default=0)
+    for algo in ("tdmpc2", "tdmpc", "sac", "dreamerv3"):
+        path = cmd.published / algo / f"{task}.csv"
+        if path.is_file():
+            curve = {s: v for s, v in read_curve(path).items() if s <= max(max_step, 100_000)}
+            mean, std = np.array([np.mean(v) for v in curve.values()]), np.array([np.std(v) for v in curve.values()])
+            seeds = max(len(v) for v in curve.values())  # a point may lack some seeds (dreamerv3 at step 0)
+            legend = f"{algo} (published, {seeds} seed{'s' if seeds > 1 else ''})"
+            band(ax, list(curve), mean, mean - std, mean + std, 0.1, ls="--", lw=1, label=legend)
+    xlabel = "environment steps on this task" if multitask else "environment steps"
+    ax.set(xlabel=xlabel, ylabel="episode return", title=task, xlim=(0, (max_step or 100_000) * 1.02))
+    return table
+
+
+def plot_score(ax, panel: str, runs: list, grouped: bool) -> list[dict]:
+    """The paper's 0-1 mean normalised score of the multi-task runs against total env steps, from eval_summary.csv."""
+    scores = {}  # (name, tasks, run or None when pooled) -> one {step: score} per run
+    for name, run_tasks, run in runs:
+        if len(run_tasks) > 1 and (run / "eval_summary.csv").is_file():
+            with open(run / "eval_summary.csv", newline="") as f:
+                summary = {int(r["step"]): float(r["score"]) for r in csv.DictReader(f)}
+            if summary:
+                scores.setdefault((name, len(run_tasks), None if grouped else run), []).append(summary)
+    table = []
+    for (name, num_tasks, _), seeds in scores.items():
+        table += plot_seeds(ax, panel, name, f"{name}, {num_tasks} tasks", seeds, grouped)
+    ax.set(xlabel="environment steps (all tasks)", ylabel="mean of return / 1000", title=panel, ylim=(0, 1))
+    return table
+
+
 def run_curves(cmd: Curves) -> None:
-    runs = []  # (label, tasks, run dir)
+    runs = []  # (label, tasks, run directory)
     for run in map(Path, cmd.runs):
         if not (run / "eval.csv").is_file() or not (run / "config.json").is_file():
             raise UsageError(f"{run} has no eval.csv and config.json: give run directories written by train.py")
@@ -336,51 +370,14 @@ def run_curves(cmd: Curves) -> None:
     cols = min(len(panels), 4)
     rows = -(-len(panels) // cols)
     fig, axes = pyplot().subplots(rows, cols, figsize=(6 * cols, 4 * rows), squeeze=False)
-    table = []  # with --group-seeds: task, run, step, seeds, mean, lo, hi
-    for ax, task in zip(axes.flat, tasks):
-        longest, curves = 0, {}  # (name, run or None when pooled) -> one {step: mean reward} per run
-        for name, run_tasks, run in runs:
-            if task in run_tasks:  # a multi-task run's x axis: env steps spent on this task (total / number of tasks)
-                curve = read_curve(run / "eval.csv", task if len(run_tasks) > 1 else None, len(run_tasks))
-                if curve:  # else started, not evaluated yet
-                    key = (name, None if cmd.group_seeds else run)
-                    curves.setdefault(key, []).append({s: float(np.mean(v)) for s, v in curve.items()})
-        for (name, _), seeds in curves.items():
-            table += plot_seeds(ax, task, name, name, seeds, cmd.group_seeds)
-            longest = max(longest, table[-1]["step"])
-        max_step = cmd.max_step or longest
-        for algo in ("tdmpc2", "tdmpc", "sac", "dreamerv3"):
-            path = cmd.published / algo / f"{task}.csv"
-            if path.is_file():
-                curve = {s: v for s, v in read_curve(path).items() if s <= max(max_step, 100_000)}
-                mean = np.array([np.mean(v) for v in curve.values()])
-                std = np.array([np.std(v) for v in curve.values()])
-                seeds = max(len(v) for v in curve.values())  # a point may lack some seeds (dreamerv3 at step 0)
-                legend = f"{algo} (published, {seeds} seed{'s' if seeds > 1 else ''})"
-                (line,) = ax.plot(list(curve), mean, ls="--", lw=1, label=legend)
-                ax.fill_between(list(curve), mean - std, mean + std, color=line.get_color(), alpha=0.1)
-        xlabel = "environment steps on this task" if multitask else "environment steps"
-        ax.set(xlabel=xlabel, ylabel="episode return", title=task, xlim=(0, (max_step or 100_000) * 1.02))
-    if multitask:  # the paper's 0-1 score against total env steps, from eval_summary.csv
-        ax, scores = axes.flat[len(tasks)], {}  # (name, tasks, run or None when pooled) -> one {step: score} per run
-        for name, run_tasks, run in runs:
-            if len(run_tasks) > 1 and (run / "eval_summary.csv").is_file():
-                with open(run / "eval_summary.csv", newline="") as f:
-                    summary = {int(r["step"]): float(r["score"]) for r in csv.DictReader(f)}
-                if summary:
-                    key = (name, len(run_tasks), None if cmd.group_seeds else run)
-                    scores.setdefault(key, []).append(summary)
-        for (name, num_tasks, _), seeds in scores.items():
-            table += plot_seeds(ax, panels[-1], name, f"{name}, {num_tasks} tasks", seeds, cmd.group_seeds)
-        ax.set(xlabel="environment steps (all tasks)", ylabel="mean of return / 1000", title=panels[-1], ylim=(0, 1))
-    for ax in axes.flat[: len(panels)]:
-        ax.grid(alpha=0.3)
-        if ax.get_lines():
-            ax.legend(fontsize=7)
+    table = [row for ax, task in zip(axes.flat, tasks) for row in plot_task(ax, task, runs, cmd, multitask)]
+    if multitask:
+        table += plot_score(axes.flat[len(tasks)], panels[-1], runs, cmd.group_seeds)
+    finish_axes(axes.flat[: len(panels)])
     for ax in axes.flat[len(panels) :]:
         ax.axis("off")
-    note = "; ours: mean over seeds and 95% Student-t interval" if cmd.group_seeds else ""
-    fig.text(0.01, 0.01, f"published: TD-MPC2 repository results (nicklashansen/tdmpc2){note}", fontsize=6, color="gray")
+    ours = "; ours: mean over seeds and 95% Student-t interval" if cmd.group_seeds else ""
+    footnote(fig, f"published: TD-MPC2 repository results (nicklashansen/tdmpc2){ours}")
     save_figure(fig, cmd.out)
     if cmd.group_seeds:
         write_csv(cmd.out.with_suffix(".csv"), table)
@@ -397,8 +394,7 @@ class Fidelity(OneTask):
     max_horizon: int = 30
     """longest open-loop horizon H (agent steps)"""
     shared_episodes: bool = False
-    """score every model on the episodes of the first checkpoint's agent, so that all see the same states (default: each
-    model on its own agent's episodes)"""
+    """score every model on the first checkpoint's agent's episodes, the same states for all (default: its own agent's)"""
 
 
 @torch.no_grad()
@@ -428,39 +424,28 @@ def run_fidelity(cmd: Fidelity) -> None:
     fig, axes = pyplot().subplots(1, 2, figsize=(10, 4))
     rows, horizons, trajectories = [], np.arange(1, cmd.max_horizon + 1), []
     for path, name, agent, config, task_envs in loaded:
-        i = chosen_task(config, cmd.task)
-        env, task = task_envs[i], task_index(config, i)
+        i, task = chosen_task(config, cmd.task)
+        env = task_envs[i]
         if cmd.max_horizon >= env.episode_length:
             length = env.episode_length
             raise UsageError(f"--max-horizon {cmd.max_horizon} must be shorter than an episode ({length} agent steps)")
-        if cmd.shared_episodes and trajectories:  # the first agent's episodes
-            if trajectories[0]["obs"].shape[-1] != env.obs_dim or trajectories[0]["action"].shape[-1] != env.action_dim:
-                raise UsageError(f"--shared-episodes: {path} has other observation or action sizes than the first checkpoint")
-        else:
-            torch.manual_seed(cmd.seed)
-            trajectories = []
-            evaluate(agent, env, cmd.episodes, task=task, record=trajectories)
+        if not (cmd.shared_episodes and trajectories):  # else the first agent's episodes
+            trajectories = recorded(agent, env, cmd.episodes, task, cmd.seed)[1]
+        elif trajectories[0]["obs"].shape[-1] != env.obs_dim or trajectories[0]["action"].shape[-1] != env.action_dim:
+            raise UsageError(f"--shared-episodes: {path} has other observation or action sizes than the first checkpoint")
         parts = [open_loop_fidelity(agent, tr, cmd.max_horizon, task) for tr in trajectories]
         stats = {k: bootstrap_ci(np.concatenate([p[k] for p in parts])) for k in parts[0]}  # k -> (mean, lo, hi), each (H,)
+        row = {"model": name, "checkpoint": str(path), "task": config_tasks(config)[i]}
         for h in range(cmd.max_horizon):
-            row = {
-                "model": name,
-                "checkpoint": str(path),
-                "task": config_tasks(config)[i],
-                "H": h + 1,
-                "starts": sum(len(p["mse"]) for p in parts),
-            }
-            rows.append(row | {f"{k}{s}": float(v[h]) for k, vs in stats.items() for s, v in zip(("", "_lo", "_hi"), vs)})
+            values = {f"{k}{s}": float(v[h]) for k, vs in stats.items() for s, v in zip(("", "_lo", "_hi"), vs)}
+            rows.append(row | {"H": h + 1, "starts": sum(len(p["mse"]) for p in parts)} | values)
         for ax, k in zip(axes, ("cosine", "reward_fidelity")):
-            (line,) = ax.plot(horizons, stats[k][0], label=name)
-            ax.fill_between(horizons, stats[k][1], stats[k][2], color=line.get_color(), alpha=0.2)
+            band(ax, horizons, *stats[k], 0.2, label=name)
     for ax, ylabel in zip(axes, ("latent cosine similarity", "reward fidelity exp(-|r_hat - r|)")):
         ax.set(xlabel="open-loop horizon H (agent steps)", ylabel=ylabel)
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    note = f"mean and 95% bootstrap CI over the start points of {cmd.episodes} held-out episodes"
-    note += " of the first model's agent, shared by all" if cmd.shared_episodes else " of each model's own agent"
-    fig.text(0.01, 0.01, note, fontsize=6, color="gray")
+    finish_axes(axes)
+    whose = "the first model's agent, shared by all" if cmd.shared_episodes else "each model's own agent"
+    footnote(fig, f"mean and 95% bootstrap CI over the start points of {cmd.episodes} held-out episodes of {whose}")
     fig.suptitle(", ".join(sorted({r["task"] for r in rows})), fontsize=9)
     save_figure(fig, out / "fidelity.png")
     write_csv(out / "fidelity.csv", rows)
@@ -484,25 +469,26 @@ class Gradients(OneTask):
     minibatches: int = 16
     """minibatches of start states for the policy-gradient variance"""
     batch_size: int = 32
+    """start states per minibatch"""
 
 
 def dynamics_jacobians(agent: tdmpc.TDMPC2, z: torch.Tensor, horizon: int, task: int | None) -> torch.Tensor:
     """Roll pi's mean action through the model from z (N, L); returns dz_j+1/dz_j at fixed a_j, (H, N, L, L)."""
     m, jacobians = agent.model, []
     task_t = None if task is None else torch.tensor([task], device=z.device)
+    task_n = None if task is None else task_t.expand(len(z))
     step = lambda z1, a1: m.next(z1[None], a1[None], task_t)[0]  # noqa: E731  (L,), (A,) -> (L,)
     for _ in range(horizon):
         with torch.no_grad():
-            a = m.policy(z, None if task is None else task_t.expand(len(z)))[1]  # tanh(mean), (N, A)
+            a = m.policy(z, task_n)[1]  # tanh(mean), (N, A)
         jacobians.append(torch.func.vmap(torch.func.jacrev(step))(z, a))
         with torch.no_grad():
-            z = m.next(z, a, None if task is None else task_t.expand(len(z)))
+            z = m.next(z, a, task_n)
     return torch.stack(jacobians).detach()
 
 
 def policy_gradients(agent: tdmpc.TDMPC2, z: torch.Tensor, minibatches: int, batch_size: int, task: int | None):
-    """Algorithm 1's policy gradient (imagined rollout of agent.cfg.horizon steps) on random minibatches of the start
-    states z (N, L): (minibatches, number of policy parameters)."""
+    """Algorithm 1's policy gradient on random minibatches of the start states z (N, L): (minibatches, policy parameters)."""
     params, grads = list(agent.model.pi.parameters()), []
     generator = torch.Generator().manual_seed(0)
     for _ in range(minibatches):
@@ -515,8 +501,7 @@ def policy_gradients(agent: tdmpc.TDMPC2, z: torch.Tensor, minibatches: int, bat
 
 
 def plot_gradients(rows: list[dict], summary: list[dict], note: str, path: Path) -> None:
-    """Three panels, one colour per model: the one-step Jacobian's condition number along the rollout, the largest
-    singular value of the H-step product, and the policy gradient's relative variance (log scale)."""
+    """Per model: the Jacobian's condition number along the rollout, the H-step product's sigma_max, the gradient variance."""
     fig, axes = pyplot().subplots(1, 3, figsize=(15, 4.5), gridspec_kw={"width_ratios": [1.2, 1, 1]})
     names, colours = [r["model"] for r in summary], []
     for name in names:
@@ -524,12 +509,11 @@ def plot_gradients(rows: list[dict], summary: list[dict], note: str, path: Path)
         (line,) = axes[0].plot([r["j"] for r in steps], [r["log10_condition"] for r in steps], marker="o", label=name)
         colours.append(line.get_color())
     axes[0].set(xlabel="imagined step j", ylabel="log10 condition number of dz_j+1/dz_j (median)")
-    axes[0].legend(fontsize=7), axes[0].grid(alpha=0.3)
+    finish_axes(axes[:1])
     horizon = summary[0]["H"]
-    for ax, key, xlabel in (
-        (axes[1], "product_sigma_max", f"largest singular value of dz_{horizon}/dz_0 (median)"),
-        (axes[2], "grad_relative_variance", f"policy-gradient variance / squared mean norm (H={horizon})"),
-    ):
+    bars = {"product_sigma_max": f"largest singular value of dz_{horizon}/dz_0 (median)",
+            "grad_relative_variance": f"policy-gradient variance / squared mean norm (H={horizon})"}  # fmt: skip
+    for ax, (key, xlabel) in zip(axes[1:], bars.items()):
         values = [float(r[key]) for r in summary]
         ax.barh(range(len(names)), values, color=colours)
         for i, v in enumerate(values):
@@ -538,22 +522,19 @@ def plot_gradients(rows: list[dict], summary: list[dict], note: str, path: Path)
         ax.invert_yaxis(), ax.set(xlabel=xlabel), ax.grid(alpha=0.3, axis="x")
     axes[2].set_xscale("log")  # from a decade below the smallest, so that the bars' lengths compare on a log scale
     axes[2].set_xlim(left=min(float(r["grad_relative_variance"]) for r in summary) / 10)
-    fig.text(0.01, 0.01, note, fontsize=6)
+    footnote(fig, note)
     save_figure(fig, path)
 
 
 def run_gradients(cmd: Gradients) -> None:
-    require_positive(episodes=cmd.episodes, horizon=cmd.horizon, starts=cmd.starts, minibatches=cmd.minibatches)
-    require_positive(batch_size=cmd.batch_size)
+    require_positive(episodes=cmd.episodes, horizon=cmd.horizon, starts=cmd.starts, minibatches=cmd.minibatches,
+                     batch_size=cmd.batch_size)  # fmt: skip
     out, loaded = load_all(cmd)
     rows, summary = [], []
     for path, name, agent, config, task_envs in loaded:
-        i = chosen_task(config, cmd.task)
-        task = task_index(config, i)
-        torch.manual_seed(cmd.seed)
-        trajectories = []
-        evaluate(agent, task_envs[i], cmd.episodes, task=task, record=trajectories)
-        obs = torch.as_tensor(np.concatenate([tr["obs"] for tr in trajectories]), device=agent.device)
+        i, task = chosen_task(config, cmd.task)
+        obs = np.concatenate([tr["obs"] for tr in recorded(agent, task_envs[i], cmd.episodes, task, cmd.seed)[1]])
+        obs = torch.as_tensor(obs, device=agent.device)
         with torch.no_grad():
             z = agent.model.encode(obs, None if task is None else torch.full((len(obs),), task, device=agent.device))
         jac = dynamics_jacobians(agent, z[torch.linspace(0, len(z) - 1, cmd.starts).long()], cmd.horizon, task)
@@ -562,19 +543,18 @@ def run_gradients(cmd: Gradients) -> None:
         product = jac[0]
         for j in range(1, cmd.horizon):
             product = jac[j] @ product  # dz_j+1/dz_0 at fixed actions, (N, L, L)
-        product = torch.linalg.matrix_norm(product, ord=2)  # (N,)
-        for j in range(cmd.horizon):
-            cond = (s[j, :, 0] / s[j, :, -1].clamp_min(1e-12)).log10()
-            row = {"model": name, "checkpoint": str(path), "j": j, "sigma_max": float(s[j, :, 0].median())}
-            rows.append(row | {"sigma_min": float(s[j, :, -1].median()), "log10_condition": float(cond.median())})
+        log_cond = (s[:, :, 0] / s[:, :, -1].clamp_min(1e-12)).log10().median(1).values  # (H,), median over start states
+        rows += [{"model": name, "checkpoint": str(path), "j": j, "sigma_max": float(s[j, :, 0].median()),
+                  "sigma_min": float(s[j, :, -1].median()), "log10_condition": float(log_cond[j])}
+                 for j in range(cmd.horizon)]  # fmt: skip
         agent.cfg = dataclasses.replace(agent.cfg, horizon=cmd.horizon)
         g = policy_gradients(agent, z, cmd.minibatches, cmd.batch_size, task)
         mean = g.mean(0)
-        relative_variance = float((g - mean).pow(2).sum(-1).mean() / mean.pow(2).sum().clamp_min(1e-30))
-        summary.append({"model": name, "checkpoint": str(path), "H": cmd.horizon, "grad_norm": float(g.norm(dim=-1).mean())})
-        summary[-1] |= {"grad_relative_variance": relative_variance, "product_sigma_max": float(product.median())}
-        conditions = [r["log10_condition"] for r in rows if r["checkpoint"] == str(path)]
-        summary[-1] |= {"log10_condition": float(np.median(conditions))}
+        variance = float((g - mean).pow(2).sum(-1).mean() / mean.pow(2).sum().clamp_min(1e-30))  # relative to |mean|^2
+        summary.append({"model": name, "checkpoint": str(path), "H": cmd.horizon, "grad_norm": float(g.norm(dim=-1).mean()),
+                        "grad_relative_variance": variance,
+                        "product_sigma_max": float(torch.linalg.matrix_norm(product, ord=2).median()),
+                        "log10_condition": float(np.median(log_cond.tolist()))})  # fmt: skip
     note = f"{cmd.starts} start states, {cmd.minibatches} minibatches of {cmd.batch_size}"
     plot_gradients(rows, summary, note, out / "gradients.png")
     write_csv(out / "gradients.csv", rows)
@@ -593,8 +573,7 @@ class Gating(OneTask):
     push_steps: int = 10
     """agent steps the push lasts"""
     force: tuple[float, float, float] = (60.0, 0.0, 0.0)
-    """world-frame force (N) on the root body; walker, cheetah and hopper are planar (x-z), so x is their only horizontal
-    ("lateral") axis: +x pushes forwards, -x backwards"""
+    """world-frame force (N) on the root body; walker, cheetah, hopper are planar (x-z): +x pushes forwards, -x backwards"""
     window: int = 50
     """agent steps before the push (and after it) over which the pre-push mean and band (and the 'after' mean) are taken"""
     tolerance: float = 2.0
@@ -607,91 +586,36 @@ class Gating(OneTask):
     """shuffled-contact permutations of the MI baseline"""
 
 
-def run_gating(cmd: Gating) -> None:
-    require_positive(
-        push_steps=cmd.push_steps,
-        window=cmd.window,
-        tolerance=cmd.tolerance,
-        settle=cmd.settle,
-        bins=cmd.bins,
-        permutations=cmd.permutations,
-    )
-    if cmd.push_at < 2:
-        raise UsageError(f"--push-at must be at least 2 (got {cmd.push_at}): the band needs steps before the push")
-    out, loaded = load_all(cmd)
-    for path, name, _, config, _ in loaded:
-        if config["agent"]["dynamics"] == "mlp":
-            print(f"{name} ({path}): mlp dynamics have no gate; skipped")
-    loaded = [entry for entry in loaded if entry[3]["agent"]["dynamics"] != "mlp"]
-    if not loaded:
-        raise UsageError("only mlp checkpoints given: the gate exists only in prism and moe dynamics")
-    fig, axes = pyplot().subplots(3, len(loaded), figsize=(5 * len(loaded), 7), squeeze=False, sharex=True)
-    results, end = [], cmd.push_at + cmd.push_steps
-    for col, (path, name, agent, config, task_envs) in enumerate(loaded):
-        i = chosen_task(config, cmd.task)
-        env, task, runs = task_envs[i], task_index(config, i), {}
-        if end + cmd.settle > env.episode_length:
-            raise UsageError(f"--push-at + --push-steps + --settle must fit in an episode ({env.episode_length} agent steps)")
-        for kind, push in (("unpushed", None), ("pushed", (cmd.push_at, cmd.push_steps, np.array(cmd.force)))):
-            torch.manual_seed(cmd.seed)  # same env seed and planner noise: the two episodes agree until the push
-            record = []
-            ret = evaluate(agent, make_eval_envs(config, cmd.seed)[i], 1, task=task, record=record, push=push)[0]
-            w = gate_weights(agent, record[0]["obs"], record[0]["action"], task)  # (L, K)
-            runs[kind] = {"return": ret, "w": w, "entropy": prism.gate_entropy(torch.from_numpy(w)).numpy(), **record[0]}
-        p, u = runs["pushed"], runs["unpushed"]
-        dt = env._env.control_timestep() * env.action_repeat  # seconds per agent step (DMCEnv has no public accessor)
-        r = {
-            "model": name,
-            "checkpoint": str(path),
-            "task": config_tasks(config)[i],
-            "force_N": list(cmd.force),
-            "push_at": cmd.push_at,
-            "push_steps": cmd.push_steps,
-            "seconds_per_step": dt,
-            "return_unpushed": u["return"],
-            "return_pushed": p["return"],
-            "return_lost": u["return"] - p["return"],
-        }
-        windows = {
-            "before": slice(max(0, cmd.push_at - cmd.window), cmd.push_at),
-            "during": slice(cmd.push_at, end),
-            "after": slice(end, end + cmd.window),
-        }
-        r |= {f"entropy_{k}": float(p["entropy"][window].mean()) for k, window in windows.items()}
-        for k in ("entropy", "reward"):
-            steps = recovery_steps(p[k], cmd.push_at, end, cmd.window, cmd.tolerance, cmd.settle)
-            r[f"{k}_recovery_steps"], r[f"{k}_recovery_s"] = steps, None if steps is None else steps * dt
-        contacts, r["contact_names"] = u["contacts"], env.contact_names  # MI on the unpushed episode: the undisturbed gait
-        if contacts.shape[1]:
-            pattern = (contacts * (1 << np.arange(contacts.shape[1]))).sum(1)  # (L,) contact vector as one integer
-            w1_bins = np.digitize(u["w"][:, 0], np.quantile(u["w"][:, 0], np.linspace(0, 1, cmd.bins + 1)[1:-1]))
-            r["mi_argmax"] = mi_test(u["w"].argmax(1), pattern, cmd.permutations, cmd.seed)
-            r["mi_w1_bins"] = mi_test(w1_bins, pattern, cmd.permutations, cmd.seed)
-        per_step = {kind: {k: run[k] for k in ("reward", "entropy", "w", "contacts")} for kind, run in runs.items()}
-        results.append(r | {"per_step": per_step})
-        plot_gating(axes[:, col], name, runs, env.contact_names, (cmd.push_at, end))
-    fig.text(0.01, 0.005, f"shaded: push of {tuple(cmd.force)} N on the root body", fontsize=6, color="gray")
-    save_figure(fig, out / "gating.png")
-    (out / "gating.json").write_text(json.dumps(results, indent=1, default=lambda x: x.tolist()) + "\n")
-    for r in results:
-        r.update({f"{k}_{s}": r[k][s] for k in ("mi_argmax", "mi_w1_bins") if k in r for s in ("mi_bits", "shuffled_p95")})
-    print_table(
-        results,
-        [
-            "model",
-            "entropy_before",
-            "entropy_during",
-            "entropy_after",
-            "return_lost",
-            "entropy_recovery_s",
-            "reward_recovery_s",
-            "mi_argmax_mi_bits",
-            "mi_argmax_shuffled_p95",
-            "mi_w1_bins_mi_bits",
-            "mi_w1_bins_shuffled_p95",
-        ],
-    )
-    print(f"wrote {out / 'gating.png'}, {out / 'gating.json'} (entropy in nats, MI in bits, recovery from the push end)")
+def gating_result(cmd: Gating, path: Path, name: str, agent: tdmpc.TDMPC2, config: dict, task_envs: list):
+    """One checkpoint's entry of gating.json, its unpushed and pushed episodes (same env seed and planner noise: they agree
+    until the push) with their gate weights w (L, K) and entropy (L,), and its env."""
+    (i, task), end, runs = chosen_task(config, cmd.task), cmd.push_at + cmd.push_steps, {}
+    env = task_envs[i]
+    if end + cmd.settle > env.episode_length:
+        raise UsageError(f"--push-at + --push-steps + --settle must fit in an episode ({env.episode_length} agent steps)")
+    for kind, push in (("unpushed", None), ("pushed", (cmd.push_at, cmd.push_steps, np.array(cmd.force)))):
+        returns, record = recorded(agent, make_eval_envs(config, cmd.seed)[i], 1, task, cmd.seed, push=push)
+        w = gate_weights(agent, record[0]["obs"], record[0]["action"], task)  # (L, K)
+        runs[kind] = {"return": returns[0], "w": w, "entropy": prism.gate_entropy(torch.from_numpy(w)).numpy(), **record[0]}
+    p, u = runs["pushed"], runs["unpushed"]
+    dt = env._env.control_timestep() * env.action_repeat  # seconds per agent step (DMCEnv has no public accessor)
+    r = {"model": name, "checkpoint": str(path), "task": config_tasks(config)[i], "force_N": list(cmd.force),
+         "push_at": cmd.push_at, "push_steps": cmd.push_steps, "seconds_per_step": dt, "return_unpushed": u["return"],
+         "return_pushed": p["return"], "return_lost": u["return"] - p["return"]}  # fmt: skip
+    windows = {"before": slice(max(0, cmd.push_at - cmd.window), cmd.push_at), "during": slice(cmd.push_at, end),
+               "after": slice(end, end + cmd.window)}  # fmt: skip
+    r |= {f"entropy_{k}": float(p["entropy"][window].mean()) for k, window in windows.items()}
+    for k in ("entropy", "reward"):
+        steps = recovery_steps(p[k], cmd.push_at, end, cmd.window, cmd.tolerance, cmd.settle)
+        r[f"{k}_recovery_steps"], r[f"{k}_recovery_s"] = steps, None if steps is None else steps * dt
+    contacts, r["contact_names"] = u["contacts"], env.contact_names  # MI on the unpushed episode: the undisturbed gait
+    if contacts.shape[1]:
+        pattern = (contacts * (1 << np.arange(contacts.shape[1]))).sum(1)  # (L,) contact vector as one integer
+        w1_bins = np.digitize(u["w"][:, 0], np.quantile(u["w"][:, 0], np.linspace(0, 1, cmd.bins + 1)[1:-1]))
+        r["mi_argmax"] = mi_test(u["w"].argmax(1), pattern, cmd.permutations, cmd.seed)
+        r["mi_w1_bins"] = mi_test(w1_bins, pattern, cmd.permutations, cmd.seed)
+    per_step = {kind: {k: run[k] for k in ("reward", "entropy", "w", "contacts")} for kind, run in runs.items()}
+    return r | {"per_step": per_step}, runs, env
 
 
 def plot_gating(axes, name: str, runs: dict, names: list[str], push: tuple[int, int]) -> None:
@@ -711,6 +635,35 @@ def plot_gating(axes, name: str, runs: dict, names: list[str], push: tuple[int, 
         ax.legend(fontsize=6, loc="upper right")
     for ax in (ax_w, ax_h, ax_c):
         ax.axvspan(*push, color="red", alpha=0.2)
+
+
+def run_gating(cmd: Gating) -> None:
+    require_positive(push_steps=cmd.push_steps, window=cmd.window, tolerance=cmd.tolerance, settle=cmd.settle, bins=cmd.bins,
+                     permutations=cmd.permutations)  # fmt: skip
+    if cmd.push_at < 2:
+        raise UsageError(f"--push-at must be at least 2 (got {cmd.push_at}): the band needs steps before the push")
+    out, loaded = load_all(cmd)
+    for path, name, _, config, _ in loaded:
+        if config["agent"]["dynamics"] == "mlp":
+            print(f"{name} ({path}): mlp dynamics have no gate; skipped")
+    loaded = [entry for entry in loaded if entry[3]["agent"]["dynamics"] != "mlp"]
+    if not loaded:
+        raise UsageError("only mlp checkpoints given: the gate exists only in prism and moe dynamics")
+    fig, axes = pyplot().subplots(3, len(loaded), figsize=(5 * len(loaded), 7), squeeze=False, sharex=True)
+    results, end = [], cmd.push_at + cmd.push_steps
+    for col, (path, name, agent, config, task_envs) in enumerate(loaded):
+        result, runs, env = gating_result(cmd, path, name, agent, config, task_envs)
+        results.append(result)
+        plot_gating(axes[:, col], name, runs, env.contact_names, (cmd.push_at, end))
+    footnote(fig, f"shaded: push of {tuple(cmd.force)} N on the root body", y=0.005)
+    save_figure(fig, out / "gating.png")
+    (out / "gating.json").write_text(json.dumps(results, indent=1, default=lambda x: x.tolist()) + "\n")
+    for r in results:
+        r.update({f"{k}_{s}": r[k][s] for k in ("mi_argmax", "mi_w1_bins") if k in r for s in ("mi_bits", "shuffled_p95")})
+    print_table(results, ["model", "entropy_before", "entropy_during", "entropy_after", "return_lost", "entropy_recovery_s",
+                          "reward_recovery_s", "mi_argmax_mi_bits", "mi_argmax_shuffled_p95", "mi_w1_bins_mi_bits",
+                          "mi_w1_bins_shuffled_p95"])  # fmt: skip
+    print(f"wrote {out / 'gating.png'}, {out / 'gating.json'} (entropy in nats, MI in bits, recovery from the push end)")
 
 
 # ------------------------------------------------------------------------------ t-SNE: paper Fig. 3
@@ -735,9 +688,7 @@ def run_tsne(cmd: Tsne) -> None:
     for ax, (path, name, agent, config, task_envs) in zip(axes[0], loaded):
         weights, tasks = [], config_tasks(config)
         for i, env in enumerate(task_envs):
-            torch.manual_seed(cmd.seed)
-            record = []
-            evaluate(agent, env, cmd.episodes, task=i, record=record)
+            record = recorded(agent, env, cmd.episodes, i, cmd.seed)[1]
             w = np.concatenate([gate_weights(agent, tr["obs"], tr["action"], i) for tr in record])  # (steps, K)
             weights.append(w[np.linspace(0, len(w) - 1, min(cmd.points_per_task, len(w))).astype(int)])
         points, method = embed_2d(np.concatenate(weights), cmd.seed)
@@ -747,10 +698,8 @@ def run_tsne(cmd: Tsne) -> None:
             ax.scatter(*points[index == i].T, s=4, color=colours(i % colours.N), label=task)
         ax.set(title=f"{name}\n{method}", xticks=[], yticks=[])
         ax.legend(fontsize=5, markerscale=2, ncol=2)
-        rows += [
-            {"model": name, "checkpoint": str(path), "task": tasks[i], "x": float(x), "y": float(y), "method": method}
-            for i, (x, y) in zip(index, points)
-        ]
+        rows += [{"model": name, "checkpoint": str(path), "task": tasks[i], "x": float(x), "y": float(y), "method": method}
+                 for i, (x, y) in zip(index, points)]  # fmt: skip
     save_figure(fig, out / "tsne.png")
     write_csv(out / "tsne.csv", rows)
     print(f"embedding: {rows[0]['method']}; {len(rows)} points -> {out / 'tsne.png'}, {out / 'tsne.csv'}")
@@ -775,63 +724,50 @@ class Transfer(OneTask):
     """an episode succeeds if its return >= success_frac x the source mean return"""
 
 
-def run_transfer(cmd: Transfer) -> None:
-    require_positive(
-        episodes=cmd.episodes,
-        success_frac=cmd.success_frac,
-        friction_scale=min(cmd.friction_scale, default=1),
-        mass_scale=min(cmd.mass_scale, default=1),
-    )
-    if cmd.solimp is not None and len(cmd.solimp) not in (3, 5):
-        raise UsageError(f"--solimp needs 3 or 5 values (dmin dmax width [midpoint power]), got {len(cmd.solimp)}")
-    shifts = (
-        [("source", {})]
-        + [(f"friction x{f:g}", {"friction_scale": f}) for f in cmd.friction_scale]
-        + [(f"mass x{m:g}", {"mass_scale": m}) for m in cmd.mass_scale]
-        + [(f"{k} {' '.join(map(str, v))}", {k: v}) for k, v in (("solref", cmd.solref), ("solimp", cmd.solimp)) if v]
-    )
-    out, loaded = load_all(cmd)
-    rows = []
-    for path, name, agent, config, _ in loaded:
-        returns, i = {}, chosen_task(config, cmd.task)
-        for shift, physics in shifts:
-            torch.manual_seed(cmd.seed)
-            env = make_eval_envs(config, cmd.seed, **physics)[i]
-            returns[shift] = np.array(evaluate(agent, env, cmd.episodes, task=task_index(config, i)))
-        source = returns["source"]
-        for shift, target in returns.items():
-            rows.append(
-                {
-                    "model": name,
-                    "checkpoint": str(path),
-                    "task": config_tasks(config)[i],
-                    "shift": shift,
-                    "episodes": cmd.episodes,
-                    "source_mean": float(source.mean()),
-                    "source_std": float(source.std()),
-                    "target_mean": float(target.mean()),
-                    "target_std": float(target.std()),
-                    "drop_pct": float(100 * (1 - target.mean() / source.mean())) if source.mean() else None,
-                    "success_pct": float(100 * (target >= cmd.success_frac * source.mean()).mean()),
-                }
-            )
-    fig, ax = pyplot().subplots(figsize=(max(6, 1.2 * len(shifts) * len(loaded)), 4))
-    width = 0.8 / len(loaded)
-    for j, (_, name, *_) in enumerate(loaded):
+def plot_transfer(rows: list[dict], shifts: list, names: list[str], rule: str, path: Path) -> None:
+    """Grouped bars: each model's mean target return (std as error bar) per shift, labelled with its success rate."""
+    fig, ax = pyplot().subplots(figsize=(max(6, 1.2 * len(shifts) * len(names)), 4))
+    width = 0.8 / len(names)
+    for j, name in enumerate(names):
         mine = [r for r in rows if r["model"] == name]
-        x = np.arange(len(shifts)) + (j - (len(loaded) - 1) / 2) * width
+        x = np.arange(len(shifts)) + (j - (len(names) - 1) / 2) * width
         ax.bar(x, [r["target_mean"] for r in mine], width, yerr=[r["target_std"] for r in mine], label=name)
         for xi, r in zip(x, mine):
             ax.text(xi, r["target_mean"], f"{r['success_pct']:.0f}%", ha="center", va="bottom", fontsize=6)
     tasks = ", ".join(sorted({r["task"] for r in rows}))
-    ax.set(
-        xticks=np.arange(len(shifts)), ylabel="episode return", title=f"zero-shot transfer, {tasks} (numbers: success rate)"
-    )
+    ax.set(xticks=np.arange(len(shifts)), ylabel="episode return")
+    ax.set_title(f"zero-shot transfer, {tasks} (numbers: success rate)")
     ax.set_xticklabels([s for s, _ in shifts], fontsize=7)
     ax.legend(fontsize=7)
+    footnote(fig, rule)
+    save_figure(fig, path)
+
+
+def run_transfer(cmd: Transfer) -> None:
+    require_positive(episodes=cmd.episodes, success_frac=cmd.success_frac, friction_scale=min(cmd.friction_scale, default=1),
+                     mass_scale=min(cmd.mass_scale, default=1))  # fmt: skip
+    if cmd.solimp is not None and len(cmd.solimp) not in (3, 5):
+        raise UsageError(f"--solimp needs 3 or 5 values (dmin dmax width [midpoint power]), got {len(cmd.solimp)}")
+    shifts = [("source", {})] + [(f"friction x{f:g}", {"friction_scale": f}) for f in cmd.friction_scale]
+    shifts += [(f"mass x{m:g}", {"mass_scale": m}) for m in cmd.mass_scale]
+    shifts += [(f"{k} {' '.join(map(str, v))}", {k: v}) for k, v in (("solref", cmd.solref), ("solimp", cmd.solimp)) if v]
+    out, loaded = load_all(cmd)
+    rows = []
+    for path, name, agent, config, _ in loaded:
+        returns, (i, task) = {}, chosen_task(config, cmd.task)
+        for shift, physics in shifts:
+            torch.manual_seed(cmd.seed)
+            env = make_eval_envs(config, cmd.seed, **physics)[i]
+            returns[shift] = np.array(evaluate(agent, env, cmd.episodes, task=task))
+        source = returns["source"]
+        rows += [{"model": name, "checkpoint": str(path), "task": config_tasks(config)[i], "shift": shift,
+                  "episodes": cmd.episodes, "source_mean": float(source.mean()), "source_std": float(source.std()),
+                  "target_mean": float(target.mean()), "target_std": float(target.std()),
+                  "drop_pct": float(100 * (1 - target.mean() / source.mean())) if source.mean() else None,
+                  "success_pct": float(100 * (target >= cmd.success_frac * source.mean()).mean())}
+                 for shift, target in returns.items()]  # fmt: skip
     rule = f"success: episode return >= {cmd.success_frac:g} x the source mean return; {cmd.episodes} episodes per condition"
-    fig.text(0.01, 0.01, rule, fontsize=6, color="gray")
-    save_figure(fig, out / "transfer.png")
+    plot_transfer(rows, shifts, [name for _, name, *_ in loaded], rule, out / "transfer.png")
     write_csv(out / "transfer.csv", rows)
     print_table(rows, ["model", "shift", "source_mean", "target_mean", "target_std", "drop_pct", "success_pct"])
     print(f"{rule} -> {out / 'transfer.png'}, {out / 'transfer.csv'}")
@@ -842,7 +778,7 @@ def run_transfer(cmd: Transfer) -> None:
 class Speed:
     """Paper Table II: plan latency (one act()), plans/s, world-model steps/s (batched dynamics + reward), update time and
     peak memory per model size, family and K, each variant in a fresh process; rel_speed = the mlp's plan time / this
-    one's. Timings beside official TD-MPC2, over several sittings or interleaved, are in bench/speed.py."""
+    one's."""
 
     out: Path = Path("results/speed.csv")
     """output CSV"""
@@ -941,7 +877,7 @@ def speed_row(cmd: Speed, size: int, name: str, family: str, num_experts: int, m
 def speed_variants(cmd: Speed) -> list[tuple]:
     """(size, name, family, K) of every row: the mlp once per size, prism and moe once per K."""
     return [(size, family if family == "mlp" else f"{family} K={k}", family, k)
-            for size in cmd.sizes for family in cmd.dynamics for k in ([4] if family == "mlp" else cmd.num_experts)]  # fmt: skip
+            for size in cmd.sizes for family in cmd.dynamics for k in ([4] if family == "mlp" else cmd.num_experts)]
 
 
 def fresh_processes():
@@ -978,52 +914,50 @@ def run_speed(cmd: Speed) -> None:
 
 # ---------------------------------------------- probe: the world-model blocks on fixed offline data
 PROBE_VARIANTS = {  # name -> AgentConfig overrides of the small settings below
-    "mlp": {"dynamics": "mlp"},
-    "prism": {},
-    "prism-earlier": {"mixture": "unit", "residual": "log"},  # the block before the fix
-    "prism-unit-mixture": {"mixture": "unit"},
-    "prism-log-residual": {"residual": "log"},
-    "prism-linear-residual": {"residual": "linear"},
-    "prism-full-width": {"expert_dim": 128},
-    "prism-tau2": {"tau_start": 2.0},
-    "prism-tau0.25": {"tau_start": 0.25, "tau_end": 0.25},  # a sharper gate from the start (issue 12's uniform gates)
-    "prism-tau0.1": {"tau_start": 0.1, "tau_end": 0.1},
-    "moe": {"dynamics": "moe"},
-    "prism-layernorm-gate": {"gate": "layernorm"},
+    "mlp": {"dynamics": "mlp"}, "prism": {}, "moe": {"dynamics": "moe"}, "prism-layernorm-gate": {"gate": "layernorm"},
     "prism-layernorm-gate-top2": {"gate": "layernorm", "gate_top_k": 2},
     "prism-layernorm-gate-balance0.01": {"gate": "layernorm", "gate_balance": 0.01, "gate_balance_warmup": 1000},
     "prism-layernorm-gate-balance0.1": {"gate": "layernorm", "gate_balance": 0.1, "gate_balance_warmup": 1000},
     "prism-feedback-tau": {"tau_schedule": "feedback"},
-}
+    "prism-layernorm-gate-feedback-tau": {"gate": "layernorm", "tau_schedule": "feedback"},
+    "prism-tau0.25": {"tau_start": 0.25, "tau_end": 0.25},  # a sharp gate from the start
+    "prism-unit-mixture": {"mixture": "unit"}, "prism-log-residual": {"residual": "log"},
+    "prism-linear-residual": {"residual": "linear"},  # the paper's z_t+1 = z_t + sum_k w_k v_k, as SimNorm allows
+}  # fmt: skip
 PROBE_SETTINGS = {"model_size": 1, "mlp_dim": 128, "enc_dim": 128, "latent_dim": 64, "batch_size": 64}
-PROBE_METRICS = (
-    "reward_loss",
-    "consistency_loss",
-    "identity_ratio",
-    "gate_entropy",
-    "gate_routing",
-    "expert_load_max",
-    "reward_gate_entropy",
-    "reward_gate_routing",
-    "reward_expert_load_max",
-)
+PROBE_METRICS = ("reward_loss", "consistency_loss", "identity_ratio", "gate_entropy", "gate_routing", "expert_load_max",
+                 "reward_gate_entropy", "reward_gate_routing", "reward_expert_load_max")  # fmt: skip
 
 
 @dataclass
 class Probe:
-    """Offline probe of the world-model blocks: every variant trains on the same random-action episodes and the same
-    batches; prints and writes reward loss, latent health (on a held-out episode) and both gates' entropy."""
+    """Offline probe of the world-model blocks: every variant trains on the same episodes and batches; prints and writes
+    the losses, latent health and both gates' entropy, routing information and largest load, and at the end the mutual
+    information (bits) of each gate's argmax with the known mode of every held-out transition, against shuffled labels.
+    --data synthetic: a piecewise-linear system whose mode (one of 4) is set by 2 hyperplanes of the state; agent: the
+    episodes of --checkpoint's planner on its own task (eval mode), the mode its foot-contact pattern; random: uniform
+    random actions on --task (no mode)."""
 
-    variants: list[str] = field(default_factory=lambda: list(PROBE_VARIANTS))
+    data: Literal["synthetic", "agent", "random"] = "synthetic"
+    """what the blocks train on (see above)"""
+    checkpoint: Path | None = None
+    """with --data agent: the trained agent whose episodes are recorded"""
+    variants: list[str] = field(default_factory=lambda: list(PROBE_VARIANTS)[:9])
     """variants to train (names of eval.PROBE_VARIANTS)"""
     task: str = "walker-run"
+    """with --data random: the task"""
     episodes: int = 5
-    """random-action episodes: all but the last train, the last is held out"""
+    """episodes: all but the last train, the last is held out"""
     updates: int = 2000
-    every: int = 250
+    """gradient updates per variant"""
+    every: int = 500
     """write a row every this many updates (training metrics averaged over them)"""
+    permutations: int = 200
+    """shuffled-label draws of the MI baseline"""
     seed: int = 0
+    """seed of the data, the batches and the initial weights"""
     out: Path = Path("results/probe.csv")
+    """output CSV"""
 
 
 def random_episodes(task: str, episodes: int, seed: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -1040,16 +974,48 @@ def random_episodes(task: str, episodes: int, seed: int) -> list[tuple[np.ndarra
     return out
 
 
-def probe_variant(cfg: tdmpc.AgentConfig, episodes: list, updates: int, every: int, seed: int = 0) -> list[dict]:
-    """Train one agent on episodes[:-1] (the same batches for any cfg with the same seed); every `every` updates a row of
-    training metrics averaged since the last row, and the latent variance and effective rank of the held-out episode."""
+def synthetic_episodes(episodes: int, seed: int, length: int = 200, obs_dim: int = 12, action_dim: int = 4):
+    """A switched linear system with known modes: mode(x) = 2 [h1.x > 0] + [h2.x > 0], x' = 0.9 Q_m x + B_m a + c_m + noise
+    with Q_m orthogonal, r = tanh(w_m.x + v_m.a). Returns episodes (obs (L+1, O), action (L, A), reward (L,)) of uniform
+    random actions, and each transition's mode (L,)."""
+    rng = np.random.default_rng(1000 + seed)
+    hyperplanes = rng.normal(size=(2, obs_dim))
+    rotations = np.linalg.qr(rng.normal(size=(4, obs_dim, obs_dim)))[0]  # (4, O, O)
+    inputs, offsets = rng.normal(size=(4, obs_dim, action_dim)) * 0.3, rng.normal(size=(4, obs_dim)) * 0.3
+    reward_w, reward_v = rng.normal(size=(4, obs_dim)) * 0.5, rng.normal(size=(4, action_dim)) * 0.5
+    out, modes = [], []
+    for _ in range(episodes):
+        x, xs, actions, rewards, mode = rng.normal(size=obs_dim), [], [], [], []
+        for _ in range(length):
+            a, m = rng.uniform(-1, 1, action_dim), int(2 * (hyperplanes[0] @ x > 0) + (hyperplanes[1] @ x > 0))
+            xs.append(x), actions.append(a), mode.append(m), rewards.append(np.tanh(reward_w[m] @ x + reward_v[m] @ a))
+            x = 0.9 * rotations[m] @ x + inputs[m] @ a + offsets[m] + 0.01 * rng.normal(size=obs_dim)
+        f32 = lambda v: np.array(v, np.float32)  # noqa: E731
+        out.append((f32(xs + [x]), f32(actions), f32(rewards)))
+        modes.append(np.array(mode))
+    return out, modes
+
+
+def agent_episodes(checkpoint: Path, episodes: int, seed: int):
+    """Episodes of the checkpoint's planner on its task (eval mode, evaluation seed), and each step's contacts as one int."""
+    agent, config, task_envs = load_agent(checkpoint, seed=seed)
+    record = []
+    evaluate(agent, task_envs[0], episodes, task=chosen_task(config, None)[1], record=record)
+    codes = [(r["contacts"] * (2 ** np.arange(r["contacts"].shape[1]))).sum(1) for r in record]
+    return [(r["obs"], r["action"], r["reward"]) for r in record], codes
+
+
+def probe_variant(cfg: tdmpc.AgentConfig, episodes: list, modes: list | None = None, updates: int = 2000, every: int = 500,
+                  permutations: int = 200, seed: int = 0) -> list[dict]:  # fmt: skip
+    """Train one agent on episodes[:-1] (the same batches for any cfg); every `every` updates a row of training metrics
+    averaged since the last, the held-out episode's latent variance and rank, at the end each gate's MI with its modes."""
     torch.manual_seed(seed)
     obs_dim, action_dim, length = episodes[0][0].shape[1], episodes[0][1].shape[1], len(episodes[0][1])
     agent = tdmpc.TDMPC2(cfg, obs_dim, action_dim, episode_lengths=(length,))
     buffer = tdmpc.ReplayBuffer(len(episodes) * length, obs_dim, action_dim, cfg.horizon, length, seed=seed)
     for episode in episodes[:-1]:
         buffer.add(*episode)
-    held_out = torch.as_tensor(episodes[-1][0])
+    held_obs, held_action = episodes[-1][0], episodes[-1][1]
     rows, sums = [], {}
     for i in range(1, updates + 1):
         metrics = agent.update(*buffer.sample(cfg.batch_size, agent.device)[:3])
@@ -1057,45 +1023,51 @@ def probe_variant(cfg: tdmpc.AgentConfig, episodes: list, updates: int, every: i
             sums[k] = sums.get(k, 0.0) + float(metrics.get(k, float("nan")))
         if i % every == 0:
             with torch.no_grad():
-                z = agent.model.encode(held_out)  # (L+1, latent)
+                z = agent.model.encode(torch.as_tensor(held_obs))  # (L+1, latent)
             row = {"update": i, **{k: v / every for k, v in sums.items()}}
             rows.append({**row, "latent_var": float(z.var(0).mean()), "latent_rank": float(tdmpc.effective_rank(z))})
             sums = {}
+    if modes is not None and cfg.dynamics != "mlp":
+        for name, reward in (("", False), ("reward_", True)):
+            w = gate_weights(agent, held_obs, held_action, reward=reward)
+            mi = mi_test(w.argmax(1), modes[-1], permutations, seed)
+            rows[-1] |= {f"{name}mode_mi_bits": mi["mi_bits"], f"{name}mode_mi_shuffled_p95": mi["shuffled_p95"]}
     return rows
 
 
 def run_probe(cmd: Probe) -> None:
-    require_positive(updates=cmd.updates, every=cmd.every)
+    require_positive(updates=cmd.updates, every=cmd.every, permutations=cmd.permutations)
     unknown = [v for v in cmd.variants if v not in PROBE_VARIANTS]
     if unknown:
         raise UsageError(f"unknown probe variant {', '.join(unknown)}; choose from {', '.join(PROBE_VARIANTS)}")
     if cmd.episodes < 2:
         raise UsageError(f"--episodes must be at least 2 (one is held out), got {cmd.episodes}")
-    episodes = random_episodes(cmd.task, cmd.episodes, cmd.seed)
+    if (cmd.data == "agent") != (cmd.checkpoint is not None):
+        raise UsageError("--data agent needs --checkpoint (the agent whose episodes are recorded), and only it takes one")
+    if cmd.data == "synthetic":
+        episodes, modes = synthetic_episodes(cmd.episodes, cmd.seed)
+    elif cmd.data == "agent":
+        episodes, modes = agent_episodes(cmd.checkpoint, cmd.episodes, cmd.seed)
+    else:
+        episodes, modes = random_episodes(cmd.task, cmd.episodes, cmd.seed), None
     rows = []
     for name in cmd.variants:
         cfg = tdmpc.AgentConfig(**{**PROBE_SETTINGS, **PROBE_VARIANTS[name]})
         start = time.perf_counter()
-        rows += [{"variant": name, **row} for row in probe_variant(cfg, episodes, cmd.updates, cmd.every, cmd.seed)]
+        trained = probe_variant(cfg, episodes, modes, cmd.updates, cmd.every, cmd.permutations, cmd.seed)
+        rows += [{"data": cmd.data, "variant": name, **row} for row in trained]
         print(f"{name}: {cmd.updates} updates in {time.perf_counter() - start:.0f} s", flush=True)
-    columns = ["variant", "update", "reward_loss", "latent_var", "latent_rank", "identity_ratio", "gate_entropy"]
-    print_table(rows, columns + ["gate_routing", "expert_load_max", "reward_gate_entropy", "reward_gate_routing"])
+    columns = ["variant", "update", "reward_loss", "identity_ratio", "latent_rank", "gate_entropy", "gate_routing",
+               "expert_load_max", "reward_gate_entropy", "reward_gate_routing"]  # fmt: skip
+    print_table(rows, columns + (["mode_mi_bits", "mode_mi_shuffled_p95", "reward_mode_mi_bits"] if modes else []))
     write_csv(cmd.out, rows)
     print(f"-> {cmd.out}")
 
 
 # ------------------------------------------------------------------------------------- command line
-COMMANDS = {
-    "returns": (Returns, run_returns),
-    "curves": (Curves, run_curves),
-    "fidelity": (Fidelity, run_fidelity),
-    "gating": (Gating, run_gating),
-    "tsne": (Tsne, run_tsne),
-    "transfer": (Transfer, run_transfer),
-    "speed": (Speed, run_speed),
-    "probe": (Probe, run_probe),
-    "gradients": (Gradients, run_gradients),
-}
+COMMANDS = {"returns": (Returns, run_returns), "curves": (Curves, run_curves), "fidelity": (Fidelity, run_fidelity),
+            "gating": (Gating, run_gating), "tsne": (Tsne, run_tsne), "transfer": (Transfer, run_transfer),
+            "speed": (Speed, run_speed), "probe": (Probe, run_probe), "gradients": (Gradients, run_gradients)}  # fmt: skip
 
 
 def cli(argv: list[str]) -> int:
@@ -1103,7 +1075,7 @@ def cli(argv: list[str]) -> int:
     commands = {name: cls for name, (cls, _) in COMMANDS.items()}
     cmd = parse_cli(lambda: tyro.extras.subcommand_cli_from_dict(commands, args=argv, prog="eval.py"))
     try:
-        COMMANDS[{cls: name for name, (cls, _) in COMMANDS.items()}[type(cmd)]][1](cmd)
+        {cls: run for cls, run in COMMANDS.values()}[type(cmd)](cmd)
         return 0
     except (UsageError, tdmpc.CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)

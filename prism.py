@@ -1,6 +1,6 @@
 """PRISM: the gated orthogonal mixture of experts of the Prismatic World Model (paper §III-B, Algorithm 1).
 
-Implements, for a batch of inputs x = [z, a] (or [z, a, e_task]) and gate context c = x:
+For a batch of inputs x = [z, a] (or [z, a, e_task]) and gate context c = x:
 
     u_k = E_k(x)                                   K expert MLPs, run as one batched matmul per layer
     v~_k = u_k - sum_{i<k} <v_i, u_k> v_i          Eq. 5: stabilised classical Gram-Schmidt over the K axis
@@ -9,17 +9,14 @@ Implements, for a batch of inputs x = [z, a] (or [z, a, e_task]) and gate contex
     m = sum_k w_k v_k                              the mixture, in R^h, ||m|| <= 1
     y = W LayerNorm(m) + b                         shared output head on the mixture rescaled to norm ~sqrt(h)
 
-The LayerNorm gives the head an input of the scale a TD-MPC2 hidden layer has (the v_k are unit vectors, so
-||m|| <= 1 against ~sqrt(h)); without it (`mixture="unit"`) the head learns ~sqrt(h) times slower under Adam
-and the gate goes one-hot to make its output larger. `Dynamics` wraps a head into TD-MPC2's latent transition:
-by default z' = SimNorm(LayerNorm(y)), TD-MPC2's own ending; the residual forms of eq:prism_dynamics
-(z_{t+1} = z_t + sum_k w_k v_k) are options, because one that is an identity at initialisation lets the
-consistency loss be met by an encoder that stops moving (see the README, "Implementation details"). Three
-families share one interface:
-`prism` (orthogonal MoE), `moe` (the same without Gram-Schmidt) and `mlp` (TD-MPC2's monolithic net).
-Only torch is needed: copy this file into another project as it is.
+The LayerNorm gives the head an input of a TD-MPC2 hidden layer's scale (||m|| <= 1 against ~sqrt(h)); without it
+(`mixture="unit"`) the head learns ~sqrt(h) times slower under Adam and the gate goes one-hot to make its output larger.
+`Dynamics` wraps a head into TD-MPC2's latent transition, by default z' = SimNorm(LayerNorm(y)) as TD-MPC2 ends; the
+residual forms of eq:prism_dynamics (z_{t+1} = z_t + sum_k w_k v_k) are options, because one that is an identity at
+initialisation lets the consistency loss be met by an encoder that stops moving. Three families share one interface:
+`prism` (orthogonal MoE), `moe` (the same without Gram-Schmidt) and `mlp` (TD-MPC2's monolithic net). Only torch is needed.
 
-    python -c "import torch, prism; b = prism.PrismBlock(10, 3, num_experts=4, expert_dim=16); print(b(torch.randn(5, 10)).shape)"
+    python -c "import torch, prism; print(prism.PrismBlock(10, 3, num_experts=4, expert_dim=16)(torch.randn(5, 10)).shape)"
 """
 
 from typing import Literal, get_args
@@ -37,8 +34,8 @@ RESIDUALS, MIXTURES, GATE_NETS = get_args(Residual), get_args(Mixture), get_args
 
 
 def mish(x: torch.Tensor) -> torch.Tensor:
-    """Mish, x * tanh(softplus(x)), in the closed form x * n / (n + 2) with n = e^x (e^x + 2): the same function to
-    float32 rounding, about 2.6x faster than torch's own kernel on a 2-core AVX2 CPU (Mish is a large share of a plan)."""
+    """Mish, x * tanh(softplus(x)), in the closed form x * n / (n + 2) with n = e^x (e^x + 2): the same function to float32
+    rounding, and faster than torch's kernel on the CPU, where Mish is a large share of a plan."""
     e = torch.exp(x.clamp(max=20.0))  # beyond 20, n / (n + 2) == 1 in float32
     n = e * (e + 2)
     return x * n / (n + 2)
@@ -50,8 +47,7 @@ class Mish(nn.Module):
 
 
 class SimNorm(nn.Module):
-    """Simplicial normalisation (TD-MPC2): a softmax over consecutive groups of `simplex_dim` features (in float32, also
-    under bf16 autocast)."""
+    """Simplicial normalisation (TD-MPC2): a softmax over consecutive groups of `simplex_dim` features, in float32."""
 
     def __init__(self, simplex_dim: int = 8):
         super().__init__()
@@ -64,8 +60,7 @@ class SimNorm(nn.Module):
 
 
 class LayerNorm(nn.LayerNorm):
-    """nn.LayerNorm computed in float32 whatever its input's dtype: under --precision bf16 the matmuls before it run in
-    bfloat16 and its statistics (and everything up to the next matmul) stay float32. A no-op cast in float32."""
+    """nn.LayerNorm computed in float32 whatever the input dtype: under bf16 autocast its statistics stay float32."""
 
     def forward(self, x):
         return F.layer_norm(x.float(), self.normalized_shape, self.weight, self.bias, self.eps)
@@ -90,12 +85,10 @@ def mlp(
 
 
 class StackedLinear(nn.Module):
-    """K independent Linear layers (optionally -> LayerNorm -> Mish) held as one (K, in, out) weight.
+    """K independent Linear layers (optionally -> LayerNorm -> Mish) held as one (K, in, out) weight: the experts, the Qs.
 
-    forward(x) takes x of shape (N, in), shared by all K, or (K, N, in), and returns (K, N, out) from a
-    single batched matmul. `idx` selects a subset of the K members, `detach` uses the weights without
-    gradient (TD-MPC2's policy loss reads the Q ensemble this way). Used for the experts and the Q ensemble.
-    """
+    forward(x) maps x (N, in), shared by all K, or (K, N, in) to (K, N, out) with one batched matmul. `idx` selects a
+    subset of the members, `detach` uses the weights without gradient (TD-MPC2's policy loss reads the Qs this way)."""
 
     def __init__(self, num: int, in_dim: int, out_dim: int, normed: bool = True, dropout: float = 0.0):
         super().__init__()
@@ -129,8 +122,7 @@ def gram_schmidt(u: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
 
     v~_k = u_k - sum_{i<k} <v_i, u_k> v_i,  v_k = v~_k / (||v~_k||_2 + eps). Differentiable, and finite for zero
     or collinear inputs: ||v_k|| = ||v~_k|| / (||v~_k|| + eps) <= 1, so a degenerate expert gives a short vector (zero for
-    u_k = 0) instead of a division by zero. Loops over K only.
-    """
+    u_k = 0) instead of a division by zero. Loops over K only."""
     vs = []
     for k in range(u.shape[-2]):
         u_k = u[..., k, :]  # (..., h)
@@ -145,12 +137,9 @@ def gram_schmidt_coefficients(u: torch.Tensor, eps: float = 1e-6) -> tuple[torch
     """Eq. 5 in coefficient space: the lower-triangular C (..., K, K) with v = C u, and the Gram matrix G = u u^T.
 
     The same recursion as gram_schmidt, on K x K numbers instead of h-vectors: writing v_i = sum_j C_ij u_j,
-    <v_i, u_k> = (C G)_ik and ||v~_k||^2 = r_k G r_k^T for the coefficients r_k of v~_k. It touches u twice, for G and
-    for whatever combines the v_k (a mixture sum_k w_k v_k = (w^T C) u needs no (..., K, h) tensor v at all), so it
-    is the form the compiled block uses (PrismBlock.fused). Float32 agrees with gram_schmidt to ~1e-7 for unrelated
-    experts; like it, the error grows as experts become collinear (squared norms lose more digits there: both are
-    ~1e-3 at cosine 0.99).
-    """
+    <v_i, u_k> = (C G)_ik and ||v~_k||^2 = r_k G r_k^T for the coefficients r_k of v~_k. A mixture sum_k w_k v_k =
+    (w^T C) u then needs no (..., K, h) tensor v at all: the form the compiled block uses (PrismBlock.fused). It agrees
+    with gram_schmidt to float32 rounding; both lose digits as experts become collinear, this one (squared norms) more."""
     gram = u @ u.transpose(-1, -2)  # (..., K, K), <u_j, u_k>
     eye = torch.eye(u.shape[-2], dtype=u.dtype, device=u.device)
     rows = []  # C_i (..., K) for i < k
@@ -165,12 +154,10 @@ def gram_schmidt_coefficients(u: torch.Tensor, eps: float = 1e-6) -> tuple[torch
 
 
 class Gate(nn.Module):
-    """The gate network G(c) -> (N, K) logits; the paper leaves it unspecified. 'linear': a Linear on the raw c, init
-    std 0.02 (TD-MPC2's). 'layernorm': a Linear on LayerNorm(c) (no affine: the Linear absorbs it), init std
-    1/sqrt(d_c), so that logits vary by O(1) across a batch from the start. SimNorm latents are mostly a constant
-    vector (||z|| ~ 1.46 against ||z - mean z|| ~ 0.82 on walker), so on the raw c a 0.02-init gate sees logits that
-    differ by ~0.03 between states, and stays uniform. top_k > 0 keeps the top_k largest logits (a softmax over them:
-    the top-k weights renormalised to sum 1)."""
+    """The gate network G(c) -> (N, K) logits; the paper leaves it unspecified. 'linear': a Linear on the raw c, init std
+    0.02 (TD-MPC2's). 'layernorm': a Linear on LayerNorm(c) (no affine: the Linear absorbs it), init std 1/sqrt(d_c), so
+    that logits vary by O(1) across a batch from the start: SimNorm latents are mostly a constant vector, on which a
+    0.02-init gate stays uniform. top_k > 0 keeps the top_k largest logits (the top-k weights renormalised to sum 1)."""
 
     def __init__(self, in_dim: int, num_experts: int, net: str = "linear", top_k: int = 0):
         super().__init__()
@@ -197,26 +184,14 @@ class PrismBlock(nn.Module):
     """The PRISM block: K experts, Gram-Schmidt (Eq. 5), a softmax gate with temperature, a shared head. With
     orthogonal=False it is the `moe` family, the paper's vanilla-MoE ablation: the same block without Gram-Schmidt.
 
-    forward(x) maps (..., in_dim) -> (..., out_dim); forward(x, diagnostics=True) also returns a dict of detached
-    per-call statistics (gate weights, gate entropy, routing information, orthogonality error, per-expert load) and
-    `routing_objective`, the routing information with a graph that reaches the gate's parameters only (--gate-balance). Nothing is kept
-    between calls except the temperature buffer `tau`, which the learner sets from its schedule. `fused` (set by
-    TDMPC2.compile) computes Gram-Schmidt and the mixture as gram_schmidt_coefficients and (w^T C) u, without the
-    (N, K, h) basis; the default is Eq. 5 as written, the reference.
-    """
+    forward(x) maps (..., in_dim) -> (..., out_dim); forward(x, diagnostics=True) also returns moe_diagnostics' detached
+    statistics and `routing_objective`, the routing information with a graph that reaches only the gate's parameters
+    (--gate-balance). The only state is the temperature buffer `tau`, which the learner sets. `fused` (set by
+    TDMPC2.compile) computes the mixture as (w^T C) u with gram_schmidt_coefficients, without the (N, K, h) basis; the
+    default, Eq. 5 as written, is the reference."""
 
-    def __init__(
-        self,
-        in_dim: int,
-        out_dim: int,
-        num_experts: int,
-        expert_dim: int,
-        orthogonal: bool = True,
-        eps: float = 1e-6,
-        mixture: str = "layernorm",
-        gate: str = "linear",
-        top_k: int = 0,
-    ):
+    def __init__(self, in_dim: int, out_dim: int, num_experts: int, expert_dim: int, orthogonal: bool = True,
+                 eps: float = 1e-6, mixture: str = "layernorm", gate: str = "linear", top_k: int = 0):  # fmt: skip
         super().__init__()
         if mixture not in MIXTURES:
             raise ValueError(f"unknown mixture {mixture!r}; choose one of {', '.join(MIXTURES)}")
@@ -274,26 +249,13 @@ def moe_diagnostics(w: torch.Tensor, gram: torch.Tensor) -> dict[str, torch.Tens
     """Gate weights w (N, K), mean gate entropy H(w) in nats, routing information H(mean w) - mean H(w), mean
     ||V V^T - I||_F from the basis' Gram matrix V V^T (N, K, K), per-expert load (mean w, (K,))."""
     eye = torch.eye(gram.shape[-1], device=gram.device)
-    return {
-        "w": w.detach(),  # no_grad does not detach an input: an undetached w would keep the update's graph alive
-        "entropy": gate_entropy(w).mean(),
-        "routing": routing_information(w),
-        "ortho_error": torch.linalg.matrix_norm(gram - eye).mean(),
-        "load": w.mean(0),
-    }
+    # w.detach(): no_grad does not detach an input, and an undetached w would keep the update's graph alive
+    return {"w": w.detach(), "entropy": gate_entropy(w).mean(), "routing": routing_information(w),
+            "ortho_error": torch.linalg.matrix_norm(gram - eye).mean(), "load": w.mean(0)}  # fmt: skip
 
 
-def make_head(
-    family: str,
-    in_dim: int,
-    out_dim: int,
-    mlp_dim: int,
-    num_experts: int,
-    expert_dim: int,
-    **block,
-) -> nn.Module:
-    """The dynamics or reward network of one family: `mlp` is TD-MPC2's 2-hidden-layer MLP of width mlp_dim; `block`
-    holds the PrismBlock's options (eps, mixture, gate, top_k)."""
+def make_head(family: str, in_dim: int, out_dim: int, mlp_dim: int, num_experts: int, expert_dim: int, **block) -> nn.Module:
+    """The dynamics or reward net of a family (mlp: TD-MPC2's 2-hidden-layer MLP); `block`: the PrismBlock's options."""
     if family == "mlp":
         return mlp(in_dim, [mlp_dim, mlp_dim], out_dim)
     if family in ("prism", "moe"):
@@ -304,8 +266,8 @@ def make_head(
 class Dynamics(nn.Module):
     """Latent transition z' = f(z, x). MoE families, by `residual`: 'none' SimNorm(LayerNorm(head(x))), the default:
     TD-MPC2's ending, and the authors' structure; 'log' SimNorm(log z + head(x)) (a zero update returns z exactly, so
-    an encoder that stops moving meets the consistency loss: the earlier default); 'linear' SimNorm(z + head(x)),
-    eq:prism_dynamics as printed (z_{t+1} = z_t + y). mlp: SimNorm(LayerNorm(head(x))), TD-MPC2's own."""
+    an encoder that stops moving meets the consistency loss); 'linear' SimNorm(z + head(x)), eq:prism_dynamics as
+    printed (z_{t+1} = z_t + y). mlp: SimNorm(LayerNorm(head(x))), TD-MPC2's own."""
 
     def __init__(self, head: nn.Module, simplex_dim: int = 8, residual: str = "none"):
         super().__init__()

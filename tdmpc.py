@@ -1,16 +1,15 @@
 """TD-MPC2 (Hansen et al., 2024) with a PRISM world model: networks, losses, update, MPPI planner, replay buffer.
 
-The algorithm is TD-MPC2's with its official defaults (see DESIGN.md); only the dynamics and reward networks
-change, to one of the families of prism.py (paper §IV: "replacing only monolithic dynamics and reward models").
-Multi-task support follows TD-MPC2: a learned task embedding fed to every component and per-task action masks.
+The algorithm and its hyperparameters are TD-MPC2's official defaults; only the dynamics and reward networks change,
+to one of the families of prism.py (paper §IV: "replacing only monolithic dynamics and reward models"). Multi-task
+support follows TD-MPC2: a learned task embedding fed to every component and per-task action masks.
 
-    python -c "import numpy, tdmpc; a = tdmpc.TDMPC2(tdmpc.AgentConfig(model_size=1), 5, 1); print(a.act(numpy.zeros(5), t0=True))"
+    python -c "import numpy, tdmpc; print(tdmpc.TDMPC2(tdmpc.AgentConfig(model_size=1), 5, 1).act(numpy.zeros(5), t0=True))"
 """
 
 import copy
 import os
 import dataclasses
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, get_args
 
@@ -22,12 +21,7 @@ import torch.nn.functional as F
 import prism
 
 # model size -> (encoder width, mlp width, latent dim, number of Qs), TD-MPC2's presets
-MODEL_SIZES = {
-    1: (256, 384, 128, 2),
-    5: (256, 512, 512, 5),
-    19: (1024, 1024, 768, 5),
-    48: (1792, 1792, 768, 5),
-}
+MODEL_SIZES = {1: (256, 384, 128, 2), 5: (256, 512, 512, 5), 19: (1024, 1024, 768, 5), 48: (1792, 1792, 768, 5)}
 ENCODER_LAYERS = {1: 1, 5: 1, 19: 2, 48: 3}  # hidden layers of the encoder (TD-MPC2: max(num_enc_layers - 1, 1))
 PolicyUpdate = Literal["tdmpc2", "imagined", "imagined-return"]
 TauSchedule = Literal["linear", "feedback"]
@@ -35,7 +29,7 @@ Precision = Literal["fp32", "bf16"]  # bf16: matmuls under torch.autocast; norma
 POLICY_UPDATES = get_args(PolicyUpdate)
 
 
-@dataclass
+@dataclasses.dataclass
 class AgentConfig:
     """TD-MPC2 + PRISM hyperparameters (defaults: official TD-MPC2, PRISM K=4)."""
 
@@ -48,25 +42,20 @@ class AgentConfig:
     gs_eps: float = 1e-6
     """eps of the stabilised Gram-Schmidt, Eq. 5"""
     residual: prism.Residual = "none"
-    """residual of the prism/moe dynamics: none (SimNorm(LayerNorm(y)), TD-MPC2's ending, default), log (SimNorm(log z +
-    y), an identity at initialisation) or linear (SimNorm(z + y), the paper's equation as printed)"""
+    """prism/moe dynamics ending: none (SimNorm(LayerNorm(y)), TD-MPC2's), log (SimNorm(log z + y)), linear (SimNorm(z + y))"""
     mixture: prism.Mixture = "layernorm"
-    """what the prism/moe output head reads: layernorm (LayerNorm(m), norm ~sqrt(h), default) or unit (m itself, ||m||
-    <= 1: the earlier block)"""
+    """what the prism/moe output head reads: layernorm (LayerNorm(m), norm ~sqrt(h)) or unit (m itself, ||m|| <= 1)"""
     gate: prism.GateNet = "linear"
-    """the gate network G(c): linear (a Linear on the raw c, init std 0.02) or layernorm (a Linear on LayerNorm(c), init
-    std 1/sqrt(d_c))"""
+    """gate network G(c): linear (a Linear on the raw c, init std 0.02) or layernorm (on LayerNorm(c), init std 1/sqrt(d_c))"""
     gate_top_k: int = 0
     """keep the N largest gate weights of each sample, renormalised to sum 1 (0 = dense, the paper's gate)"""
     gate_balance: float = 0.0
-    """coefficient of the routing objective added to the world-model loss: minus the routing information H(mean_B w) -
-    mean_B H(w) of each gate (sharp per sample, balanced over the batch); 0 = off"""
+    """weight of minus each gate's routing information H(mean_B w) - mean_B H(w) in the world-model loss (0 = off)"""
     gate_balance_warmup: int = 10_000
     """updates over which the --gate-balance coefficient ramps linearly from 0 (experts first, then routing)"""
     tau_schedule: TauSchedule = "linear"
-    """gate temperature schedule: linear (--tau-start to --tau-end over --tau-decay-updates) or feedback (the authors'
-    code: from 1.8, tau += --tau-feedback-step * tanh(0.75 ln K - H) per update, in [0.5, 2], each gate from its own
-    entropy H, frozen for the first 5% of --tau-decay-updates)"""
+    """gate temperature schedule: linear (--tau-start to --tau-end over --tau-decay-updates) or feedback (the authors': from
+    1.8, tau += --tau-feedback-step * tanh(0.75 ln K - H), H the gate's entropy, in [0.5, 2], frozen for 5% of the decay)"""
     tau_start: float = 1.0
     """gate temperature at the first update (linear schedule)"""
     tau_end: float = 0.5
@@ -106,41 +95,44 @@ class AgentConfig:
     rho: float = 0.5
     """temporal weight of the losses over the horizon"""
     consistency_coef: float = 20.0
+    """weight of the latent consistency loss"""
     reward_coef: float = 0.1
+    """weight of the reward loss"""
     value_coef: float = 0.1
+    """weight of the value (Q) loss"""
     entropy_coef: float = 1e-4
+    """weight of the policy prior's entropy bonus"""
     grad_clip: float = 20.0
+    """gradient-norm clip of the world-model and the policy updates"""
     polyak: float = 0.01
     """target-Q Polyak coefficient"""
     num_bins: int = 101
     """two-hot bins for reward and value regression (symlog space)"""
     vmin: float = -10.0
+    """lower end of the two-hot support (symlog space)"""
     vmax: float = 10.0
+    """upper end of the two-hot support (symlog space)"""
     simnorm_dim: int = 8
+    """group size of the latent's SimNorm"""
     task_dim: int | None = None
     """task embedding size in multi-task training (default 96; train.py uses 64 for mt30 at model sizes 5-48)"""
     dropout: float = 0.01
     """dropout on the first Q layer"""
     policy_update: PolicyUpdate = "tdmpc2"
-    """how the policy prior learns: tdmpc2 (TD-MPC2's: pi on the latents of the data's actions, no gradient through the
-    dynamics), imagined (the paper's Algorithm 1: an H-step rollout of pi through the model, -(1/H) sum_j Q/scale +
-    entropy, backpropagated through the dynamics) or imagined-return (PWM-style: discounted model rewards plus a
-    terminal Q along the same rollout)"""
+    """policy prior objective: tdmpc2 (TD-MPC2's, on the data's latents), imagined (Algorithm 1: -(1/H) sum_j Q/scale +
+    entropy along an H-step model rollout of pi) or imagined-return (PWM-style: model rewards plus a terminal Q)"""
     mpc: bool = True
     """plan with MPPI (--no-mpc: act from the policy prior alone, the PWM setting)"""
 
     def widths(self) -> dict[str, int]:
-        """The sizes this config builds (the preset's, overridden by the flags): enc, mlp, latent, expert, num_q, and task
-        (the task embedding of a multi-task agent)."""
-        enc_dim, mlp_dim, latent_dim, num_q = MODEL_SIZES[self.model_size]
-        mlp_dim = self.mlp_dim or mlp_dim
-        expert, task = self.expert_dim or mlp_dim // 2, self.task_dim or 96
-        return dict(enc=self.enc_dim or enc_dim, mlp=mlp_dim, latent=self.latent_dim or latent_dim, expert=expert,
-                    num_q=num_q, task=task)  # fmt: skip
+        """The sizes this config builds (the preset's, overridden by the flags): enc, mlp, latent, expert, num_q, task."""
+        enc, mlp, latent, num_q = MODEL_SIZES[self.model_size]
+        mlp = self.mlp_dim or mlp
+        return dict(enc=self.enc_dim or enc, mlp=mlp, latent=self.latent_dim or latent, expert=self.expert_dim or mlp // 2,
+                    num_q=num_q, task=self.task_dim or 96)  # fmt: skip
 
     def block_options(self) -> list[tuple[str, str]]:
-        """The prism/moe block's settings that differ from the default, as (run-name part, description) pairs, e.g.
-        [("layernorm-gate", "layernorm gate"), ("top2", "top-2 gate")]."""
+        """The block's non-default settings as (run-name part, description): [("layernorm-gate", "layernorm gate"), ...]."""
         d = AgentConfig.__dataclass_fields__
         options = [
             (self.residual != d["residual"].default, f"{self.residual}-residual", f"{self.residual} residual"),
@@ -153,8 +145,7 @@ class AgentConfig:
         return [(name, text) for differs, name, text in options if differs]
 
     def family(self) -> str:
-        """Run-name part: 'mlp', 'prism-k4', 'moe-k2', and a suffix for a block other than the default
-        ('prism-k4-layernorm-gate-top2')."""
+        """Run-name part: 'mlp', 'prism-k4', 'moe-k2', plus the non-default block options ('prism-k4-layernorm-gate-top2')."""
         if self.dynamics == "mlp":
             return "mlp"
         return f"{self.dynamics}-k{self.num_experts}" + "".join(f"-{name}" for name, _ in self.block_options())
@@ -212,8 +203,7 @@ class RunningScale(nn.Module):
 
 
 def agent_config(saved: dict) -> AgentConfig:
-    """The AgentConfig of a saved run (config.json's "agent"); a setting it lacks (older than the run) takes its default,
-    unknown keys are dropped."""
+    """The AgentConfig of a saved run (config.json's "agent"): missing fields take their default, unknown keys are dropped."""
     fields = {f.name for f in dataclasses.fields(AgentConfig)}
     return AgentConfig(**{k: v for k, v in saved.items() if k in fields})
 
@@ -221,14 +211,7 @@ def agent_config(saved: dict) -> AgentConfig:
 class WorldModel(nn.Module):
     """Encoder, dynamics, reward (one prism.py family), tanh-Gaussian policy prior, Q ensemble and target Qs."""
 
-    def __init__(
-        self,
-        cfg: AgentConfig,
-        obs_dim: int,
-        action_dim: int,
-        num_tasks: int = 1,
-        action_masks=None,
-    ):
+    def __init__(self, cfg: AgentConfig, obs_dim: int, action_dim: int, num_tasks: int = 1, action_masks=None):
         super().__init__()
         w = cfg.widths()
         enc_dim, mlp_dim, latent_dim, expert_dim, num_q = w["enc"], w["mlp"], w["latent"], w["expert"], w["num_q"]
@@ -237,32 +220,22 @@ class WorldModel(nn.Module):
         task_dim = w["task"] if self.multitask else 0
         if self.multitask:
             self.task_emb = nn.Embedding(num_tasks, task_dim, max_norm=1.0)
-        masks = (
-            torch.ones(num_tasks, action_dim) if action_masks is None else torch.as_tensor(action_masks, dtype=torch.float32)
-        )
-        self.register_buffer("action_masks", masks)  # (num_tasks, action_dim)
+        if action_masks is None:
+            action_masks = torch.ones(num_tasks, action_dim)
+        self.register_buffer("action_masks", torch.as_tensor(action_masks, dtype=torch.float32))  # (num_tasks, action_dim)
         self.bins = (cfg.vmin, cfg.vmax, cfg.num_bins)
         self.log_std_min, self.log_std_max = -10.0, 2.0
-
-        self.encoder = prism.mlp(
-            obs_dim + task_dim,
-            [enc_dim] * ENCODER_LAYERS[cfg.model_size],
-            latent_dim,
-            act=prism.SimNorm(cfg.simnorm_dim),
-        )
+        enc_hidden = [enc_dim] * ENCODER_LAYERS[cfg.model_size]
+        self.encoder = prism.mlp(obs_dim + task_dim, enc_hidden, latent_dim, act=prism.SimNorm(cfg.simnorm_dim))
         xa_dim = latent_dim + action_dim + task_dim
         block = dict(eps=cfg.gs_eps, mixture=cfg.mixture, gate=cfg.gate, top_k=cfg.gate_top_k)
         head = prism.make_head(cfg.dynamics, xa_dim, latent_dim, mlp_dim, cfg.num_experts, expert_dim, **block)
         self.dynamics = prism.Dynamics(head, cfg.simnorm_dim, cfg.residual)
         self.reward = prism.make_head(cfg.dynamics, xa_dim, cfg.num_bins, mlp_dim, cfg.num_experts, expert_dim, **block)
         self.pi = prism.mlp(latent_dim + task_dim, [mlp_dim, mlp_dim], 2 * action_dim)
-        self.qs = nn.ModuleList(  # the Q ensemble as stacked weights: num_q members in each layer
-            [
-                prism.StackedLinear(num_q, xa_dim, mlp_dim, dropout=cfg.dropout),
-                prism.StackedLinear(num_q, mlp_dim, mlp_dim),
-                prism.StackedLinear(num_q, mlp_dim, cfg.num_bins, normed=False),
-            ]
-        )
+        q1 = prism.StackedLinear(num_q, xa_dim, mlp_dim, dropout=cfg.dropout)  # Q ensemble: num_q members stacked per layer
+        q2 = prism.StackedLinear(num_q, mlp_dim, mlp_dim)
+        self.qs = nn.ModuleList([q1, q2, prism.StackedLinear(num_q, mlp_dim, cfg.num_bins, normed=False)])
         self.apply(prism.init_weights)
         if self.multitask:  # TD-MPC2: task embeddings start uniform in +-0.02
             nn.init.uniform_(self.task_emb.weight, -0.02, 0.02)
@@ -271,8 +244,7 @@ class WorldModel(nn.Module):
         self.target_qs = copy.deepcopy(self.qs).requires_grad_(False)
 
     def train(self, mode: bool = True):
-        """Train or eval mode for every module but the target Qs, which stay in eval mode: their first-layer dropout
-        would make the TD target random (official TD-MPC2 keeps them in eval mode too)."""
+        """Set the mode of all but the target Qs, kept in eval mode as in TD-MPC2: dropout would randomise the TD target."""
         super().train(mode)
         self.target_qs.train(False)
         return self
@@ -300,9 +272,8 @@ class WorldModel(nn.Module):
         return self.reward(x)
 
     def policy(self, z, task=None):
-        """Tanh-Gaussian prior: returns (action, mean action, entropy), masked per task. The entropy is TD-MPC2's
-        scaled one, -(action_dim x log N(pre-tanh sample; mean, std)), without the tanh correction; action_dim is the
-        task's own."""
+        """Tanh-Gaussian prior: returns (action, mean action, entropy), masked per task. The entropy is TD-MPC2's scaled
+        one, -(action_dim x log N(pre-tanh sample; mean, std)) with the task's own action_dim, without the tanh correction."""
         mean, log_std = self.pi(self.with_task(z, task)).float().chunk(2, dim=-1)
         log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (torch.tanh(log_std) + 1)
         eps = torch.randn_like(mean)
@@ -334,12 +305,8 @@ class WorldModel(nn.Module):
 
 @torch.no_grad()
 def effective_rank(z: torch.Tensor) -> torch.Tensor:
-    """exp(H(p)) of a batch z (B, L) centred over B, p its normalised singular values: 1 for a line, L for a ball.
-
-    The singular values are the square roots of the eigenvalues of the smaller Gram matrix (B x B or L x L), formed in
-    float64 so that squaring loses no digits that float32 kept. Every update logs it: on a 2-core AVX2 CPU this takes
-    6.2 ms at size 5's (256, 512) against svdvals' 12.7 ms (1.5% of a compiled update), 1.1 against 1.3 ms at size 1's
-    (256, 128); the number is svdvals' to ~1e-6 (a test)."""
+    """exp(H(p)) of a batch z (B, L) centred over B, p its normalised singular values: 1 for a line, L for a ball. They come
+    from the eigenvalues of the smaller Gram matrix (cheaper than svdvals), in float64 so that squaring loses no digits."""
     with torch.autocast(z.device.type, enabled=False):
         x = (z - z.mean(0)).double()
         s = torch.linalg.eigvalsh(x @ x.T if x.shape[0] < x.shape[1] else x.T @ x).clamp_min(0).sqrt()
@@ -349,18 +316,13 @@ def effective_rank(z: torch.Tensor) -> torch.Tensor:
 
 @torch.no_grad()
 def latent_health(z: torch.Tensor, next_z: torch.Tensor, consistency: torch.Tensor, rho: torch.Tensor) -> dict:
-    """Latent statistics of one batch: z (B, L) the encoded first observations, next_z (H, B, L) the consistency targets.
-
-    latent_var: variance over the batch, mean over features; latent_rank: its effective_rank; identity_ratio: the
-    consistency loss over that of predicting z_t+1 = z_t (rho weighted the same way), below 1 when the dynamics beats
-    "no change", near 1 when the latent barely moves."""
+    """Latent statistics of one batch, z (B, L) the encoded first observations, next_z (H, B, L) the consistency targets:
+    latent_var (variance over the batch, mean over features), latent_rank (effective_rank) and identity_ratio, the
+    consistency loss over that of predicting z_t+1 = z_t (rho-weighted alike): near 1 when the latent barely moves."""
     prev = torch.cat([z.unsqueeze(0), next_z[:-1]])  # (H, B, L): z_t for each target z_t+1
     identity = (rho * (next_z - prev).pow(2).mean(dim=(1, 2))).sum() / len(rho)
-    return {
-        "latent_var": z.var(0).mean(),
-        "latent_rank": effective_rank(z),
-        "identity_ratio": consistency / (identity + 1e-12),
-    }
+    identity_ratio = consistency / (identity + 1e-12)
+    return {"latent_var": z.var(0).mean(), "latent_rank": effective_rank(z), "identity_ratio": identity_ratio}
 
 
 class NonFiniteError(RuntimeError):
@@ -370,38 +332,20 @@ class NonFiniteError(RuntimeError):
 class TDMPC2:
     """TD-MPC2 agent: act() plans with MPPI in latent space, update() trains the world model and the policy prior."""
 
-    def __init__(
-        self,
-        cfg: AgentConfig,
-        obs_dim: int,
-        action_dim: int,
-        num_tasks: int = 1,
-        action_masks=None,
-        episode_lengths=(500,),
-        device: str = "cpu",
-        precision: Precision = "fp32",
-    ):
+    def __init__(self, cfg: AgentConfig, obs_dim: int, action_dim: int, num_tasks: int = 1, action_masks=None,
+                 episode_lengths=(500,), device: str = "cpu", precision: Precision = "fp32"):  # fmt: skip
         if precision not in get_args(Precision):
             raise ValueError(f"unknown precision {precision!r}; choose one of {', '.join(get_args(Precision))}")
         self.cfg, self.device, self.precision = cfg, torch.device(device), precision
-        self.model = (
-            WorldModel(cfg, obs_dim, action_dim, num_tasks, action_masks).to(self.device).eval()
-        )  # train() only in update
-        self.action_dim = action_dim
-        self.iterations = cfg.iterations + 2 * (action_dim >= 20)
+        self.model = WorldModel(cfg, obs_dim, action_dim, num_tasks, action_masks).to(self.device).eval()  # update() trains
+        self.action_dim, self.iterations = action_dim, cfg.iterations + 2 * (action_dim >= 20)
         m = self.model
-        self.optim = torch.optim.Adam(
-            [
-                {"params": m.encoder.parameters(), "lr": cfg.lr * 0.3},
-                {"params": [p for n, p in m.named_parameters() if not n.startswith(("encoder.", "pi.", "target_qs."))]},
-            ],
-            lr=cfg.lr,
-            fused=True,  # one kernel for all parameters: on a CPU ~3x faster than the default per-parameter loop
-        )
+        rest = [p for n, p in m.named_parameters() if not n.startswith(("encoder.", "pi.", "target_qs."))]
+        groups = [{"params": m.encoder.parameters(), "lr": cfg.lr * 0.3}, {"params": rest}]
+        self.optim = torch.optim.Adam(groups, lr=cfg.lr, fused=True)  # fused: one kernel for all parameters
         self.pi_optim = torch.optim.Adam(m.pi.parameters(), lr=cfg.lr, eps=1e-5, fused=True)
         self.scale = RunningScale().to(self.device)
-        # discount from episode length L (agent steps): clip((L/5 - 1) / (L/5), 0.95, 0.995), one per task
-        lengths = torch.as_tensor(episode_lengths, dtype=torch.float32)
+        lengths = torch.as_tensor(episode_lengths, dtype=torch.float32)  # episode length L in agent steps, one per task
         self.discounts = ((lengths / 5 - 1) / (lengths / 5)).clamp(0.95, 0.995).to(self.device)  # (num_tasks,)
         self.num_updates = 0
         self.prev_mean = torch.zeros(cfg.horizon, action_dim, device=self.device)
@@ -409,33 +353,23 @@ class TDMPC2:
         self.set_tau()
 
     def compile(self) -> None:
-        """torch.compile the three hot paths, each one graph with no graph breaks: the MPPI planner (rollouts, Q, elite
-        selection, mean/std update, all iterations), the world-model loss and the policy loss (their backward passes
-        are compiled with them). The optimiser steps and the finite checks stay eager; the eager methods are the
-        reference (a test holds compiled and eager to the same numbers). PRISM blocks switch to the fused form of
-        Gram-Schmidt and the mixture (prism.gram_schmidt_coefficients). On CUDA, mode reduce-overhead adds CUDA graphs,
-        as official TD-MPC2 does. On the CPU, inductor draws torch's own random numbers (fallback_random): its own CPU
-        kernels draw them one element at a time, and the Q ensemble's dropout masks (~2M numbers per update at size 1)
-        cost ~10% of a compiled update; compiled and eager then also share the random stream. Also on the CPU, a
-        LayerNorm's output is recomputed inside the Mish that reads it twice (realize_reads_threshold 8, inductor's
-        default 4 writes it to memory in float32 and reads it back): 33-38% off the LayerNorm + Mish kernels, which
-        are the largest elementwise cost of a plan."""
-        on_cuda = self.device.type == "cuda"
+        """torch.compile the MPPI planner and the world-model and policy losses (with backward), one graph each; optimiser
+        steps and finite checks stay eager, and the eager methods are the reference. PRISM blocks switch to the fused
+        Gram-Schmidt. CUDA: CUDA graphs, as TD-MPC2 does. CPU: fallback_random uses torch's random numbers (inductor's draw
+        one element at a time; both forms then share the stream); realize_reads_threshold 8 recomputes a LayerNorm in Mish."""
         cpu_options = {"fallback_random": True, "realize_reads_threshold": 8}
-        options = dict(mode="reduce-overhead") if on_cuda else dict(options=cpu_options)
+        options = dict(mode="reduce-overhead") if self.device.type == "cuda" else dict(options=cpu_options)
         for block in self.model.moe_blocks():  # Gram-Schmidt and the mixture without the (N, K, h) basis
             block.fused = True
         for name in ("plan", "world_model_loss", "policy_loss"):  # fullgraph: a graph break is an error, not a slowdown
             setattr(self, name, torch.compile(getattr(self, name), fullgraph=True, **options))
 
     def autocast(self):
-        """The context of the planner and the losses: with precision bf16, torch.autocast runs the matmuls in bfloat16;
-        LayerNorm, SimNorm, the gate's softmax, two-hot decoding and the losses stay float32 (see prism.LayerNorm)."""
+        """The planner's and the losses' context: bf16 autocast under precision bf16 (see Precision), else a no-op."""
         return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16")
 
     def set_tau(self) -> None:
-        """The schedules that follow num_updates: the linear gate temperature (the feedback one lives in the blocks' tau
-        buffers, moved by update() and restored with the model) and the --gate-balance coefficient's warm-up."""
+        """Schedules that follow num_updates: the linear gate temperature (feedback's is in tau buffers), balance warm-up."""
         cfg = self.cfg
         if cfg.tau_schedule == "linear":
             tau = prism.tau_schedule(self.num_updates, cfg.tau_start, cfg.tau_end, cfg.tau_decay_updates)
@@ -448,8 +382,7 @@ class TDMPC2:
         self.balance_coef.fill_(cfg.gate_balance * ramp)
 
     def tau_feedback(self, entropies: list[torch.Tensor]) -> None:
-        """The feedback schedule's step after an update, each gate from its own entropy; frozen for 5% of
-        --tau-decay-updates."""
+        """The feedback schedule's step after an update, each gate from its own entropy; frozen for 5% of tau_decay_updates."""
         if self.cfg.tau_schedule != "feedback" or self.num_updates < 0.05 * self.cfg.tau_decay_updates:
             return
         for block, entropy in zip(self.model.moe_blocks(), entropies):
@@ -457,15 +390,8 @@ class TDMPC2:
 
     # ---------------------------------------------------------------- planning
     @torch.no_grad()
-    def act(
-        self,
-        obs: np.ndarray,
-        t0: bool,
-        eval_mode: bool = False,
-        task: int | None = None,
-    ) -> np.ndarray:
-        """Plan from one observation; t0 marks the first step of an episode (no warm start). Without MPC: the policy
-        prior's action, its mean in eval mode, a sample in training."""
+    def act(self, obs: np.ndarray, t0: bool, eval_mode: bool = False, task: int | None = None) -> np.ndarray:
+        """Plan from one observation (t0: an episode's first step, no warm start); without MPC, pi's sample (mean in eval)."""
         obs = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
         task_t = None if task is None else torch.tensor([task], device=self.device)
         with self.autocast():
@@ -490,8 +416,7 @@ class TDMPC2:
 
     @torch.no_grad()
     def plan(self, obs, task, mean, eval_mode: bool):
-        """MPPI (TD-MPC2's) from the initial mean (H, A): policy-prior trajectories plus Gaussian samples, refined around
-        the elites."""
+        """MPPI (TD-MPC2's) from the initial mean (H, A): policy-prior trajectories plus Gaussian samples, refit to elites."""
         cfg, H, A = self.cfg, self.cfg.horizon, self.action_dim
         mask = torch.ones(A, device=self.device) if task is None else self.model.action_masks[task[0]]
         z0 = self.model.encode(obs, task)  # (1, L)
@@ -533,13 +458,8 @@ class TDMPC2:
 
     def update(self, obs, action, reward, task=None) -> dict[str, torch.Tensor]:
         """One gradient step on (obs (H+1, B, O), action (H, B, A), reward (H, B, 1), task (B,) or None).
-
-        Returns detached scalar tensors (no host sync here; the caller decides when to read them); with a task and a gated
-        dynamics also (num_tasks,) sums of the per-sample gate entropy and sample counts per task. Besides the losses:
-        gate entropy and largest expert load of each MoE block, and the latent's health (variance over the batch,
-        effective rank, consistency loss / loss of predicting z_t+1 = z_t), which show a collapse as it happens.
-        The losses are world_model_loss() and policy_loss(), which compile() compiles; the optimiser steps and the
-        finite checks stay eager."""
+        Returns detached tensors, without a host sync: the losses, each MoE block's gate statistics, latent_health (which
+        shows a collapse as it happens) and, with a task and a gated dynamics, (num_tasks,) per-task gate-entropy sums."""
         cfg, m = self.cfg, self.model
         tau = m.moe_blocks()[0].tau.clone() if m.moe_blocks() else torch.ones(())  # the dynamics gate's, used below
         m.train()
@@ -552,7 +472,6 @@ class TDMPC2:
                  "gate_entropy": "gate weights"}  # fmt: skip
         self.check_finite({text: out[k] for k, text in names.items() if k in out} | {"world-model gradient": grad_norm})
         self.optim.step()
-
         pi_loss, pi_entropy = self.update_pi(zs, task)
         with torch.no_grad():
             for p_target, p in zip(m.target_qs.parameters(), m.qs.parameters()):
@@ -566,9 +485,8 @@ class TDMPC2:
                       "q_scale": self.scale.value.clone(), "tau": tau}  # fmt: skip
 
     def world_model_loss(self, obs, action, reward, task=None):
-        """TD-MPC2's world-model objective on one batch: the latent rolled through the dynamics along the data's actions,
-        consistency with the encoded next observations, two-hot reward and value losses (rho-weighted over H). Returns
-        (loss, detached metrics, the rolled latents (H+1, B, L) detached for the policy step)."""
+        """TD-MPC2's world-model objective: the latent rolled along the data's actions, consistency with the encoded next
+        observations, two-hot reward and value losses, rho-weighted over H. Returns (loss, metrics, latents (H+1, B, L))."""
         cfg, m, H = self.cfg, self.model, self.cfg.horizon
         with torch.no_grad():
             next_z = m.encode(obs[1:], task)  # (H, B, L), consistency targets from the online encoder
@@ -589,7 +507,7 @@ class TDMPC2:
         consistency = consistency / H
         reward_loss, value_loss = (rho * reward_loss).mean(), (rho * value_loss).mean()
         loss = cfg.consistency_coef * consistency + cfg.reward_coef * reward_loss + cfg.value_coef * value_loss
-        out = {"consistency_loss": consistency.detach(), "reward_loss": reward_loss.detach(), "value_loss": value_loss.detach()}
+        out = dict(consistency_loss=consistency.detach(), reward_loss=reward_loss.detach(), value_loss=value_loss.detach())
         out.update(latent_health(zs[0].detach(), next_z, consistency.detach(), rho))
         if infos[0]:
             if cfg.gate_balance > 0:  # maximise each gate's routing information (dynamics: per step, averaged over H)
@@ -611,9 +529,8 @@ class TDMPC2:
         return loss, out, zs.detach()
 
     def update_pi(self, zs, task):
-        """One step of the policy prior on the latents zs (H+1, B, L) of the world-model update (detached); returns
-        (loss, mean entropy). Only the policy's parameters get gradients: Q's are detached, and with an imagined
-        rollout the gradient crosses the dynamics without reaching its parameters."""
+        """One policy-prior step on the world-model update's detached latents zs (H+1, B, L); returns (loss, mean entropy).
+        Only the policy's parameters get gradients (an imagined rollout's cross the dynamics without reaching them)."""
         with self.autocast():
             loss, entropy = self.policy_loss(zs, task)
         params = list(self.model.pi.parameters())
@@ -643,10 +560,8 @@ class TDMPC2:
         return loss, entropy.mean()
 
     def imagine(self, z, task):
-        """Roll the policy through the model for H steps from z (B, L): a_j ~ pi(z_j) (reparameterised), z_j+1 =
-        M(z_j, a_j). Returns Q(z_j, a_j) and the entropy at j = 0..H-1 (H, B, 1) and the PWM-style return sum_j
-        gamma^j r_j + gamma^H Q(z_H, pi(z_H)) (B, 1). Differentiable wrt the actions and so the policy; Q's parameters
-        are detached, the dynamics' and reward's are not (the caller takes gradients of the policy's only)."""
+        """Roll pi through the model for H steps from z (B, L), a_j ~ pi(z_j) reparameterised: returns Q(z_j, a_j) and the
+        entropy (H, B, 1), and the PWM-style return sum_j gamma^j r_j + gamma^H Q(z_H, pi(z_H)) (B, 1); Q is detached."""
         m = self.model
         discount = self.discounts[0] if task is None else self.discounts[task].unsqueeze(-1)
         qs, entropies, ret, gamma = [], [], 0.0, 1.0
@@ -661,34 +576,21 @@ class TDMPC2:
         return torch.stack(qs), torch.stack(entropies), ret
 
     def check_finite(self, values: dict[str, torch.Tensor]) -> None:
-        """Raise NonFiniteError, before the optimiser step, if any value is NaN/inf (one host sync per call, which the
-        action's transfer to the environment costs every step anyway). The message names the quantities and modules."""
+        """Raise NonFiniteError, naming the quantities and modules, before the optimiser step if any value is NaN/inf."""
         ok = torch.stack([torch.isfinite(v).all() for v in values.values()])
         if bool(ok.all()):
             return
         bad = [name for name, flag in zip(values, ok.tolist()) if not flag]
-        modules = [
-            name
-            for name, module in self.model.named_children()
-            if any(p.grad is not None and not torch.isfinite(p.grad).all() for p in module.parameters())
-            or any(not torch.isfinite(p).all() for p in module.parameters())
-        ]
+        ts = {n: [t for p in c.parameters() for t in (p, p.grad) if t is not None] for n, c in self.model.named_children()}
+        modules = [n for n, tensors in ts.items() if not all(torch.isfinite(t).all() for t in tensors)]  # weights or grads
         self.optim.zero_grad(set_to_none=True)
         self.pi_optim.zero_grad(set_to_none=True)
-        raise NonFiniteError(
-            f"non-finite {', '.join(bad)} at update {self.num_updates + 1}"
-            + (f" (non-finite weights or gradients in: {', '.join(modules)})" if modules else "")
-        )
+        where = f" (non-finite weights or gradients in: {', '.join(modules)})" if modules else ""
+        raise NonFiniteError(f"non-finite {', '.join(bad)} at update {self.num_updates + 1}{where}")
 
-    # ---------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:
-        return {
-            "model": self.model.state_dict(),
-            "optim": self.optim.state_dict(),
-            "pi_optim": self.pi_optim.state_dict(),
-            "scale": self.scale.state_dict(),
-            "num_updates": self.num_updates,
-        }
+        state = {"model": self.model.state_dict(), "optim": self.optim.state_dict(), "pi_optim": self.pi_optim.state_dict()}
+        return state | {"scale": self.scale.state_dict(), "num_updates": self.num_updates}
 
     def weights(self) -> dict:
         """What analyses need (model.pt, a few MB): no optimiser state, so training cannot resume from it."""
@@ -706,34 +608,15 @@ class TDMPC2:
 
 
 class ReplayBuffer:
-    """Preallocated episode storage; samples sub-trajectories of horizon+1 observations within one episode.
+    """Preallocated episodes (obs (L+1, O), action (L, A), reward (L,)) in contiguous rows, row i holding obs_i and the
+    action taken / reward received from it; samples sub-trajectories of horizon+1 observations within one episode."""
 
-    Episodes are added whole (obs (L+1, O), action (L, A), reward (L,)) into contiguous rows; row i holds obs_i and
-    the action taken / reward received from it. Memory is fixed by `capacity` (agent steps) at construction.
-    """
-
-    def __init__(
-        self,
-        capacity: int,
-        obs_dim: int,
-        action_dim: int,
-        horizon: int,
-        max_episode_length: int,
-        seed: int = 0,
-    ):
+    def __init__(self, capacity: int, obs_dim: int, action_dim: int, horizon: int, max_episode_length: int, seed: int = 0):
         rows = capacity + capacity // max(max_episode_length, 1) + 1  # one extra obs row per episode
-        self.obs = np.zeros((rows, obs_dim), np.float32)
-        self.action = np.zeros((rows, action_dim), np.float32)
-        self.reward = np.zeros(rows, np.float32)
-        self.task = np.zeros(rows, np.int64)
+        self.obs, self.action = np.zeros((rows, obs_dim), np.float32), np.zeros((rows, action_dim), np.float32)
+        self.reward, self.task = np.zeros(rows, np.float32), np.zeros(rows, np.int64)
         self.starts = np.zeros(rows, np.int64)  # valid slice starts
-        (
-            self.horizon,
-            self.num_rows,
-            self.num_starts,
-            self.num_steps,
-            self.num_episodes,
-        ) = horizon, 0, 0, 0, 0
+        self.horizon, self.num_rows, self.num_starts, self.num_steps, self.num_episodes = horizon, 0, 0, 0, 0
         self.rng = np.random.default_rng(seed)
 
     @property
@@ -744,49 +627,26 @@ class ReplayBuffer:
         length = len(action)
         if self.num_rows + length + 1 > len(self.obs):
             raise RuntimeError(f"replay buffer full ({self.num_steps} steps): raise --buffer-size")
-        r = slice(self.num_rows, self.num_rows + length + 1)
-        self.obs[r], self.task[r] = obs, task
-        (
-            self.action[self.num_rows : self.num_rows + length],
-            self.reward[self.num_rows : self.num_rows + length],
-        ) = (
-            action,
-            reward,
-        )
+        r = slice(self.num_rows, self.num_rows + length + 1)  # the episode's L+1 rows; the last has no action or reward
+        self.obs[r], self.task[r], self.action[r][:length], self.reward[r][:length] = obs, task, action, reward
         new_starts = np.arange(self.num_rows, self.num_rows + length + 1 - self.horizon)
         self.starts[self.num_starts : self.num_starts + len(new_starts)] = new_starts
-        self.num_rows += length + 1
-        self.num_starts += len(new_starts)
-        self.num_steps += length
-        self.num_episodes += 1
+        self.num_rows, self.num_starts = self.num_rows + length + 1, self.num_starts + len(new_starts)
+        self.num_steps, self.num_episodes = self.num_steps + length, self.num_episodes + 1
 
     def sample(self, batch_size: int, device) -> tuple[torch.Tensor, ...]:
         """Returns obs (H+1, B, O), action (H, B, A), reward (H, B, 1), task (B,) as tensors on device."""
         start = self.starts[self.rng.integers(0, self.num_starts, batch_size)]
         rows = start[None, :] + np.arange(self.horizon + 1)[:, None]  # (H+1, B)
-        obs, action, reward = (
-            self.obs[rows],
-            self.action[rows[:-1]],
-            self.reward[rows[:-1], None],
-        )
+        obs, action, reward = self.obs[rows], self.action[rows[:-1]], self.reward[rows[:-1], None]
         return tuple(torch.from_numpy(x).to(device, non_blocking=True) for x in (obs, action, reward, self.task[start]))
 
     def state_dict(self) -> dict:
         n = self.num_rows
-        return {
-            "obs": torch.from_numpy(self.obs[:n].copy()),
-            "action": torch.from_numpy(self.action[:n].copy()),
-            "reward": torch.from_numpy(self.reward[:n].copy()),
-            "task": torch.from_numpy(self.task[:n].copy()),
-            "starts": torch.from_numpy(self.starts[: self.num_starts].copy()),
-            "counts": [
-                self.num_rows,
-                self.num_starts,
-                self.num_steps,
-                self.num_episodes,
-            ],
-            "rng": self.rng.bit_generator.state,
-        }
+        state = {k: torch.from_numpy(getattr(self, k)[:n].copy()) for k in ("obs", "action", "reward", "task")}
+        state["starts"] = torch.from_numpy(self.starts[: self.num_starts].copy())
+        counts = [self.num_rows, self.num_starts, self.num_steps, self.num_episodes]
+        return state | {"counts": counts, "rng": self.rng.bit_generator.state}
 
     def load_state_dict(self, state: dict) -> None:
         n, s = state["counts"][0], state["counts"][1]
@@ -794,11 +654,7 @@ class ReplayBuffer:
             raise ValueError(
                 f"checkpoint buffer holds {n} rows but this run's buffer has room for {len(self.obs)}: raise --buffer-size"
             )
-        self.obs[:n], self.action[:n], self.reward[:n] = (
-            state["obs"].numpy(),
-            state["action"].numpy(),
-            state["reward"].numpy(),
-        )
+        self.obs[:n], self.action[:n], self.reward[:n] = state["obs"].numpy(), state["action"].numpy(), state["reward"].numpy()
         self.task[:n], self.starts[:s] = state["task"].numpy(), state["starts"].numpy()
         self.num_rows, self.num_starts, self.num_steps, self.num_episodes = state["counts"]
         self.rng.bit_generator.state = state["rng"]
@@ -835,9 +691,7 @@ def cpu_has_bf16_units() -> bool:
 
 
 def bf16_warning(device: str, precision: str) -> str | None:
-    """A one-line warning for --precision bf16 on a CPU without bf16 units (AVX512-BF16 or AMX), else None. There torch
-    falls back to a reference bf16 matmul: on a 2-core AMD EPYC (AVX2) a 512 x 384 x 384 matmul took 66 ms under
-    autocast against 1.3 ms in float32, and a size-1 agent step 13-19x fp32's, eager or compiled (RESULTS.md, issue 14)."""
+    """A one-line warning for --precision bf16 on a CPU without bf16 units (torch falls back to a slow matmul), else None."""
     if precision != "bf16" or torch.device(device).type != "cpu" or cpu_has_bf16_units():
         return None
     return ("warning: --precision bf16 on a CPU without bf16 units (AVX512-BF16 / AMX): its matmuls fall back to a "
@@ -865,25 +719,22 @@ def save_checkpoint(state: dict, path: Path) -> None:
 
 
 def export_weights(checkpoint: Path, out: Path) -> None:
-    """Write the weights-only model file (model.pt: config, step and TDMPC2.weights(), a few MB) of a checkpoint.pt,
-    for a run that stopped before train.py wrote its own."""
+    """Write the weights-only model.pt (config, step, TDMPC2.weights()) of a checkpoint.pt, for a run that stopped early."""
     state = load_checkpoint(checkpoint)
     agent = {k: v for k, v in state["agent"].items() if k not in OPTIMISER_KEYS}
     save_checkpoint({"config": state["config"], "agent": agent, "step": state["step"]}, out)
 
 
 def load_checkpoint(path: Path, config: dict | None = None, keys=("agent",)) -> dict:
-    """Load with weights_only=True (tensors and plain data only: a checkpoint cannot run code). If `config` is given,
-    the checkpoint's own config must agree with it on every field of AgentConfig and on the task."""
+    """Load with weights_only=True (a checkpoint cannot run code); given `config`, its AgentConfig and task must match it."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # truncated zip, not a torch file, unpickling refused: all mean "not a usable checkpoint"
-        raise CheckpointError(
-            f"{path} is not a readable checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:120]})"
-        ) from None
+        reason = f"{type(e).__name__}: {str(e).splitlines()[0][:120]}"
+        raise CheckpointError(f"{path} is not a readable checkpoint ({reason})") from None
     if not isinstance(state, dict) or "version" not in state or any(k not in state for k in keys):
         raise CheckpointError(f"{path} is not a PRISM-WM checkpoint (written by train.py)")
     if state["version"] != CHECKPOINT_VERSION:
@@ -891,10 +742,7 @@ def load_checkpoint(path: Path, config: dict | None = None, keys=("agent",)) -> 
     if config is not None:
         saved = state.get("config", {})
         for name in ["task", "tasks"] + [f.name for f in dataclasses.fields(AgentConfig)]:
-            a, b = (
-                saved.get("agent", {}).get(name, saved.get(name)),
-                config.get("agent", {}).get(name, config.get(name)),
-            )
+            a, b = (c.get("agent", {}).get(name, c.get(name)) for c in (saved, config))
             if a != b:
                 raise CheckpointError(
                     f"{path} was trained with {name}={a!r}, not {b!r}: use the run's own config or a new run"

@@ -4,22 +4,17 @@
     python train.py --task cartpole-swingup --model-size 1 --steps 100000
     python train.py --tasks walker --model-size 1 --steps 300000   # multi-task: walker-stand, -walk, -run
     python train.py --resume runs/walker-run__prism-k4__s1
-    python train.py sweep --num-experts 2 4 --horizon 3 5 --dynamics prism mlp --seed 1 2 -- --steps 100000 --model-size 1
 
 Writes runs/{run_name}/: config.json, eval.csv (step,reward,seed; env steps), train.csv, checkpoint.pt (resume; not for
-git: mostly the replay buffer) and, at the end, model.pt (weights only: what eval.py loads and a finished run commits).
-Every step flag counts environment steps (agent steps x action repeat), the unit of TD-MPC2's curves.
+git: mostly the replay buffer) and, at the end, model.pt (weights only). Every step flag counts environment steps.
 
 Reading order: Args; prepare() (effective config, run directory); build() (seeding, device, envs, agent, buffer);
-save_checkpoint() / restore(); Logs (CSV files, W&B); evaluate_tasks(); Progress (the bar and the episode lines); Stop
-(Ctrl-C, SIGTERM); learn() (the updates owed at an agent step); main(), one loop over episodes and agent steps with plain
-counters. The sweep launcher follows; what it writes is aggregated by eval.py sweep.
+checkpoints; Logs; evaluate(), the one evaluation loop (eval.py uses it too); Progress and Stop (the terminal, Ctrl-C);
+learn() (the updates owed at an agent step); main(), one loop over episodes and agent steps with plain counters.
 
-Multi-task (--tasks, TD-MPC2's recipe trained online): one agent and one replay buffer; episode e collects task
-e % num_tasks (round-robin); batches are uniform over all stored slices, so tasks mix in proportion to their episodes
-(equal up to one). Observations are zero-padded to the largest task's, actions cut to each task's own dimensions (the
-padded ones masked to 0). eval.csv gains a task column (one row per task per evaluation) and eval_summary.csv holds
-step,score,seed and each task's return, score being the mean normalised return (return / 1000, the paper's 0-1 scale).
+Multi-task (--tasks, TD-MPC2's recipe): one agent and one buffer; episode e collects task e % num_tasks; observations are
+zero-padded to the largest task's, actions masked to each task's own. eval.csv gains a task column and eval_summary.csv
+holds step,score,seed and each task's return (score: the mean return / 1000, the paper's 0-1 scale).
 """
 
 import contextlib
@@ -49,13 +44,9 @@ import prism
 import tdmpc
 from tdmpc import UsageError
 
-TRAIN_PY = Path(__file__).resolve()
-
 ACTION_REPEAT = 2
 # flags that define the experiment: a resumed run must keep them
-STRUCTURAL = ("task", "tasks", "seed", "buffer_size", "seed_steps", "episode_length") + tuple(
-    f.name for f in dataclasses.fields(tdmpc.AgentConfig)
-)
+STRUCTURAL = ("task", "tasks", "seed", "buffer_size", "seed_steps", "episode_length", *tdmpc.AgentConfig.__dataclass_fields__)
 
 
 @dataclass
@@ -79,8 +70,7 @@ class Args:
     compile: bool = False
     """torch.compile the planner, the world-model loss and the policy loss (TDMPC2.compile; opt-in, eager is the reference)"""
     precision: tdmpc.Precision = "fp32"
-    """bf16: matmuls in bfloat16 under torch.autocast, normalisations, softmaxes and losses in float32 (opt-in; fast only
-    where the hardware has bf16 units: recent GPUs, Sapphire Rapids or Zen 4 CPUs)"""
+    """bf16: matmuls in bfloat16 under torch.autocast, the rest float32 (opt-in; fast only with bf16 units: recent GPUs, CPUs with AMX)"""
     track: bool = False
     """log to Weights & Biases (needs `pip install wandb`)"""
     wandb_project: str = "prism-wm"
@@ -96,20 +86,17 @@ class Args:
     log_freq: int = 1000
     """write a train.csv row every this many environment steps"""
     seed_steps: int | None = None
-    """environment steps of random actions before learning (default max(1000, 5 x episode length) agent steps, in
-    multi-task runs rounded up to whole rounds of the task cycle: every task gets the same number, at least 1, of random
-    episodes)"""
+    """env steps of random actions before learning (default max(1000, 5 x episode length) agent steps; multi-task: whole
+    rounds of the task cycle)"""
     episode_length: int = 500
-    """agent steps per episode: 500 is DMC's 1000 env steps at action repeat 2, as in every published curve; shorter
-    episodes are for smoke tests"""
+    """agent steps per episode: 500 is DMC's 1000 env steps at action repeat 2, as in every published curve"""
     skip_nonfinite: bool = False
     """skip an update whose loss, gradient or gate weights are NaN/inf (and count it) instead of stopping the run"""
     buffer_size: int | None = None
     """replay capacity in environment steps (default: --steps, so nothing is overwritten)"""
     preset: Literal["small"] | None = None
-    """small: the CPU settings of the committed results (width 128, latent 64, MPPI 64 samples x 2 iterations, 16 elites,
-    8 policy trajectories, batch 64; 100k env steps, 3 evaluation episodes): walker-run learns in about 1 h on one
-    core; flags given with other values than their defaults win"""
+    """small: the CPU settings of the committed runs (width 128, latent 64, MPPI 64 samples x 2 iterations, batch 64; 100k
+    env steps, 3 evaluation episodes; walker-run in about 1 h on one core); flags given explicitly win"""
     agent: Annotated[tdmpc.AgentConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=tdmpc.AgentConfig)
 
 
@@ -179,50 +166,27 @@ def check_args(args: Args) -> None:
     if latent_dim % a.simnorm_dim:
         raise UsageError(f"--latent-dim {latent_dim} must be a multiple of --simnorm-dim {a.simnorm_dim}")
     if a.dynamics != "mlp" and not 1 <= a.num_experts <= expert_dim:
-        raise UsageError(
-            f"--num-experts {a.num_experts} must be between 1 and the expert width {expert_dim} (raise --expert-dim)"
-        )
+        raise UsageError(f"--num-experts {a.num_experts} must be between 1 and the expert width {expert_dim} (raise --expert-dim)")
     if a.dynamics != "mlp" and not 0 <= a.gate_top_k <= a.num_experts:
         raise UsageError(f"--gate-top-k {a.gate_top_k} must be between 0 (dense) and --num-experts {a.num_experts}")
     if a.gate_balance < 0 or a.gate_balance_warmup < 0:
         raise UsageError(f"--gate-balance and --gate-balance-warmup must be >= 0 (got {a.gate_balance}, {a.gate_balance_warmup})")
-    positive = {
-        "steps": args.steps,
-        "eval-freq": args.eval_freq,
-        "eval-episodes": args.eval_episodes,
-        "horizon": a.horizon,
-        "batch-size": a.batch_size,
-        "num-samples": a.num_samples,
-        "iterations": a.iterations,
-        "num-elites": a.num_elites,
-        "checkpoint-freq": args.checkpoint_freq,
-        "log-freq": args.log_freq,
-        "lr": a.lr,
-        "gs-eps": a.gs_eps,
-        "tau-start": a.tau_start,
-        "tau-end": a.tau_end,
-        "temperature": a.temperature,
-        "min-std": a.min_std,
-    }
-    for name, value in positive.items():
-        if not value > 0:
-            raise UsageError(f"--{name} must be positive (got {value})")
+    positive = [(args, "steps eval_freq eval_episodes checkpoint_freq log_freq"),
+                (a, "horizon batch_size num_samples iterations num_elites lr gs_eps tau_start tau_end temperature min_std")]
+    for config, names in positive:
+        for name in names.split():
+            if not getattr(config, name) > 0:
+                raise UsageError(f"--{name.replace('_', '-')} must be positive (got {getattr(config, name)})")
     if a.num_elites > a.num_samples - a.num_pi_trajs or a.num_pi_trajs < 0:
-        raise UsageError(
-            f"need 0 <= --num-pi-trajs and --num-elites <= --num-samples - --num-pi-trajs (got {a.num_elites}, "
-            f"{a.num_samples}, {a.num_pi_trajs})"
-        )
+        raise UsageError(f"need 0 <= --num-pi-trajs and --num-elites <= --num-samples - --num-pi-trajs (got {a.num_elites}, "
+                         f"{a.num_samples}, {a.num_pi_trajs})")  # fmt: skip
     if not a.horizon < args.episode_length <= envs.EPISODE_ENV_STEPS // ACTION_REPEAT:
-        raise UsageError(
-            f"--episode-length {args.episode_length} must be between --horizon + 1 ({a.horizon + 1}) and "
-            f"{envs.EPISODE_ENV_STEPS // ACTION_REPEAT}"
-        )
+        raise UsageError(f"--episode-length {args.episode_length} must be between --horizon + 1 ({a.horizon + 1}) and "
+                         f"{envs.EPISODE_ENV_STEPS // ACTION_REPEAT}")  # fmt: skip
     if args.seed_steps is not None and args.seed_steps < 0:
         raise UsageError(f"--seed-steps must be >= 0 (got {args.seed_steps})")
     if args.buffer_size is not None and args.buffer_size < args.steps:
-        raise UsageError(
-            f"--buffer-size {args.buffer_size} is smaller than --steps {args.steps}; the buffer does not overwrite"
-        )
+        raise UsageError(f"--buffer-size {args.buffer_size} is smaller than --steps {args.steps}; the buffer does not overwrite")
 
 
 def lock_run_dir(run_dir: Path):
@@ -244,31 +208,25 @@ def resolve_resume(args: Args) -> Args:
     """Effective config of a resumed run: its config.json, with flags given on this command line that are not structural."""
     run_dir = Path(args.resume)
     if not (run_dir / "config.json").is_file() or not (run_dir / "checkpoint.pt").is_file():
-        raise UsageError(
-            f"--resume {run_dir}: no config.json and checkpoint.pt there; give the directory of a run started by train.py"
-        )
+        raise UsageError(f"--resume {run_dir}: no config.json and checkpoint.pt there; give the directory of a run started by train.py")
     saved = json.loads((run_dir / "config.json").read_text())
-    default, given = dataclasses.asdict(Args()), dataclasses.asdict(args)
     flat = lambda d: {**{k: v for k, v in d.items() if k != "agent"}, **d["agent"]}  # noqa: E731
-    default, given = flat(default), flat(given)
+    default, given = flat(dataclasses.asdict(Args())), flat(dataclasses.asdict(args))
     merged = {**default, **flat(saved)}
     if given["tasks"] is not None and merged.get("tasks") is None:
         raise UsageError(f"--resume {run_dir} holds a single-task run ({merged['task']}), not a multi-task one: drop --tasks")
     if given["task"] is not None and merged.get("tasks") is not None:
-        raise UsageError(
-            f"--resume {run_dir} holds a multi-task run on {describe(merged['tasks'])}, not --task {given['task']}"
-        )
+        raise UsageError(f"--resume {run_dir} holds a multi-task run on {describe(merged['tasks'])}, not --task {given['task']}")
     for name, value in given.items():
         if name in ("resume", "run_dir") or value == default[name] or value == merged.get(name):
             continue
         if name in STRUCTURAL:
-            raise UsageError(
-                f"--resume {run_dir} holds a run with --{name.replace('_', '-')} {merged.get(name)}, "
-                f"not {value}: drop the flag or start a new run"
-            )
+            raise UsageError(f"--resume {run_dir} holds a run with --{name.replace('_', '-')} {merged.get(name)}, not {value}: "
+                             "drop the flag or start a new run")  # fmt: skip
         merged[name] = value
-    top = {k: v for k, v in merged.items() if k in default and k not in dataclasses.asdict(tdmpc.AgentConfig())}
-    agent = tdmpc.AgentConfig(**{k: merged[k] for k in dataclasses.asdict(tdmpc.AgentConfig())})
+    agent_fields = tdmpc.AgentConfig.__dataclass_fields__
+    top = {k: v for k, v in merged.items() if k in default and k not in agent_fields}
+    agent = tdmpc.AgentConfig(**{k: merged[k] for k in agent_fields})
     return dataclasses.replace(Args(**{**top, "agent": agent}), resume=str(run_dir), run_dir=str(run_dir))
 
 
@@ -283,18 +241,9 @@ class CSVLog:
     """Append-only CSV with a fixed header, flushed each row so a crash loses nothing already written."""
 
     def __init__(self, path: Path, header: list[str]):
-        old, rows = None, []
-        if path.exists():
-            with open(path, newline="") as f:
-                old = next(csv.reader(f), None)
-                rows = list(csv.DictReader(f, fieldnames=old))
-        if old is not None and old != header:  # written by an older version: rewrite under the current header
-            tmp = path.with_name(path.name + ".tmp")
-            with open(tmp, "w", newline="") as f:
-                writer = csv.DictWriter(f, fieldnames=header, extrasaction="ignore")
-                writer.writeheader()
-                writer.writerows(rows)
-            os.replace(tmp, path)
+        old = path.read_text().split("\n", 1)[0].split(",") if path.is_file() and path.stat().st_size else None
+        if old is not None and old != header:
+            raise UsageError(f"{path} has the columns of another version of train.py: start a new run (another --run-dir)")
         self.file = open(path, "a", newline="")
         self.writer = csv.DictWriter(self.file, fieldnames=header, extrasaction="ignore")
         if old is None:
@@ -305,33 +254,9 @@ class CSVLog:
         self.file.flush()
 
 
-TRAIN_FIELDS = [
-    "step",
-    "agent_step",
-    "episode",
-    "episode_reward",
-    "sps",
-    "rss_mb",
-    "skipped_updates",
-    "consistency_loss",
-    "reward_loss",
-    "value_loss",
-    "pi_loss",
-    "pi_entropy",
-    "grad_norm",
-    "q_scale",
-    "tau",
-    "latent_var",
-    "latent_rank",
-    "identity_ratio",
-    "gate_entropy",
-    "gate_routing",
-    "ortho_error",
-    "expert_load_max",
-    "reward_gate_entropy",
-    "reward_gate_routing",
-    "reward_expert_load_max",
-]
+TRAIN_FIELDS = ("step agent_step episode episode_reward sps rss_mb skipped_updates consistency_loss reward_loss value_loss "
+                "pi_loss pi_entropy grad_norm q_scale tau latent_var latent_rank identity_ratio gate_entropy gate_routing "
+                "ortho_error expert_load_max reward_gate_entropy reward_gate_routing reward_expert_load_max").split()
 
 
 def prepare(args: Args) -> tuple[Args, Path, str]:
@@ -343,22 +268,20 @@ def prepare(args: Args) -> tuple[Args, Path, str]:
         args = dataclasses.replace(args, task="walker-run")  # the default task
     args = apply_preset(args)
     check_args(args)
-    if args.tasks and args.agent.task_dim is None:  # DESIGN.md: 96, and 64 for mt30 at model sizes 5-48 (TD-MPC2)
+    if args.tasks and args.agent.task_dim is None:  # TD-MPC2: 96, and 64 for mt30 at model sizes 5-48
         mt30 = sorted(args.tasks) == sorted(envs.MT30) and args.agent.model_size >= 5
         args = dataclasses.replace(args, agent=dataclasses.replace(args.agent, task_dim=64 if mt30 else 96))
-    cfg = args.agent
-    run_name = f"{set_name(args.tasks) if args.tasks else args.task}__{cfg.family()}__s{args.seed}"
+    run_name = f"{set_name(args.tasks) if args.tasks else args.task}__{args.agent.family()}__s{args.seed}"
     run_dir = Path(args.run_dir or f"runs/{run_name}")
     if not args.resume and (run_dir / "checkpoint.pt").exists():
         raise UsageError(f"{run_dir} already holds a run: pass --resume {run_dir} to continue it, or choose another --run-dir")
     logs = [] if args.resume else [name for name in ("eval.csv", "train.csv") if (run_dir / name).is_file()]
     if logs:  # a finished run (a clone keeps no checkpoint.pt) or one that died before its first checkpoint
         raise UsageError(f"{run_dir} holds another run's {' and '.join(logs)} but no checkpoint.pt to resume: choose "
-                         f"another --run-dir, or delete the directory to start it over (a new run would append to them)")
+                         "another --run-dir, or delete the directory to start it over (a new run would append to them)")
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / ".write_test").touch()
-        (run_dir / ".write_test").unlink()
+        (run_dir / ".write_test").touch(), (run_dir / ".write_test").unlink()
     except OSError as e:
         raise UsageError(f"cannot write to run directory {run_dir} ({e.strerror}): choose another --run-dir") from None
     return args, run_dir, run_name
@@ -366,7 +289,7 @@ def prepare(args: Args) -> tuple[Args, Path, str]:
 
 @dataclass
 class Run:
-    """What a training run is made of, set up once by build(); the loop's counters live in main()."""
+    """What a training run is made of, set up once by build(); the loop's counters live in main(). Steps: agent steps."""
 
     args: Args
     run_dir: Path
@@ -377,13 +300,10 @@ class Run:
     buffer: tdmpc.ReplayBuffer
     np_rng: np.random.Generator
     task_action_dims: list[int]  # each task's own action size (multi-task: the rest is padding)
-    episode_length: int  # agent steps, the longest task's
-    seed_steps: int  # agent steps of random actions
-    total_steps: int  # agent steps
-
-    @property
-    def multitask(self) -> bool:
-        return self.args.tasks is not None
+    episode_length: int  # the longest task's
+    seed_steps: int  # of random actions
+    total_steps: int
+    multitask: bool
 
 
 def build(args: Args, run_dir: Path) -> Run:
@@ -396,6 +316,9 @@ def build(args: Args, run_dir: Path) -> Run:
     device = tdmpc.resolve_device(args.device)
     if warning := tdmpc.bf16_warning(device, args.precision):
         print(warning, file=sys.stderr)
+    if device == "cpu" and args.preset is None:
+        print("note: no GPU here, and the default model plans for seconds per step on a CPU (an evaluation takes minutes): "
+              "--preset small trains the CPU settings of the committed runs, walker-run in about an hour")  # fmt: skip
     cfg, task_names = args.agent, args.tasks or [args.task]
     train_envs = envs.make_envs(task_names, args.seed, args.episode_length)
     eval_envs = envs.make_envs(task_names, args.seed + 10_000, args.episode_length)
@@ -413,40 +336,27 @@ def build(args: Args, run_dir: Path) -> Run:
     buffer = tdmpc.ReplayBuffer(capacity, obs_dim, action_dim, cfg.horizon, episode_length, seed=args.seed)
     if args.compile:
         agent.compile()
-
     m = agent.model
-    counts = {"encoder": m.encoder, "dynamics": m.dynamics, "reward": m.reward, "policy": m.pi, "Q ensemble": m.qs}
     tasks_text = f"{describe(task_names)}, obs {obs_dim}, action {action_dim}, task dim {cfg.task_dim}" if args.tasks else ""
     print(f"{tasks_text or args.task} | {cfg.describe()} | size {cfg.model_size} | device {device} | run dir {run_dir}")
-    total = prism.count_parameters(m) - prism.count_parameters(m.target_qs)
+    counts = {"encoder": m.encoder, "dynamics": m.dynamics, "reward": m.reward, "policy": m.pi, "Q ensemble": m.qs}
     sizes = ", ".join(f"{k} {prism.count_parameters(v) / 1e6:.3f}M" for k, v in counts.items())
-    print(f"parameters: {sizes}, total {total:,}")
-    print(
-        f"replay buffer: {buffer.nbytes / 1e6:.1f} MB for capacity {capacity:,} transitions "
-        f"({buffer.nbytes / capacity:.0f} MB per 1M transitions = 2M env steps); {seed_steps * ACTION_REPEAT} seed env steps"
-    )
+    print(f"parameters: {sizes}, total {prism.count_parameters(m) - prism.count_parameters(m.target_qs):,}")
+    print(f"replay buffer: {buffer.nbytes / 1e6:.1f} MB for capacity {capacity:,} transitions "
+          f"({buffer.nbytes / capacity:.0f} MB per 1M transitions = 2M env steps); {seed_steps * ACTION_REPEAT} seed env steps")  # fmt: skip
     return Run(args, run_dir, task_names, train_envs, eval_envs, agent, buffer, np_rng, task_action_dims, episode_length,
-               seed_steps, args.steps // ACTION_REPEAT)  # fmt: skip
+               seed_steps, args.steps // ACTION_REPEAT, args.tasks is not None)  # fmt: skip
 
 
 def save_checkpoint(run: Run, step: int, episode: int, skipped: int) -> None:
     """checkpoint.pt at an episode end: agent, buffer, counters and every RNG state, so a resumed run is bit-identical."""
     env_states = [e.get_rng_state() for e in run.train_envs]
     eval_states = [e.get_rng_state() for e in run.eval_envs]
-    state = {
-        "config": dataclasses.asdict(run.args),
-        "agent": run.agent.state_dict(),
-        "buffer": run.buffer.state_dict(),
-        "step": step,
-        "episode": episode,
-        "skipped_updates": skipped,
-        "rng": {
-            "numpy": run.np_rng.bit_generator.state,
-            "torch": torch.get_rng_state(),
-            "env": env_states if run.multitask else env_states[0],  # single-task: one dict, as before multi-task existed
-            "eval_env": eval_states if run.multitask else eval_states[0],
-        },
-    }
+    rng = {"numpy": run.np_rng.bit_generator.state, "torch": torch.get_rng_state(),
+           "env": env_states if run.multitask else env_states[0],  # single-task: one dict, as before multi-task existed
+           "eval_env": eval_states if run.multitask else eval_states[0]}  # fmt: skip
+    state = {"config": dataclasses.asdict(run.args), "agent": run.agent.state_dict(), "buffer": run.buffer.state_dict(),
+             "step": step, "episode": episode, "skipped_updates": skipped, "rng": rng}  # fmt: skip
     tdmpc.save_checkpoint(state, run.run_dir / "checkpoint.pt")
 
 
@@ -464,11 +374,9 @@ def restore(run: Run) -> tuple[int, int, int]:
             env.set_rng_state(state)
     step = ckpt["step"]
     # train.csv rows up to the checkpoint were logged before it; the evaluation at its step comes after it
-    truncate_csv(run.run_dir / "train.csv", step * ACTION_REPEAT)
-    truncate_csv(run.run_dir / "eval.csv", step * ACTION_REPEAT - 1)
-    truncate_csv(run.run_dir / "eval_summary.csv", step * ACTION_REPEAT - 1)
-    transitions = run.buffer.num_steps
-    print(f"resumed at env step {step * ACTION_REPEAT} (episode {ckpt['episode']}, {transitions} transitions in the buffer)")
+    for name, last in (("train.csv", 0), ("eval.csv", 1), ("eval_summary.csv", 1)):
+        truncate_csv(run.run_dir / name, step * ACTION_REPEAT - last)
+    print(f"resumed at env step {step * ACTION_REPEAT} (episode {ckpt['episode']}, {run.buffer.num_steps} transitions in the buffer)")
     return step, ckpt["episode"], ckpt.get("skipped_updates", 0)
 
 
@@ -477,12 +385,11 @@ class Logs:
     since the last train.csv row (detached tensors: read once per row, not once per update)."""
 
     def __init__(self, run: Run, run_name: str):
-        args, self.task_names, self.multitask = run.args, run.task_names, run.multitask
-        self.eval = CSVLog(run.run_dir / "eval.csv", ["step", "reward", "seed"] + ["task"] * self.multitask)
-        summary_fields = ["step", "score", "seed", *self.task_names]
-        self.summary = CSVLog(run.run_dir / "eval_summary.csv", summary_fields) if self.multitask else None
+        args, self.task_names, self.multitask, d = run.args, run.task_names, run.multitask, run.run_dir
+        self.eval = CSVLog(d / "eval.csv", ["step", "reward", "seed"] + ["task"] * self.multitask)
+        self.summary = CSVLog(d / "eval_summary.csv", ["step", "score", "seed", *self.task_names]) if self.multitask else None
         gate_fields = [f"gate_entropy/{t}" for t in self.task_names] if self.multitask and args.agent.dynamics != "mlp" else []
-        self.train = CSVLog(run.run_dir / "train.csv", TRAIN_FIELDS + gate_fields)
+        self.train = CSVLog(d / "train.csv", TRAIN_FIELDS + gate_fields)
         self.wandb, self.sums, self.count = None, {}, 0
         if args.track:
             import wandb  # optional dependency
@@ -513,11 +420,9 @@ class Logs:
         """eval.csv rows (one per task), eval_summary.csv (multi-task), a progress line, W&B."""
         for name, mean in zip(self.task_names, means):
             self.eval.write({"step": env_step, "reward": f"{mean:.2f}", "seed": seed, "task": name})
-        score = float(np.mean(means)) / envs.EPISODE_ENV_STEPS  # normalised: DMC returns are at most 1000
-        end = " (final)" if final else ""
+        score, end = float(np.mean(means)) / envs.EPISODE_ENV_STEPS, " (final)" if final else ""  # DMC returns <= 1000
         if self.multitask:
-            returns_text = {t: f"{r:.2f}" for t, r in zip(self.task_names, means)}
-            self.summary.write({"step": env_step, "score": f"{score:.4f}", "seed": seed, **returns_text})
+            self.summary.write({"step": env_step, "score": f"{score:.4f}", "seed": seed} | {t: f"{r:.2f}" for t, r in zip(self.task_names, means)})
             shown = ", ".join(f"{t} {r:.0f}" for t, r in zip(self.task_names, means))
             say(f"eval  step {env_step:>8} | score {score:.3f}" + (f" | {shown}" if len(means) <= 8 else "") + end)
         else:
@@ -531,21 +436,13 @@ class Logs:
             self.wandb.finish()
 
 
-def evaluate(
-    agent: tdmpc.TDMPC2,
-    env: envs.DMCEnv,
-    episodes: int,
-    task: int | None = None,
-    video_path: Path | None = None,
-    record: list | None = None,
-    push: tuple[int, int, np.ndarray] | None = None,
-    log=None,
-) -> list[float]:
+def evaluate(agent: tdmpc.TDMPC2, env: envs.DMCEnv, episodes: int, task: int | None = None, video_path: Path | None = None,
+             record: list | None = None, push: tuple[int, int, np.ndarray] | None = None, log=None, on_step=None) -> list[float]:  # fmt: skip
     """Returns of `episodes` episodes with the planner in eval mode (no exploration noise); optionally an MP4 of the first.
 
     record: a list that receives one dict per episode: obs (L+1, O), action (L, A), reward (L,) and contacts (L, C) (the
     contacts at obs_t). push: (first agent step, agent steps, world-frame force (3,) in N) on the root body, every episode.
-    log: called with a line as each episode ends (train.py prints them: an evaluation at size 5 on a CPU takes minutes)."""
+    log: called with a line as each episode ends; on_step: called after every agent step (train.py's evaluation bar)."""
     returns, start = [], time.perf_counter()
     for i in range(episodes):
         obs, done, t, ret, frames = env.reset(), False, 0, 0.0, []
@@ -560,6 +457,8 @@ def evaluate(
             action = agent.act(obs, t0=t == 0, eval_mode=True, task=task)
             obs, reward, done, _ = env.step(action)
             ret, t = ret + reward, t + 1
+            if on_step is not None:
+                on_step()
             for key, value in zip(("obs", "action", "reward"), (obs, action, reward)):
                 trajectory[key].append(value)
         returns.append(ret)
@@ -593,17 +492,15 @@ def parse_cli(parse):
             return parse()
     except SystemExit as e:
         text = captured.getvalue()
-        lines = [line for line in text.splitlines() if line.strip()]
+        lines = [line.strip().strip("│|╭╮╰╯").strip() for line in text.splitlines() if line.strip()]
         if e.code in (0, None) or not lines:
             sys.stderr.write(text)
             raise
-        blocks = [[]]  # the box's sections, split at its rules; its first line is the title (rich draws the box
-        for line in lines[1:]:  # with ─ and │ on a terminal, with - and spaces when stderr is captured)
-            inner = line.strip().strip("│|╭╮╰╯").strip()
-            if inner and set(inner) <= {"─", "-"}:
-                if blocks[-1]:
-                    blocks.append([])
-            elif inner:
+        blocks = [[]]  # the box's sections between its rules (─ on a terminal, - when captured); line 0 is its title
+        for inner in filter(None, lines[1:]):
+            if set(inner) <= {"─", "-"}:
+                blocks += [[]] if blocks[-1] else []
+            else:
                 blocks[-1].append(inner)
         message = " ".join(blocks[0])
         for block in blocks[1:]:
@@ -615,15 +512,18 @@ def parse_cli(parse):
 
 
 def evaluate_tasks(run: Run, step: int, logs: Logs, final: bool = False) -> None:
-    """--eval-episodes episodes of every task with the planner in eval mode (eval.evaluate), each printed as it ends."""
+    """--eval-episodes episodes of every task with the planner in eval mode, each printed as it ends, under a bar of agent
+    steps on a terminal (an evaluation of the default model on a CPU takes minutes)."""
     env_step, means, returns = step * ACTION_REPEAT, [], []
-    for i, (name, env) in enumerate(zip(run.task_names, run.eval_envs)):
-        video = None
-        if run.args.save_video and not final:
-            video = run.run_dir / "videos" / (f"step{env_step}_{name}.mp4" if run.multitask else f"step{env_step}.mp4")
-        task = i if run.multitask else None
-        returns = evaluate(run.agent, env, run.args.eval_episodes, task=task, video_path=video, log=say)
-        means.append(float(np.mean(returns)))
+    total = run.args.eval_episodes * sum(e.episode_length for e in run.eval_envs)
+    with tqdm(total=total, desc=f"eval at env step {env_step}", unit="step", leave=False, disable=None, position=1) as bar:
+        for i, (name, env) in enumerate(zip(run.task_names, run.eval_envs)):
+            video = None
+            if run.args.save_video and not final:
+                video = run.run_dir / "videos" / (f"step{env_step}_{name}.mp4" if run.multitask else f"step{env_step}.mp4")
+            task = i if run.multitask else None
+            returns = evaluate(run.agent, env, run.args.eval_episodes, task, video, log=say, on_step=bar.update)
+            means.append(float(np.mean(returns)))
     logs.write_eval(env_step, run.args.seed, means, returns, final)
 
 
@@ -634,9 +534,8 @@ def say(line: str) -> None:
 
 
 class Progress:
-    """What the terminal shows: a tqdm bar over env steps (on a terminal only; logs get the lines alone) and a line per
-    episode with SPS and an ETA measured in the update phase: the seed phase, random actions and no updates, runs many
-    times faster and would promise far too early an end."""
+    """A tqdm bar over env steps (on a terminal only) and a line per episode with SPS and an ETA measured after the seed
+    phase (random actions and no updates: it runs many times faster and would promise far too early an end)."""
 
     def __init__(self, run: Run, step: int):
         self.run, self.origin = run, None  # origin: (time, agent step) at the first episode end after pretraining
@@ -649,8 +548,7 @@ class Progress:
             self.origin = (now, step)
         eta = "after pretraining"
         if self.origin is not None and step > self.origin[1]:
-            hours = (self.run.total_steps - step) * (now - self.origin[0]) / (step - self.origin[1]) / 3600
-            eta = f"{hours:5.2f} h"
+            eta = f"{(self.run.total_steps - step) * (now - self.origin[0]) / (step - self.origin[1]) / 3600:5.2f} h"
         self.bar.set_postfix_str(f"SPS {sps:.1f}, ETA {eta}", refresh=False)
         say(f"train step {step * ACTION_REPEAT:>8}/{self.run.args.steps} (agent {step}) | episode {episode}{task} | "
             f"return {episode_return:7.1f} | SPS {sps:5.1f} | ETA {eta}")  # fmt: skip
@@ -663,8 +561,7 @@ class Stop:
 
     def __init__(self):
         self.requested, self.in_eval = False, False
-        signal.signal(signal.SIGINT, self.handle)
-        signal.signal(signal.SIGTERM, self.handle)
+        signal.signal(signal.SIGINT, self.handle), signal.signal(signal.SIGTERM, self.handle)
 
     def handle(self, signum, frame):
         if self.requested or self.in_eval:
@@ -684,10 +581,8 @@ def learn(run: Run, owed: int, skipped: int, stop: Stop, logs: Logs, env_step: i
             logs.add(run.agent.update(*(batch if run.multitask else batch[:3])))
         except tdmpc.NonFiniteError as e:
             if not run.args.skip_nonfinite:
-                raise NumericalFault(
-                    f"{e} (env step {env_step}); the last good checkpoint {run.run_dir / 'checkpoint.pt'} is kept "
-                    "(or rerun with --skip-nonfinite)"
-                ) from None
+                raise NumericalFault(f"{e} (env step {env_step}); the last good checkpoint {run.run_dir / 'checkpoint.pt'} "
+                                     "is kept (or rerun with --skip-nonfinite)") from None  # fmt: skip
             skipped += 1
             say(f"skipped update at env step {env_step}: {e}")
     return skipped
@@ -745,15 +640,13 @@ def main(args: Args) -> None:
             saved = True
             raise KeyboardInterrupt
         evaluate_tasks(run, step, logs, final=True)
-        weights = {"config": dataclasses.asdict(args), "agent": agent.weights(), "step": step}
-        tdmpc.save_checkpoint(weights, run_dir / "model.pt")  # weights only: what eval.py's analyses load
+        tdmpc.save_checkpoint({"config": dataclasses.asdict(args), "agent": agent.weights(), "step": step}, run_dir / "model.pt")
     except KeyboardInterrupt:
         if stop.in_eval and not stop.requested:  # abandoned evaluation: the agent is as at the last episode end
             save_checkpoint(run, step, episode, skipped)
             saved = True
         kept = "checkpoint saved" if saved else "stopped at once, the last checkpoint is kept"
-        resume = f"python train.py --resume {run_dir}"
-        print(f"interrupted at env step {step * AR}, {kept}; continue with: {resume}", file=sys.stderr)
+        print(f"interrupted at env step {step * AR}, {kept}; continue with: python train.py --resume {run_dir}", file=sys.stderr)
         sys.exit(130)
     finally:
         progress.bar.close()
@@ -765,20 +658,14 @@ def cli(argv: list[str]) -> int:
     try:
         main(parse_cli(lambda: tyro.cli(Args, args=argv, prog="train.py")))
         return 0
-    except (UsageError, tdmpc.CheckpointError) as e:
+    except (UsageError, tdmpc.CheckpointError, NumericalFault) as e:
         print(f"error: {e}", file=sys.stderr)
-        return 2
-    except NumericalFault as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 3
+        return 3 if isinstance(e, NumericalFault) else 2
     except OSError as e:
         if e.errno != errno.ENOSPC:
             raise
-        print(
-            f"error: disk full while writing the checkpoint or logs ({e.strerror}); the previous checkpoint is intact: "
-            "free space and continue with --resume",
-            file=sys.stderr,
-        )
+        print(f"error: disk full while writing the checkpoint or logs ({e.strerror}); the previous checkpoint is intact: "
+              "free space and continue with --resume", file=sys.stderr)  # fmt: skip
         return 2
 
 

@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
-# Official TD-MPC2 timed beside ours on the CPU, in one sitting (the recipe of ../shared/bench/README.md). Official's
-# code stays under /tmp and is never committed.
+# Official TD-MPC2 timed beside ours on the CPU, in one sitting (bench/README.md). Official's code stays under /tmp and
+# is never committed.
 #
-#   bash .ci/bench-official setup GITDIR   clone official from GITDIR (a snapshot of nicklashansen/tdmpc2, e.g. the
-#                                          search tool's fetch) to /tmp/official, patch it to run on the CPU (device,
-#                                          capturable Adam, buffer storage; nothing it computes), make its venv
-#   bash .ci/bench-official run [FLAGS]    eval.py speed with --official at sizes 1 and 5 (walker-run, default planner,
-#                                          2 threads); FLAGS go to eval.py speed (--compile, --out, --dynamics, ...)
+#   bash bench/official.sh setup GITDIR   clone official from GITDIR (a git snapshot of nicklashansen/tdmpc2) to
+#                                         /tmp/official, patch it to run on the CPU (device, capturable Adam, buffer
+#                                         storage; nothing it computes), make its venv
+#   bash bench/official.sh run [FLAGS]    bench/speed.py with --official at sizes 1 and 5 (walker-run, default planner,
+#                                         2 threads); FLAGS go to bench/speed.py (--compile, --sittings, --out, ...)
 #
 # Nothing else may run on the machine meanwhile: the numbers are ratios of medians taken minutes apart.
 set -euo pipefail
@@ -14,7 +14,7 @@ cd "$(dirname "$0")/.."
 official=/tmp/official venv=/tmp/official-venv
 
 setup() {
-    local src=${1:?usage: bash .ci/bench-official setup GITDIR}
+    local src=${1:?usage: bash bench/official.sh setup GITDIR}
     [ -d "$official" ] || git clone -q "$src" "$official"
     cd "$official/tdmpc2"
     sed -i "s/torch.device('cuda:0')/torch.device('cpu')/g; s/device='cuda:0'/device='cpu'/g;
@@ -23,7 +23,7 @@ setup() {
     sed -i "s/mem_free, _ = torch.cuda.mem_get_info()/mem_free = 0/;
             s/storage_device = 'cuda:0' if 2.5\*total_bytes < mem_free else 'cpu'/storage_device = 'cpu'/" common/buffer.py
     if grep -n "cuda:0\|capturable=True\|mem_get_info" tdmpc2.py common/buffer.py common/scale.py; then
-        echo "error: official's code has changed; patch the lines above by hand (../shared/bench/README.md)" >&2
+        echo "error: official's code has changed; patch the lines above by hand (bench/README.md)" >&2
         exit 1
     fi
     cd - > /dev/null
@@ -34,12 +34,11 @@ setup() {
 }
 
 run() {
-    python eval.py speed --sizes 1 5 --threads 2 --official "$official/tdmpc2" --official-python "$venv/bin/python" \
-        --official-harness ../shared/bench/official_tdmpc2.py "$@"
+    python bench/speed.py --sizes 1 5 --threads 2 --official "$official/tdmpc2" --official-python "$venv/bin/python" "$@"
 }
 
 case "${1:-}" in
     setup) shift && setup "$@" ;;
     run) shift && run "$@" ;;
-    *) echo "usage: bash .ci/bench-official setup GITDIR | run [eval.py speed flags]" >&2; exit 2 ;;
+    *) echo "usage: bash bench/official.sh setup GITDIR | run [bench/speed.py flags]" >&2; exit 2 ;;
 esac
