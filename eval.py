@@ -605,6 +605,9 @@ def gating_result(cmd: Gating, path: Path, name: str, agent: tdmpc.TDMPC2, confi
     windows = {"before": slice(max(0, cmd.push_at - cmd.window), cmd.push_at), "during": slice(cmd.push_at, end),
                "after": slice(end, end + cmd.window)}  # fmt: skip
     r |= {f"entropy_{k}": float(p["entropy"][window].mean()) for k, window in windows.items()}
+    w = torch.from_numpy(u["w"])  # the unpushed episode: mean entropy, largest load, routing information over its steps
+    r |= {"entropy_episode": float(u["entropy"].mean()), "load_max": float(w.mean(0).max()),
+          "routing": float(prism.routing_information(w))}  # fmt: skip
     for k in ("entropy", "reward"):
         steps = recovery_steps(p[k], cmd.push_at, end, cmd.window, cmd.tolerance, cmd.settle)
         r[f"{k}_recovery_steps"], r[f"{k}_recovery_s"] = steps, None if steps is None else steps * dt
@@ -660,7 +663,8 @@ def run_gating(cmd: Gating) -> None:
     (out / "gating.json").write_text(json.dumps(results, indent=1, default=lambda x: x.tolist()) + "\n")
     for r in results:
         r.update({f"{k}_{s}": r[k][s] for k in ("mi_argmax", "mi_w1_bins") if k in r for s in ("mi_bits", "shuffled_p95")})
-    print_table(results, ["model", "entropy_before", "entropy_during", "entropy_after", "return_lost", "entropy_recovery_s",
+    print_table(results, ["model", "entropy_episode", "load_max", "routing", "entropy_before", "entropy_during",
+                          "entropy_after", "return_lost", "entropy_recovery_s",
                           "reward_recovery_s", "mi_argmax_mi_bits", "mi_argmax_shuffled_p95", "mi_w1_bins_mi_bits",
                           "mi_w1_bins_shuffled_p95"])  # fmt: skip
     print(f"wrote {out / 'gating.png'}, {out / 'gating.json'} (entropy in nats, MI in bits, recovery from the push end)")
@@ -818,11 +822,14 @@ def median_seconds(fn, repeats: int, device: str, warmup: int = 0) -> float:
     return statistics.median(times)
 
 
-def speed_agent(cmd: Speed, size: int, family: str, num_experts: int, env, mlp_dim: int | None = None) -> tdmpc.TDMPC2:
-    """The timed agent: the model-size preset with --num-samples x --iterations planning, compiled with --compile."""
+def speed_agent(cmd: Speed, size: int, family: str, num_experts: int, env, mlp_dim: int | None = None,
+                block: dict | None = None) -> tdmpc.TDMPC2:  # fmt: skip
+    """The timed agent: the model-size preset with --num-samples x --iterations planning, compiled with --compile;
+    block: AgentConfig settings of the MoE families (bench/speed.py's gate options)."""
     n = cmd.num_samples
     cfg = tdmpc.AgentConfig(dynamics=family, num_experts=num_experts, model_size=size, mlp_dim=mlp_dim, num_samples=n,
-                            iterations=cmd.iterations, num_pi_trajs=min(24, n // 4), num_elites=min(64, n // 4))  # fmt: skip
+                            iterations=cmd.iterations, num_pi_trajs=min(24, n // 4), num_elites=min(64, n // 4),
+                            **(block or {} if family != "mlp" else {}))  # fmt: skip
     agent = tdmpc.TDMPC2(cfg, env.obs_dim, env.action_dim, device=resolve_device(cmd.device), precision=cmd.precision)
     if cmd.compile:
         agent.compile()
@@ -830,7 +837,7 @@ def speed_agent(cmd: Speed, size: int, family: str, num_experts: int, env, mlp_d
 
 
 def speed_row(cmd: Speed, size: int, name: str, family: str, num_experts: int, mlp_dim: int | None = None,
-              fused: bool | None = None) -> dict:  # fmt: skip
+              fused: bool | None = None, block: dict | None = None) -> dict:  # fmt: skip
     """Time one variant (call it in a fresh process: peak memory is the process's): act(), a (num_samples x horizon)
     world-model rollout, an update and an env step. fused: force PRISM's form of Gram-Schmidt (None: as in training)."""
     if cmd.threads:
@@ -841,9 +848,9 @@ def speed_row(cmd: Speed, size: int, name: str, family: str, num_experts: int, m
     rss0, cuda = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, device.startswith("cuda")  # KiB on Linux
     if cuda:
         torch.cuda.reset_peak_memory_stats()
-    agent = speed_agent(cmd, size, family, num_experts, env, mlp_dim)
-    for block in agent.model.moe_blocks() if fused is not None else []:  # compilation is lazy: this form is traced
-        block.fused = fused
+    agent = speed_agent(cmd, size, family, num_experts, env, mlp_dim, block)
+    for moe in agent.model.moe_blocks() if fused is not None else []:  # compilation is lazy: this form is traced
+        moe.fused = fused
     m, cfg, obs = agent.model, agent.cfg, env.reset()
     buffer = tdmpc.ReplayBuffer(5000, env.obs_dim, env.action_dim, cfg.horizon, env.episode_length)
     for episode in random_episodes(cmd.task, 4, seed=0):

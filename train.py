@@ -70,7 +70,8 @@ class Args:
     compile: bool = False
     """torch.compile the planner, the world-model loss and the policy loss (TDMPC2.compile; opt-in, eager is the reference)"""
     precision: tdmpc.Precision = "fp32"
-    """bf16: matmuls in bfloat16 under torch.autocast, the rest float32 (opt-in; fast only with bf16 units: recent GPUs, CPUs with AMX)"""
+    """bf16: matmuls in bfloat16 under torch.autocast, the rest float32 (opt-in; fast only with bf16 units: recent GPUs,
+    CPUs with AMX)"""
     track: bool = False
     """log to Weights & Biases (needs `pip install wandb`)"""
     wandb_project: str = "prism-wm"
@@ -166,11 +167,13 @@ def check_args(args: Args) -> None:
     if latent_dim % a.simnorm_dim:
         raise UsageError(f"--latent-dim {latent_dim} must be a multiple of --simnorm-dim {a.simnorm_dim}")
     if a.dynamics != "mlp" and not 1 <= a.num_experts <= expert_dim:
-        raise UsageError(f"--num-experts {a.num_experts} must be between 1 and the expert width {expert_dim} (raise --expert-dim)")
+        raise UsageError(f"--num-experts {a.num_experts} must be between 1 and the expert width {expert_dim} "
+                         "(raise --expert-dim)")
     if a.dynamics != "mlp" and not 0 <= a.gate_top_k <= a.num_experts:
         raise UsageError(f"--gate-top-k {a.gate_top_k} must be between 0 (dense) and --num-experts {a.num_experts}")
     if a.gate_balance < 0 or a.gate_balance_warmup < 0:
-        raise UsageError(f"--gate-balance and --gate-balance-warmup must be >= 0 (got {a.gate_balance}, {a.gate_balance_warmup})")
+        raise UsageError(f"--gate-balance and --gate-balance-warmup must be >= 0 (got {a.gate_balance}, "
+                         f"{a.gate_balance_warmup})")
     positive = [(args, "steps eval_freq eval_episodes checkpoint_freq log_freq"),
                 (a, "horizon batch_size num_samples iterations num_elites lr gs_eps tau_start tau_end temperature min_std")]
     for config, names in positive:
@@ -186,7 +189,8 @@ def check_args(args: Args) -> None:
     if args.seed_steps is not None and args.seed_steps < 0:
         raise UsageError(f"--seed-steps must be >= 0 (got {args.seed_steps})")
     if args.buffer_size is not None and args.buffer_size < args.steps:
-        raise UsageError(f"--buffer-size {args.buffer_size} is smaller than --steps {args.steps}; the buffer does not overwrite")
+        raise UsageError(f"--buffer-size {args.buffer_size} is smaller than --steps {args.steps}: the buffer does not "
+                         "overwrite")
 
 
 def lock_run_dir(run_dir: Path):
@@ -208,7 +212,8 @@ def resolve_resume(args: Args) -> Args:
     """Effective config of a resumed run: its config.json, with flags given on this command line that are not structural."""
     run_dir = Path(args.resume)
     if not (run_dir / "config.json").is_file() or not (run_dir / "checkpoint.pt").is_file():
-        raise UsageError(f"--resume {run_dir}: no config.json and checkpoint.pt there; give the directory of a run started by train.py")
+        raise UsageError(f"--resume {run_dir}: no config.json and checkpoint.pt there; give the directory of a run started "
+                         "by train.py")
     saved = json.loads((run_dir / "config.json").read_text())
     flat = lambda d: {**{k: v for k, v in d.items() if k != "agent"}, **d["agent"]}  # noqa: E731
     default, given = flat(dataclasses.asdict(Args())), flat(dataclasses.asdict(args))
@@ -216,13 +221,15 @@ def resolve_resume(args: Args) -> Args:
     if given["tasks"] is not None and merged.get("tasks") is None:
         raise UsageError(f"--resume {run_dir} holds a single-task run ({merged['task']}), not a multi-task one: drop --tasks")
     if given["task"] is not None and merged.get("tasks") is not None:
-        raise UsageError(f"--resume {run_dir} holds a multi-task run on {describe(merged['tasks'])}, not --task {given['task']}")
+        raise UsageError(f"--resume {run_dir} holds a multi-task run on {describe(merged['tasks'])}, not --task "
+                         f"{given['task']}")
     for name, value in given.items():
         if name in ("resume", "run_dir") or value == default[name] or value == merged.get(name):
             continue
         if name in STRUCTURAL:
-            raise UsageError(f"--resume {run_dir} holds a run with --{name.replace('_', '-')} {merged.get(name)}, not {value}: "
-                             "drop the flag or start a new run")  # fmt: skip
+            flag = f"--{name.replace('_', '-')}"
+            raise UsageError(f"--resume {run_dir} holds a run with {flag} {merged.get(name)}, not {value}: drop the flag or "
+                             "start a new run")  # fmt: skip
         merged[name] = value
     agent_fields = tdmpc.AgentConfig.__dataclass_fields__
     top = {k: v for k, v in merged.items() if k in default and k not in agent_fields}
@@ -342,8 +349,8 @@ def build(args: Args, run_dir: Path) -> Run:
     counts = {"encoder": m.encoder, "dynamics": m.dynamics, "reward": m.reward, "policy": m.pi, "Q ensemble": m.qs}
     sizes = ", ".join(f"{k} {prism.count_parameters(v) / 1e6:.3f}M" for k, v in counts.items())
     print(f"parameters: {sizes}, total {prism.count_parameters(m) - prism.count_parameters(m.target_qs):,}")
-    print(f"replay buffer: {buffer.nbytes / 1e6:.1f} MB for capacity {capacity:,} transitions "
-          f"({buffer.nbytes / capacity:.0f} MB per 1M transitions = 2M env steps); {seed_steps * ACTION_REPEAT} seed env steps")  # fmt: skip
+    print(f"replay buffer: {buffer.nbytes / 1e6:.1f} MB for capacity {capacity:,} transitions ({buffer.nbytes / capacity:.0f} "
+          f"MB per 1M transitions = 2M env steps); {seed_steps * ACTION_REPEAT} seed env steps")  # fmt: skip
     return Run(args, run_dir, task_names, train_envs, eval_envs, agent, buffer, np_rng, task_action_dims, episode_length,
                seed_steps, args.steps // ACTION_REPEAT, args.tasks is not None)  # fmt: skip
 
@@ -376,7 +383,8 @@ def restore(run: Run) -> tuple[int, int, int]:
     # train.csv rows up to the checkpoint were logged before it; the evaluation at its step comes after it
     for name, last in (("train.csv", 0), ("eval.csv", 1), ("eval_summary.csv", 1)):
         truncate_csv(run.run_dir / name, step * ACTION_REPEAT - last)
-    print(f"resumed at env step {step * ACTION_REPEAT} (episode {ckpt['episode']}, {run.buffer.num_steps} transitions in the buffer)")
+    print(f"resumed at env step {step * ACTION_REPEAT} (episode {ckpt['episode']}, {run.buffer.num_steps} transitions in "
+          "the buffer)")
     return step, ckpt["episode"], ckpt.get("skipped_updates", 0)
 
 
@@ -422,7 +430,8 @@ class Logs:
             self.eval.write({"step": env_step, "reward": f"{mean:.2f}", "seed": seed, "task": name})
         score, end = float(np.mean(means)) / envs.EPISODE_ENV_STEPS, " (final)" if final else ""  # DMC returns <= 1000
         if self.multitask:
-            self.summary.write({"step": env_step, "score": f"{score:.4f}", "seed": seed} | {t: f"{r:.2f}" for t, r in zip(self.task_names, means)})
+            returns_text = {t: f"{r:.2f}" for t, r in zip(self.task_names, means)}
+            self.summary.write({"step": env_step, "score": f"{score:.4f}", "seed": seed, **returns_text})
             shown = ", ".join(f"{t} {r:.0f}" for t, r in zip(self.task_names, means))
             say(f"eval  step {env_step:>8} | score {score:.3f}" + (f" | {shown}" if len(means) <= 8 else "") + end)
         else:
@@ -437,7 +446,8 @@ class Logs:
 
 
 def evaluate(agent: tdmpc.TDMPC2, env: envs.DMCEnv, episodes: int, task: int | None = None, video_path: Path | None = None,
-             record: list | None = None, push: tuple[int, int, np.ndarray] | None = None, log=None, on_step=None) -> list[float]:  # fmt: skip
+             record: list | None = None, push: tuple[int, int, np.ndarray] | None = None, log=None,
+             on_step=None) -> list[float]:  # fmt: skip
     """Returns of `episodes` episodes with the planner in eval mode (no exploration noise); optionally an MP4 of the first.
 
     record: a list that receives one dict per episode: obs (L+1, O), action (L, A), reward (L,) and contacts (L, C) (the
@@ -480,7 +490,9 @@ def write_video(frames: list[np.ndarray], path: Path, fps: int = 30) -> None:
 
 def rss_mb() -> float:
     """Resident memory of this process in MB (train.csv's rss_mb; flat over a run unless something leaks)."""
-    return int(Path("/proc/self/statm").read_text().split()[1]) * resource.getpagesize() / 2**20 if sys.platform == "linux" else 0.0
+    if sys.platform != "linux":
+        return 0.0
+    return int(Path("/proc/self/statm").read_text().split()[1]) * resource.getpagesize() / 2**20
 
 
 def parse_cli(parse):
@@ -640,13 +652,15 @@ def main(args: Args) -> None:
             saved = True
             raise KeyboardInterrupt
         evaluate_tasks(run, step, logs, final=True)
-        tdmpc.save_checkpoint({"config": dataclasses.asdict(args), "agent": agent.weights(), "step": step}, run_dir / "model.pt")
+        weights = {"config": dataclasses.asdict(args), "agent": agent.weights(), "step": step}
+        tdmpc.save_checkpoint(weights, run_dir / "model.pt")  # weights only: what eval.py's analyses load
     except KeyboardInterrupt:
         if stop.in_eval and not stop.requested:  # abandoned evaluation: the agent is as at the last episode end
             save_checkpoint(run, step, episode, skipped)
             saved = True
         kept = "checkpoint saved" if saved else "stopped at once, the last checkpoint is kept"
-        print(f"interrupted at env step {step * AR}, {kept}; continue with: python train.py --resume {run_dir}", file=sys.stderr)
+        resume = f"python train.py --resume {run_dir}"
+        print(f"interrupted at env step {step * AR}, {kept}; continue with: {resume}", file=sys.stderr)
         sys.exit(130)
     finally:
         progress.bar.close()

@@ -34,7 +34,8 @@ class Memory:
     task: str = "walker-run"
     """task whose observation and action sizes are used"""
     model_size: int = 1
-    """model-size preset; the widths below shrink it so that 20k updates take minutes on a CPU (leaks do not depend on width)"""
+    """model-size preset; the widths below shrink it so that 20k updates take minutes on a CPU (a leak does not depend on
+    width)"""
     mlp_dim: int | None = 64
     latent_dim: int | None = 32
     enc_dim: int | None = 64

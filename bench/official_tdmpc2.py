@@ -44,7 +44,8 @@ def random_episode() -> TensorDict:
     action, reward, terminated = torch.rand(steps, ACTION_DIM) * 2 - 1, torch.rand(steps), torch.zeros(steps)
     for tensor in (action, reward, terminated):
         tensor[0] = float("nan")
-    return TensorDict(obs=torch.randn(steps, OBS_DIM), action=action, reward=reward, terminated=terminated, batch_size=(steps,))
+    obs = torch.randn(steps, OBS_DIM)
+    return TensorDict(obs=obs, action=action, reward=reward, terminated=terminated, batch_size=(steps,))
 
 
 def median_seconds(fn, repeats: int, warmup: int = 5) -> float:

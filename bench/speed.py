@@ -59,6 +59,16 @@ class BenchSpeed(ev.Speed):
     """also time official TD-MPC2 at each size: the tdmpc2/ directory of a CPU-patched checkout (bench/README.md)"""
     official_python: str = "python"
     """the Python of official's environment (a venv with tensordict, torchrl, hydra-core)"""
+    gate: prism.GateNet = "linear"
+    """the prism/moe gate network (train.py --gate)"""
+    gate_top_k: int = 0
+    """train.py --gate-top-k"""
+    gate_balance: float = 0.0
+    """train.py --gate-balance (its term is on from the first update here: no warm-up)"""
+
+
+def gate_options(cmd: "BenchSpeed") -> dict:
+    return {"gate": cmd.gate, "gate_top_k": cmd.gate_top_k, "gate_balance": cmd.gate_balance, "gate_balance_warmup": 0}
 
 
 def gflop(fn) -> float:
@@ -84,7 +94,8 @@ def fused_form(cmd: BenchSpeed) -> bool | None:
 
 
 def timed_agent(cmd: BenchSpeed, size, family, num_experts, mlp_dim, env, compile: bool):
-    agent = ev.speed_agent(dataclasses.replace(cmd, compile=compile), size, family, num_experts, env, mlp_dim)
+    timed = dataclasses.replace(cmd, compile=compile)
+    agent = ev.speed_agent(timed, size, family, num_experts, env, mlp_dim, gate_options(cmd))
     for block in agent.model.moe_blocks() if fused_form(cmd) is not None else []:
         block.fused = fused_form(cmd)
     buffer = tdmpc.ReplayBuffer(5000, env.obs_dim, env.action_dim, agent.cfg.horizon, env.episode_length)
@@ -105,7 +116,7 @@ def flop_columns(cmd: BenchSpeed, size, family, num_experts, mlp_dim) -> dict:
 
 def bench_row(cmd: BenchSpeed, size, name, family, num_experts, mlp_dim) -> dict:
     """eval.speed_row with --gram-schmidt's form, plus the FLOP columns and the rate (run in a fresh process)."""
-    row = ev.speed_row(cmd, size, name, family, num_experts, mlp_dim, fused=fused_form(cmd))
+    row = ev.speed_row(cmd, size, name, family, num_experts, mlp_dim, fused=fused_form(cmd), block=gate_options(cmd))
     row |= flop_columns(cmd, size, family, num_experts, mlp_dim)
     return row | {"gflop_per_s": (row["plan_gflop"] + row["update_gflop"]) / (row["plan_s"] + row["update_s"])}
 
@@ -236,7 +247,9 @@ def main(cmd: BenchSpeed) -> None:
         variants.append((size, f"mlp matched to prism K={cmd.match_k}", "mlp", 4, width))
     with ev.fresh_processes() as pool:
         if cmd.interleave:
-            rows = [r for size in cmd.sizes for r in pool.submit(interleaved_rows, cmd, [v for v in variants if v[0] == size]).result()]
+            rows = []
+            for size in cmd.sizes:
+                rows += pool.submit(interleaved_rows, cmd, [v for v in variants if v[0] == size]).result()
         else:
             sittings = [sitting(cmd, variants, pool, turn) for turn in range(cmd.sittings)]
             rows = sittings[0] if cmd.sittings == 1 else median_of_sittings(sittings)

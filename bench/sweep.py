@@ -112,7 +112,8 @@ def sweep_cells(sweep: Sweep) -> list[Cell]:
             raise UsageError(f"{flag} after -- is set by the sweep for each cell: {hint}")
     if sweep.workers < 1:
         raise UsageError(f"--workers must be at least 1 (got {sweep.workers})")
-    base = train.parse_cli(lambda: tyro.cli(train.Args, args=sweep.train_args, prog="train.py"))  # unknown flags fail as in train.py
+    # unknown flags fail as in train.py
+    base = train.parse_cli(lambda: tyro.cli(train.Args, args=sweep.train_args, prog="train.py"))
     threads = base.threads or (sweep.cpus_per_task if sweep.slurm else max(1, len(os.sched_getaffinity(0)) // sweep.workers))
     cells = {}
     grid = itertools.product(*(dict.fromkeys(v) for v in (sweep.task, sweep.dynamics, sweep.num_experts, sweep.horizon)))
@@ -267,7 +268,8 @@ class SweepRun:
 def finished_runs(sweep_dir: Path) -> list[SweepRun]:
     """The run directories under sweep_dir whose final evaluation (at >= their --steps) is in eval.csv."""
     done = []
-    for run_dir in sorted(p for p in Path(sweep_dir).iterdir() if (p / "config.json").is_file() and (p / "eval.csv").is_file()):
+    logged = [p for p in Path(sweep_dir).iterdir() if (p / "config.json").is_file() and (p / "eval.csv").is_file()]
+    for run_dir in sorted(logged):
         config, curve = json.loads((run_dir / "config.json").read_text()), ev.read_curve(run_dir / "eval.csv")
         if config.get("tasks") or not curve or max(curve) < config["steps"]:
             continue  # multi-task runs are not sweep cells; a run that has not finished is not counted
@@ -387,7 +389,8 @@ def cli(argv: list[str]) -> int:
     """bench/sweep.py run ... | results ...; errors a user can fix become one line and exit code 2."""
     commands = {"run": (Sweep, sweep_main), "results": (SweepResults, run_sweep_results)}
     if argv[:1] not in [[k] for k in commands]:
-        print("usage: bench/sweep.py run [FLAGS] [-- TRAIN.PY-FLAGS] | results --sweep-dir DIR (--help for either)", file=sys.stderr)
+        usage = "usage: bench/sweep.py run [FLAGS] [-- TRAIN.PY-FLAGS] | results --sweep-dir DIR (--help for either)"
+        print(usage, file=sys.stderr)
         return 2
     cls, fn = commands[argv[0]]
     try:
