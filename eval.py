@@ -925,9 +925,13 @@ PROBE_VARIANTS = {  # name -> AgentConfig overrides of the small settings below
     "prism-layernorm-gate-top2": {"gate": "layernorm", "gate_top_k": 2},
     "prism-layernorm-gate-balance0.01": {"gate": "layernorm", "gate_balance": 0.01, "gate_balance_warmup": 1000},
     "prism-layernorm-gate-balance0.1": {"gate": "layernorm", "gate_balance": 0.1, "gate_balance_warmup": 1000},
-    "prism-feedback-tau": {"tau_schedule": "feedback"},
-    "prism-layernorm-gate-feedback-tau": {"gate": "layernorm", "tau_schedule": "feedback"},
+    "prism-feedback-tau": {"tau_schedule": "feedback", "tau_decay_updates": 10_000},  # the freeze: 5% = 500 updates
+    "prism-layernorm-gate-feedback-tau": {"gate": "layernorm", "tau_schedule": "feedback", "tau_decay_updates": 10_000},
     "prism-tau0.25": {"tau_start": 0.25, "tau_end": 0.25},  # a sharp gate from the start
+    "prism-tau0.1": {"tau_start": 0.1, "tau_end": 0.1},
+    "prism-tau2": {"tau_start": 2.0},
+    "prism-full-width": {"expert_dim": 128},
+    "prism-earlier": {"mixture": "unit", "residual": "log"},  # the block before the mixture and residual fixes
     "prism-unit-mixture": {"mixture": "unit"}, "prism-log-residual": {"residual": "log"},
     "prism-linear-residual": {"residual": "linear"},  # the paper's z_t+1 = z_t + sum_k w_k v_k, as SimNorm allows
 }  # fmt: skip

@@ -1,0 +1,75 @@
+"""The cost a CPU user sees: plan + update time of the agent train.py --preset small builds, for the mlp and PRISM
+variants, timed in one process one call of each in turn (a rotating order), one thread; ratios to the mlp are medians
+of per-round ratios, so a slow spell of the machine hits every variant alike.
+
+    python bench/preset_speed.py --variants mlp prism prism-layernorm-gate-top2 --rounds 40 --out results/speed-preset-small.csv
+"""
+
+import statistics
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+import tyro
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import envs  # noqa: E402
+import eval as ev  # noqa: E402
+import tdmpc  # noqa: E402
+import train  # noqa: E402
+
+
+@dataclass
+class PresetSpeed:
+    variants: list[str] = field(default_factory=lambda: ["mlp", "prism", "prism-layernorm-gate-top2"])
+    """names of eval.PROBE_VARIANTS (AgentConfig settings on top of the preset)"""
+    preset: str = "small"
+    """train.py preset whose agent is timed"""
+    task: str = "walker-run"
+    rounds: int = 40
+    """timed rounds (one act() and one update() of every variant each)"""
+    threads: int = 1
+    out: Path = Path("results/speed-preset-small.csv")
+
+
+def main(cmd: PresetSpeed) -> None:
+    torch.set_num_threads(cmd.threads)
+    env, settings = envs.make_env(cmd.task, 0), train.PRESETS[cmd.preset][1]
+    buffer = tdmpc.ReplayBuffer(5000, env.obs_dim, env.action_dim, 3, env.episode_length)
+    for episode in ev.random_episodes(cmd.task, 4, seed=0):
+        buffer.add(*episode)
+    obs, agents = env.reset(), {}
+    for name in cmd.variants:
+        torch.manual_seed(0)
+        cfg = tdmpc.AgentConfig(**{**settings, **ev.PROBE_VARIANTS[name]})
+        agents[name] = tdmpc.TDMPC2(cfg, env.obs_dim, env.action_dim)
+        for _ in range(5):  # warm-up
+            agents[name].act(obs, t0=False), agents[name].update(*buffer.sample(cfg.batch_size, "cpu")[:3])
+    times = {name: {"plan_s": [], "update_s": []} for name in agents}
+    for r in range(cmd.rounds):
+        for name in cmd.variants[r % len(agents):] + cmd.variants[: r % len(agents)]:
+            agent = agents[name]
+            start = time.perf_counter()
+            agent.act(obs, t0=False)
+            middle = time.perf_counter()
+            agent.update(*buffer.sample(agent.cfg.batch_size, "cpu")[:3])
+            times[name]["plan_s"].append(middle - start), times[name]["update_s"].append(time.perf_counter() - middle)
+    base = times.get("mlp")
+    rows = []
+    for name, t in times.items():
+        steps = [p + u for p, u in zip(t["plan_s"], t["update_s"])]
+        row = {"variant": name, "plan_ms": 1e3 * statistics.median(t["plan_s"]),
+               "update_ms": 1e3 * statistics.median(t["update_s"]), "step_ms": 1e3 * statistics.median(steps)}  # fmt: skip
+        if base is not None:
+            ratios = [s / (p + u) for s, p, u in zip(steps, base["plan_s"], base["update_s"])]
+            row["vs_mlp"], (row["vs_mlp_q1"], _, row["vs_mlp_q3"]) = statistics.median(ratios), statistics.quantiles(ratios)
+        rows.append(row | {"rounds": cmd.rounds, "threads": cmd.threads, "preset": cmd.preset})
+    ev.write_csv(cmd.out, rows)
+    ev.print_table(rows, ["variant", "plan_ms", "update_ms", "step_ms", "vs_mlp", "vs_mlp_q1", "vs_mlp_q3"])
+    print(f"vs_mlp: median over rounds of (plan + update) / the mlp's in the same round -> {cmd.out}")
+
+
+if __name__ == "__main__":
+    main(train.parse_cli(lambda: tyro.cli(PresetSpeed)))
