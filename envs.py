@@ -1,6 +1,6 @@
 """DeepMind Control Suite tasks for PRISM-WM: stock tasks, the 11 custom MT30 tasks, and what the experiments need.
 
-Implements (DESIGN.md, "Environments"):
+Implements:
 - `make_env(task, seed)`: a DMC task by TD-MPC2's name ("walker-run", "cup-catch") with action repeat, flat float32
   observations and `done` at the 1000-env-step time limit (truncation).
 - The 11 custom MT30 tasks (walker/cheetah/hopper backwards, cheetah run-front/run-back/jump, a three-link reacher

@@ -324,8 +324,8 @@ def build(args: Args, run_dir: Path) -> Run:
     if warning := tdmpc.bf16_warning(device, args.precision):
         print(warning, file=sys.stderr)
     if device == "cpu" and args.preset is None:
-        print("note: no GPU here, and the default model plans for seconds per step on a CPU (an evaluation takes minutes): "
-              "--preset small trains the CPU settings of the committed runs, walker-run in about an hour")  # fmt: skip
+        print("note: no GPU here: the default model plans ~2 agent steps/s on a 2-core CPU (its first evaluation, 10 episodes, "
+              "takes ~40 min); --preset small trains the CPU settings of the committed runs, walker-run in about an hour")  # fmt: skip
     cfg, task_names = args.agent, args.tasks or [args.task]
     train_envs = envs.make_envs(task_names, args.seed, args.episode_length)
     eval_envs = envs.make_envs(task_names, args.seed + 10_000, args.episode_length)
@@ -658,6 +658,7 @@ def main(args: Args) -> None:
         if stop.in_eval and not stop.requested:  # abandoned evaluation: the agent is as at the last episode end
             save_checkpoint(run, step, episode, skipped)
             saved = True
+        progress.bar.close()  # before the message, which the bar's redraw would overwrite
         kept = "checkpoint saved" if saved else "stopped at once, the last checkpoint is kept"
         resume = f"python train.py --resume {run_dir}"
         print(f"interrupted at env step {step * AR}, {kept}; continue with: {resume}", file=sys.stderr)
