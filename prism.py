@@ -21,6 +21,8 @@ initialisation lets the consistency loss be met by an encoder that stops moving.
 
 from typing import Literal, get_args
 
+import math
+
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -184,14 +186,13 @@ class PrismBlock(nn.Module):
     """The PRISM block: K experts, Gram-Schmidt (Eq. 5), a softmax gate with temperature, a shared head. With
     orthogonal=False it is the `moe` family, the paper's vanilla-MoE ablation: the same block without Gram-Schmidt.
 
-    forward(x) maps (..., in_dim) -> (..., out_dim); forward(x, diagnostics=True) also returns moe_diagnostics' detached
-    statistics and `routing_objective`, the routing information with a graph that reaches only the gate's parameters
-    (--gate-balance). The only state is the temperature buffer `tau`, which the learner sets. `fused` (set by
-    TDMPC2.compile) computes the mixture as (w^T C) u with gram_schmidt_coefficients, without the (N, K, h) basis; the
-    default, Eq. 5 as written, is the reference."""
+    forward(x, diagnostics=True) also returns moe_diagnostics' detached statistics and, with `routing` (--gate-balance),
+    `routing_objective` (the routing information, with a graph to the gate only). The learner sets the buffer `tau`; `fused`
+    (TDMPC2.compile) computes the mixture as (w^T C) u with gram_schmidt_coefficients; Eq. 5 as written is the reference."""
 
     def __init__(self, in_dim: int, out_dim: int, num_experts: int, expert_dim: int, orthogonal: bool = True,
-                 eps: float = 1e-6, mixture: str = "layernorm", gate: str = "linear", top_k: int = 0):  # fmt: skip
+                 eps: float = 1e-6, mixture: str = "layernorm", gate: str = "linear", top_k: int = 0,
+                 routing: bool = False):  # fmt: skip
         super().__init__()
         if mixture not in MIXTURES:
             raise ValueError(f"unknown mixture {mixture!r}; choose one of {', '.join(MIXTURES)}")
@@ -207,7 +208,7 @@ class PrismBlock(nn.Module):
         self.mixture_norm = LayerNorm(expert_dim) if mixture == "layernorm" else nn.Identity()
         self.head = nn.Linear(expert_dim, out_dim)
         self.register_buffer("tau", torch.ones(()))
-        self.fused = False
+        self.fused, self.routing = False, routing
 
     def forward(self, x: torch.Tensor, diagnostics: bool = False):
         lead = x.shape[:-1]
@@ -227,9 +228,10 @@ class PrismBlock(nn.Module):
             return y
         with torch.no_grad(), torch.autocast(x.device.type, enabled=False):  # V V^T (N, K, K) in float32
             gram = coef @ gram_u @ coef.transpose(-1, -2) if fused else v @ v.transpose(-1, -2)
-        # --gate-balance's objective trains the gate alone: from a detached c, so it cannot reshape the latent to route
-        routing = routing_information(self.gate(x.detach(), self.tau))
-        return y, moe_diagnostics(w, gram) | {"routing_objective": routing}
+        info = moe_diagnostics(w, gram)
+        if self.routing:  # --gate-balance's objective trains the gate alone: from a detached c, it cannot move the latent
+            info["routing_objective"] = routing_information(self.gate(x.detach(), self.tau))
+        return y, info
 
 
 def gate_entropy(w: torch.Tensor) -> torch.Tensor:
@@ -300,15 +302,13 @@ def tau_schedule(update: int, tau_start: float, tau_end: float, decay_updates: i
     return tau_start + frac * (tau_end - tau_start)
 
 
-# the authors' entropy feedback (from their code; the paper only says tau_t is scheduled): start, bounds, target
-FEEDBACK_TAU_START, FEEDBACK_TAU_MIN, FEEDBACK_TAU_MAX, FEEDBACK_TARGET = 1.8, 0.5, 2.0, 0.75
+FEEDBACK_TAU_START, FEEDBACK_TAU_MIN, FEEDBACK_TAU_MAX, FEEDBACK_TARGET = 1.8, 0.5, 2.0, 0.75  # authors' code
 
 
 def tau_feedback(tau: torch.Tensor, entropy: torch.Tensor, num_experts: int, step: float) -> torch.Tensor:
-    """One step of entropy feedback: tau + step * tanh(0.75 ln K - H), clipped to [0.5, 2]. A gate sharper than the
-    target (H below 0.75 ln K) is softened, a flatter one sharpened. Tensors in, a tensor out: no host sync."""
-    target = FEEDBACK_TARGET * torch.log(torch.tensor(float(num_experts)))
-    return (tau + step * torch.tanh(target - entropy)).clamp(FEEDBACK_TAU_MIN, FEEDBACK_TAU_MAX)
+    """tau + step * tanh(0.75 ln K - H) in [0.5, 2]: a gate sharper than the target is softened, a flatter one sharpened."""
+    tau = tau + step * torch.tanh(FEEDBACK_TARGET * math.log(num_experts) - entropy)
+    return tau.clamp(FEEDBACK_TAU_MIN, FEEDBACK_TAU_MAX)
 
 
 def count_parameters(module: nn.Module) -> int:

@@ -266,7 +266,7 @@ def test_routing_information_against_a_hand_count():
     expected = h([0.4, 0.1, 0.1, 0.4]) - h([0.7, 0.1, 0.1, 0.1])
     assert float(prism.routing_information(w)) == pytest.approx(expected, rel=1e-5)
     torch.manual_seed(0)  # --gate-balance's objective trains the gate alone
-    block = prism.PrismBlock(6, 3, num_experts=4, expert_dim=8, gate="layernorm")
+    block = prism.PrismBlock(6, 3, num_experts=4, expert_dim=8, gate="layernorm", routing=True)
     x = torch.randn(10, 6, requires_grad=True)
     _, info = block(x, diagnostics=True)
     info["routing_objective"].backward()

@@ -248,7 +248,10 @@ class CSVLog:
     """Append-only CSV with a fixed header, flushed each row so a crash loses nothing already written."""
 
     def __init__(self, path: Path, header: list[str]):
-        old = path.read_text().split("\n", 1)[0].split(",") if path.is_file() and path.stat().st_size else None
+        old = None
+        if path.is_file() and path.stat().st_size:  # the header only, not the whole log
+            with open(path) as f:
+                old = f.readline().rstrip("\n").split(",")
         if old is not None and old != header:
             raise UsageError(f"{path} has the columns of another version of train.py: start a new run (another --run-dir)")
         self.file = open(path, "a", newline="")
@@ -324,8 +327,9 @@ def build(args: Args, run_dir: Path) -> Run:
     if warning := tdmpc.bf16_warning(device, args.precision):
         print(warning, file=sys.stderr)
     if device == "cpu" and args.preset is None:
-        print("note: no GPU here: the default model plans ~2 agent steps/s on a 2-core CPU (its first evaluation, 10 episodes, "
-              "takes ~40 min); --preset small trains the CPU settings of the committed runs, walker-run in about an hour")  # fmt: skip
+        print("note: no GPU here: the default model plans ~2 agent steps/s on a 2-core CPU (its first evaluation, 10 "
+              "episodes, takes ~40 min); --preset small trains the CPU settings of the committed runs, walker-run in about "
+              "an hour")  # fmt: skip
     cfg, task_names = args.agent, args.tasks or [args.task]
     train_envs = envs.make_envs(task_names, args.seed, args.episode_length)
     eval_envs = envs.make_envs(task_names, args.seed + 10_000, args.episode_length)
