@@ -29,9 +29,7 @@ from dm_control.utils import rewards
 EPISODE_ENV_STEPS = 1000  # every DMC task here: time limit / control timestep
 _INF = float("inf")
 
-# ---------------------------------------------------------------------------------------------------------------------
-# Task tables (constants)
-# ---------------------------------------------------------------------------------------------------------------------
+# ----------------------------------------------------------------------------- Task tables (constants)
 
 
 def _task_name(domain: str, task: str) -> str:
@@ -117,15 +115,34 @@ def check_task(task: str) -> None:
     raise ValueError(f'unknown task "{task}"{hint} (see envs.TASKS)')
 
 
+def expand_tasks(tasks: list[str]) -> list[str]:
+    """--tasks with named sets (TASK_SETS) replaced by their tasks; a ValueError for unknown or repeated tasks, or one."""
+    expanded = [t for name in tasks for t in TASK_SETS.get(name, [name])]
+    for task in expanded:
+        try:
+            check_task(task)
+        except ValueError as e:
+            raise ValueError(f"--tasks: {e}; named sets: {', '.join(TASK_SETS)}") from None
+    repeated = sorted({t for t in expanded if expanded.count(t) > 1})
+    if repeated:
+        raise ValueError(f"--tasks lists {', '.join(repeated)} more than once (named sets count too): give each task once")
+    if len(expanded) < 2:
+        raise ValueError(f"--tasks needs at least 2 tasks (got {', '.join(expanded)}): use --task for single-task training")
+    return expanded
+
+
+def set_name(tasks: list[str]) -> str:
+    """A multi-task run's name: its named set (TASK_SETS), else mt{number of tasks}."""
+    return next((k for k, v in TASK_SETS.items() if v == tasks), f"mt{len(tasks)}")
+
+
 def pad(x: np.ndarray, dim: int) -> np.ndarray:
     """Zero-pad the last axis of x to dim (multi-task observations/actions share one size, as in TD-MPC2)."""
     assert x.shape[-1] <= dim, f"cannot pad size {x.shape[-1]} to {dim}"
     return np.concatenate([x, np.zeros((*x.shape[:-1], dim - x.shape[-1]), x.dtype)], axis=-1)
 
 
-# ---------------------------------------------------------------------------------------------------------------------
-# Custom tasks: stock physics, our rewards
-# ---------------------------------------------------------------------------------------------------------------------
+# ------------------------------------------------------------ Custom tasks: stock physics, our rewards
 
 
 def _backwards(speed: float, target: float, margin: float, value_at_margin: float) -> float:
@@ -270,9 +287,7 @@ def _load_custom(task: str, seed: int) -> control.Environment:
     return _environment(pendulum, stock(pendulum), PendulumSpin(random=seed))
 
 
-# ---------------------------------------------------------------------------------------------------------------------
-# The environment wrapper
-# ---------------------------------------------------------------------------------------------------------------------
+# ----------------------------------------------------------------------------- The environment wrapper
 
 
 def _shift_physics(physics, friction_scale: float, mass_scale: float, solref, solimp) -> None:

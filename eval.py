@@ -7,23 +7,20 @@
     python eval.py gating --checkpoints runs/a/model.pt --force 60 0 0      # Fig. 9, §III-C: push, gate-contact MI
     python eval.py tsne --checkpoints runs/mt30__prism-k4__s1/model.pt     # Fig. 3: gate weights by task
     python eval.py transfer --checkpoints runs/a/model.pt runs/b/model.pt  # Table I stand-in: shifted physics
-    python eval.py speed --sizes 5 --dynamics mlp prism --num-experts 2 4 6 # Table II: latency, throughput, memory
+    python eval.py speed --sizes 5 --dynamics mlp prism --num-experts 2 4 6 # Table II: plan latency, throughput, update
     python eval.py probe --updates 1000                                   # world-model blocks on fixed offline data
 
 The analyses take model.pt files (or checkpoint.pt: both hold the weights; prism, moe and mlp runs compared in one
 figure) and write a PNG and the numbers behind it (CSV or JSON) into --out (default: analysis/ next to the first one).
 Episodes come from train.py's evaluate(), so training and offline numbers cannot drift apart. Reading order: load_agent(),
 the shared helpers, one section per subcommand (a dataclass of its flags, whose docstring is its --help, and a run_*
-function), the command line last.
+function), the command line last. Lab tooling (timing sittings, peak memory, earlier blocks in the probe) is in bench/.
 """
 
-import concurrent.futures
 import csv
 import dataclasses
+import functools
 import json
-import multiprocessing
-import resource
-import statistics
 import sys
 import time
 from dataclasses import dataclass, field
@@ -32,7 +29,6 @@ from typing import Literal
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 import tyro
 
 import envs
@@ -78,7 +74,6 @@ def label(config: dict, seed: bool = True) -> str:
     return f"{tdmpc.agent_config(a).describe()} (size {a['model_size']}{width}{update}{run})"
 
 
-# -------------------------------------------------------------------------- helpers of the analyses
 @dataclass
 class Analysis:
     checkpoints: list[Path]
@@ -97,13 +92,16 @@ class OneTask(Analysis):
     """task of a multi-task checkpoint to analyse (default: its first task)"""
 
 
-def load_all(cmd: Analysis) -> tuple[Path, list[tuple[Path, str, tdmpc.TDMPC2, dict, list]]]:
-    """The output folder and, per checkpoint, (path, unique label, agent, config, evaluation envs)."""
+def load_all(cmd: Analysis) -> tuple[Path, list[tuple]]:
+    """The output folder and, per checkpoint, (meta, agent, config, evaluation envs, chosen_task of --task); meta, the
+    first columns of its rows: model (a unique label), checkpoint, task (tsne, which has no --task: the first)."""
     device, loaded, labels = resolve_device(cmd.device), [], []
     for path in cmd.checkpoints:
         agent, config, task_envs = load_agent(path, device, cmd.seed)
         labels.append(label(config) if label(config) not in labels else f"{label(config)} #{len(labels) + 1}")
-        loaded.append((Path(path), labels[-1], agent, config, task_envs))
+        i, task = chosen_task(config, getattr(cmd, "task", None))
+        meta = {"model": labels[-1], "checkpoint": str(path), "task": config_tasks(config)[i]}
+        loaded.append((meta, agent, config, task_envs, (i, task)))
     return Path(cmd.out or Path(cmd.checkpoints[0]).parent / "analysis"), loaded  # created by save_figure
 
 
@@ -147,14 +145,13 @@ def gate_weights(agent: tdmpc.TDMPC2, obs: np.ndarray, action: np.ndarray, task:
 
 
 def mutual_information(x: np.ndarray, y: np.ndarray) -> float:
-    """Plug-in mutual information I(x; y) in bits of two discrete label arrays (L,)."""
-    _, x = np.unique(x, return_inverse=True)
-    _, y = np.unique(y, return_inverse=True)
-    joint = np.zeros((x.max() + 1, y.max() + 1))
-    np.add.at(joint, (x, y), 1.0)
-    joint /= joint.sum()
-    independent, nz = joint.sum(1, keepdims=True) * joint.sum(0, keepdims=True), joint > 0
-    return float(max((joint[nz] * np.log2(joint[nz] / independent[nz])).sum(), 0.0))
+    """Plug-in mutual information I(x; y) = H(x) + H(y) - H(x, y) in bits of two discrete label arrays (L,)."""
+
+    def entropy(*labels):  # of the labels' joint values
+        p = np.unique(np.stack(labels, 1), axis=0, return_counts=True)[1] / len(x)
+        return -(p * np.log2(p)).sum()
+
+    return float(max(entropy(x) + entropy(y) - entropy(x, y), 0.0))
 
 
 def mi_test(x: np.ndarray, y: np.ndarray, permutations: int, seed: int) -> dict:
@@ -207,7 +204,13 @@ def pyplot():
     return plt
 
 
-def save_figure(fig, path: Path) -> None:
+def save_figure(fig, path: Path, note: str = "", y: float = 0.01) -> None:
+    """Write fig to path: a light grid and a legend on every panel with lines and no legend yet, `note` as a footnote."""
+    for ax in fig.axes:
+        if ax.get_lines() and ax.get_legend() is None:
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+    fig.text(0.01, y, note, fontsize=6, color="gray")
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
     fig.savefig(path, dpi=150)
@@ -221,19 +224,6 @@ def band(ax, x, mean, lo, hi, alpha: float, **style) -> None:
         ax.fill_between(x, lo, hi, color=line.get_color(), alpha=alpha)
 
 
-def finish_axes(axes) -> None:
-    """A light grid on every panel and a legend on those with lines."""
-    for ax in axes:
-        ax.grid(alpha=0.3)
-        if ax.get_lines():
-            ax.legend(fontsize=7)
-
-
-def footnote(fig, text: str, y: float = 0.01) -> None:
-    fig.text(0.01, y, text, fontsize=6, color="gray")
-
-
-# ---------------------------------------------------------------------- returns and learning curves
 @dataclass
 class Returns:
     """Evaluate a checkpoint: mean, std and per-episode returns, optionally an MP4 of the first episode."""
@@ -258,8 +248,7 @@ def run_returns(cmd: Returns) -> None:
     require_positive(episodes=cmd.episodes)
     agent, config, task_envs = load_agent(cmd.checkpoint, resolve_device(cmd.device), cmd.seed)
     i, task = chosen_task(config, cmd.task)
-    torch.manual_seed(cmd.seed)  # planner noise, as in the other analyses: after building the agent
-    returns = evaluate(agent, task_envs[i], cmd.episodes, task=task, video_path=cmd.video)
+    returns = recorded(agent, task_envs[i], cmd.episodes, task, cmd.seed, video_path=cmd.video)[0]
     result = {"task": config_tasks(config)[i], "dynamics": config["agent"]["dynamics"], "checkpoint": str(cmd.checkpoint),
               "episodes": cmd.episodes, "mean": float(np.mean(returns)), "std": float(np.std(returns)),
               "returns": returns}  # fmt: skip
@@ -278,23 +267,10 @@ class Curves:
     """run directories (each with eval.csv and config.json)"""
     out: Path = Path("results/curves.png")
     """output PNG"""
-    max_step: int | None = None
-    """x-axis limit in env steps (default: the longest run)"""
     published: Path = PUBLISHED
     """folder of published curves (tdmpc2/, tdmpc/, sac/, dreamerv3/ with {task}.csv)"""
     group_seeds: bool = False
     """pool runs that differ only in seed: their mean, a 95% Student-t band, at the steps all have (also a CSV by --out)"""
-
-
-def seed_interval(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mean of x (seeds, steps) over seeds and its 95% Student-t interval (with 2-5 seeds a bootstrap is far too narrow)."""
-    from scipy import stats  # scipy comes with dm-control
-
-    mean, n = x.mean(0), len(x)
-    if n < 2:
-        return mean, mean, mean
-    half = stats.t.ppf(0.975, n - 1) * x.std(0, ddof=1) / np.sqrt(n)
-    return mean, mean - half, mean + half
 
 
 def read_curve(path: Path, task: str | None = None, divide: int = 1) -> dict[int, list[float]]:
@@ -307,53 +283,56 @@ def read_curve(path: Path, task: str | None = None, divide: int = 1) -> dict[int
     return dict(sorted(curve.items()))
 
 
-def plot_seeds(ax, panel: str, name: str, label: str, seeds: list[dict[int, float]], grouped: bool) -> list[dict]:
-    """The mean of seeds ({step: value} each) at the steps all have, banded by seed_interval; its --group-seeds CSV rows."""
-    steps = sorted(set.intersection(*(set(c) for c in seeds)))
-    mean, lo, hi = seed_interval(np.array([[c[s] for s in steps] for c in seeds]))
-    pooled = f", {len(seeds)} seed{'s' if len(seeds) > 1 else ''}" if grouped else ""
-    band(ax, steps, mean, lo if len(seeds) > 1 else None, hi, 0.15, marker="o", ms=3, label=label + pooled)
-    return [{"task": panel, "run": name, "step": s, "seeds": len(seeds), "mean": m, "lo": a, "hi": b}
-            for s, m, a, b in zip(steps, mean, lo, hi)]  # fmt: skip
+SCORE = "mean normalised score"  # the multi-task panel: the paper's 0-1 score against total env steps (eval_summary.csv)
 
 
-def plot_task(ax, task: str, runs: list, cmd: Curves, multitask: bool) -> list[dict]:
-    """One task's panel: every run that has it, then the published curves up to the longest run (or --max-step)."""
-    curves = {}  # (name, run or None when pooled) -> one {step: mean reward} per run
+def run_curve(run: Path, run_tasks: list[str], panel: str) -> dict[int, float]:
+    """A run's {step: value} on a panel ({} if none yet): on a task's, its mean return against env steps on that task (a
+    multi-task run's total / its number of tasks); on SCORE, a multi-task run's eval_summary.csv score."""
+    if panel == SCORE:
+        if len(run_tasks) < 2 or not (run / "eval_summary.csv").is_file():
+            return {}
+        with open(run / "eval_summary.csv", newline="") as f:
+            return {int(r["step"]): float(r["score"]) for r in csv.DictReader(f)}
+    if panel not in run_tasks:
+        return {}
+    curve = read_curve(run / "eval.csv", panel if len(run_tasks) > 1 else None, len(run_tasks))
+    return {s: float(np.mean(v)) for s, v in curve.items()}
+
+
+def plot_panel(ax, panel: str, runs: list, cmd: Curves, multitask: bool) -> list[dict]:
+    """One panel: each run's curve (with --group-seeds, the mean of a label's runs at the steps all have and its 95%
+    Student-t interval: with 2-5 seeds a bootstrap is far too narrow), then on a task's panel the published curves up to
+    the longest run; the CSV rows."""
+    from scipy import stats  # scipy comes with dm-control
+
+    curves, table = {}, []  # (label, number of tasks, run or None when pooled) -> one {step: value} per run
     for name, run_tasks, run in runs:
-        if task in run_tasks:  # a multi-task run's x axis: env steps spent on this task (total / number of tasks)
-            curve = read_curve(run / "eval.csv", task if len(run_tasks) > 1 else None, len(run_tasks))
-            if curve:  # else started, not evaluated yet
-                key = (name, None if cmd.group_seeds else run)
-                curves.setdefault(key, []).append({s: float(np.mean(v)) for s, v in curve.items()})
-    table = [row for (name, _), seeds in curves.items() for row in plot_seeds(ax, task, name, name, seeds, cmd.group_seeds)]
-    max_step = cmd.max_step or max((row["step"] for row in table), default=0)
+        if curve := run_curve(run, run_tasks, panel):
+            curves.setdefault((name, len(run_tasks), None if cmd.group_seeds else run), []).append(curve)
+    for (name, num_tasks, _), seeds in curves.items():
+        steps = sorted(set.intersection(*(set(c) for c in seeds)))
+        x = np.array([[c[s] for s in steps] for c in seeds])  # (seeds, steps)
+        half = stats.t.ppf(0.975, len(x) - 1) * x.std(0, ddof=1) / np.sqrt(len(x)) if len(x) > 1 else 0.0
+        mean, lo, hi = x.mean(0), x.mean(0) - half, x.mean(0) + half  # (steps,) each
+        legend = name + (f", {num_tasks} tasks" if panel == SCORE else "")
+        legend += f", {len(seeds)} seed{'s' if len(seeds) > 1 else ''}" if cmd.group_seeds else ""
+        band(ax, steps, mean, lo if len(seeds) > 1 else None, hi, 0.15, marker="o", ms=3, label=legend)
+        table += [{"task": panel, "run": name, "step": s, "seeds": len(seeds), "mean": m, "lo": a, "hi": b}
+                  for s, m, a, b in zip(steps, mean, lo, hi)]  # fmt: skip
+    if panel == SCORE:
+        ax.set(xlabel="environment steps (all tasks)", ylabel="mean of return / 1000", title=panel, ylim=(0, 1))
+        return table
+    max_step = max((row["step"] for row in table), default=0) or 100_000
     for algo in ("tdmpc2", "tdmpc", "sac", "dreamerv3"):
-        path = cmd.published / algo / f"{task}.csv"
-        if path.is_file():
+        if (path := cmd.published / algo / f"{panel}.csv").is_file():
             curve = {s: v for s, v in read_curve(path).items() if s <= max(max_step, 100_000)}
             mean, std = np.array([np.mean(v) for v in curve.values()]), np.array([np.std(v) for v in curve.values()])
             seeds = max(len(v) for v in curve.values())  # a point may lack some seeds (dreamerv3 at step 0)
             legend = f"{algo} (published, {seeds} seed{'s' if seeds > 1 else ''})"
             band(ax, list(curve), mean, mean - std, mean + std, 0.1, ls="--", lw=1, label=legend)
     xlabel = "environment steps on this task" if multitask else "environment steps"
-    ax.set(xlabel=xlabel, ylabel="episode return", title=task, xlim=(0, (max_step or 100_000) * 1.02))
-    return table
-
-
-def plot_score(ax, panel: str, runs: list, grouped: bool) -> list[dict]:
-    """The paper's 0-1 mean normalised score of the multi-task runs against total env steps, from eval_summary.csv."""
-    scores = {}  # (name, tasks, run or None when pooled) -> one {step: score} per run
-    for name, run_tasks, run in runs:
-        if len(run_tasks) > 1 and (run / "eval_summary.csv").is_file():
-            with open(run / "eval_summary.csv", newline="") as f:
-                summary = {int(r["step"]): float(r["score"]) for r in csv.DictReader(f)}
-            if summary:
-                scores.setdefault((name, len(run_tasks), None if grouped else run), []).append(summary)
-    table = []
-    for (name, num_tasks, _), seeds in scores.items():
-        table += plot_seeds(ax, panel, name, f"{name}, {num_tasks} tasks", seeds, grouped)
-    ax.set(xlabel="environment steps (all tasks)", ylabel="mean of return / 1000", title=panel, ylim=(0, 1))
+    ax.set(xlabel=xlabel, ylabel="episode return", title=panel, xlim=(0, max_step * 1.02))
     return table
 
 
@@ -364,27 +343,21 @@ def run_curves(cmd: Curves) -> None:
             raise UsageError(f"{run} has no eval.csv and config.json: give run directories written by train.py")
         config = json.loads((run / "config.json").read_text())
         runs.append((label(config, seed=not cmd.group_seeds), config_tasks(config), run))
-    tasks = list(dict.fromkeys(t for _, ts, _ in runs for t in ts))  # every task of every run, in order
     multitask = any(len(ts) > 1 for _, ts, _ in runs)
-    panels = tasks + (["mean normalised score"] if multitask else [])
+    panels = list(dict.fromkeys(t for _, ts, _ in runs for t in ts)) + ([SCORE] if multitask else [])  # every run's tasks
     cols = min(len(panels), 4)
     rows = -(-len(panels) // cols)
     fig, axes = pyplot().subplots(rows, cols, figsize=(6 * cols, 4 * rows), squeeze=False)
-    table = [row for ax, task in zip(axes.flat, tasks) for row in plot_task(ax, task, runs, cmd, multitask)]
-    if multitask:
-        table += plot_score(axes.flat[len(tasks)], panels[-1], runs, cmd.group_seeds)
-    finish_axes(axes.flat[: len(panels)])
+    table = [row for ax, panel in zip(axes.flat, panels) for row in plot_panel(ax, panel, runs, cmd, multitask)]
     for ax in axes.flat[len(panels) :]:
         ax.axis("off")
     ours = "; ours: mean over seeds and 95% Student-t interval" if cmd.group_seeds else ""
-    footnote(fig, f"published: TD-MPC2 repository results (nicklashansen/tdmpc2){ours}")
-    save_figure(fig, cmd.out)
+    save_figure(fig, cmd.out, f"published: TD-MPC2 repository results (nicklashansen/tdmpc2){ours}")
     if cmd.group_seeds:
         write_csv(cmd.out.with_suffix(".csv"), table)
     print(f"wrote {cmd.out}" + (f" and {cmd.out.with_suffix('.csv')}" if cmd.group_seeds else ""))
 
 
-# ---------------------------------------------------------------------- fidelity: paper Fig. 8 / 10
 @dataclass
 class Fidelity(OneTask):
     """Paper Fig. 8 / 10: open-loop latent and reward fidelity vs horizon H, from every step of held-out episodes."""
@@ -412,7 +385,7 @@ def open_loop_fidelity(agent: tdmpc.TDMPC2, trajectory: dict, max_horizon: int, 
         a, target = action[starts + h], z_true[starts + h + 1]  # (N, A), (N, latent)
         r_hat = tdmpc.two_hot_inv(m.reward_logits(z, a, task_t), *m.bins).squeeze(-1)  # (N,)
         z = m.next(z, a, task_t)  # z_hat_{h+1}
-        out["cosine"].append(F.cosine_similarity(z, target, dim=-1))
+        out["cosine"].append(torch.cosine_similarity(z, target, dim=-1))
         out["mse"].append((z - target).pow(2).mean(-1))
         out["reward_fidelity"].append(torch.exp(-(r_hat - reward[starts + h]).abs()))
     return {k: torch.stack(v, 1).cpu().numpy() for k, v in out.items()}
@@ -422,39 +395,33 @@ def run_fidelity(cmd: Fidelity) -> None:
     require_positive(episodes=cmd.episodes, max_horizon=cmd.max_horizon)
     out, loaded = load_all(cmd)
     fig, axes = pyplot().subplots(1, 2, figsize=(10, 4))
-    rows, horizons, trajectories = [], np.arange(1, cmd.max_horizon + 1), []
-    for path, name, agent, config, task_envs in loaded:
-        i, task = chosen_task(config, cmd.task)
-        env = task_envs[i]
-        if cmd.max_horizon >= env.episode_length:
-            length = env.episode_length
+    rows, trajectories = [], []
+    for meta, agent, config, task_envs, (i, task) in loaded:
+        if cmd.max_horizon >= (length := task_envs[i].episode_length):
             raise UsageError(f"--max-horizon {cmd.max_horizon} must be shorter than an episode ({length} agent steps)")
         if not (cmd.shared_episodes and trajectories):  # else the first agent's episodes
-            trajectories = recorded(agent, env, cmd.episodes, task, cmd.seed)[1]
-        elif trajectories[0]["obs"].shape[-1] != env.obs_dim or trajectories[0]["action"].shape[-1] != env.action_dim:
-            raise UsageError(f"--shared-episodes: {path} has other observation or action sizes than the first checkpoint")
+            trajectories = recorded(agent, task_envs[i], cmd.episodes, task, cmd.seed)[1]
+        elif [trajectories[0][k].shape[-1] for k in ("obs", "action")] != [task_envs[i].obs_dim, task_envs[i].action_dim]:
+            raise UsageError(f"--shared-episodes: {meta['checkpoint']} has other observation or action sizes than the first")
         parts = [open_loop_fidelity(agent, tr, cmd.max_horizon, task) for tr in trajectories]
         stats = {k: bootstrap_ci(np.concatenate([p[k] for p in parts])) for k in parts[0]}  # k -> (mean, lo, hi), each (H,)
-        row = {"model": name, "checkpoint": str(path), "task": config_tasks(config)[i]}
         for h in range(cmd.max_horizon):
             values = {f"{k}{s}": float(v[h]) for k, vs in stats.items() for s, v in zip(("", "_lo", "_hi"), vs)}
-            rows.append(row | {"H": h + 1, "starts": sum(len(p["mse"]) for p in parts)} | values)
+            rows.append(meta | {"H": h + 1, "starts": sum(len(p["mse"]) for p in parts)} | values)
         for ax, k in zip(axes, ("cosine", "reward_fidelity")):
-            band(ax, horizons, *stats[k], 0.2, label=name)
+            band(ax, np.arange(1, cmd.max_horizon + 1), *stats[k], 0.2, label=meta["model"])
     for ax, ylabel in zip(axes, ("latent cosine similarity", "reward fidelity exp(-|r_hat - r|)")):
         ax.set(xlabel="open-loop horizon H (agent steps)", ylabel=ylabel)
-    finish_axes(axes)
-    whose = "the first model's agent, shared by all" if cmd.shared_episodes else "each model's own agent"
-    footnote(fig, f"mean and 95% bootstrap CI over the start points of {cmd.episodes} held-out episodes of {whose}")
     fig.suptitle(", ".join(sorted({r["task"] for r in rows})), fontsize=9)
-    save_figure(fig, out / "fidelity.png")
+    whose = "the first model's agent, shared by all" if cmd.shared_episodes else "each model's own agent"
+    save_figure(fig, out / "fidelity.png", f"mean and 95% bootstrap CI over the start points of {cmd.episodes} held-out "
+                f"episodes of {whose}")  # fmt: skip
     write_csv(out / "fidelity.csv", rows)
     shown = [r for r in rows if r["H"] in {1, 5, 10, 20, 30, cmd.max_horizon}]
     print_table(shown, ["model", "H", "cosine", "cosine_lo", "cosine_hi", "mse", "reward_fidelity", "reward_fidelity_lo"])
     print(f"wrote {out / 'fidelity.png'}, {out / 'fidelity.csv'}")
 
 
-# -------------------------------------------------------------------------- gradients: paper §III-D
 @dataclass
 class Gradients(OneTask):
     """Paper §III-D: along imagined policy rollouts, the singular values of the dynamics Jacobian dz_j+1/dz_j (actions
@@ -500,39 +467,12 @@ def policy_gradients(agent: tdmpc.TDMPC2, z: torch.Tensor, minibatches: int, bat
     return torch.stack(grads)
 
 
-def plot_gradients(rows: list[dict], summary: list[dict], note: str, path: Path) -> None:
-    """Per model: the Jacobian's condition number along the rollout, the H-step product's sigma_max, the gradient variance."""
-    fig, axes = pyplot().subplots(1, 3, figsize=(15, 4.5), gridspec_kw={"width_ratios": [1.2, 1, 1]})
-    names, colours = [r["model"] for r in summary], []
-    for name in names:
-        steps = [r for r in rows if r["model"] == name]
-        (line,) = axes[0].plot([r["j"] for r in steps], [r["log10_condition"] for r in steps], marker="o", label=name)
-        colours.append(line.get_color())
-    axes[0].set(xlabel="imagined step j", ylabel="log10 condition number of dz_j+1/dz_j (median)")
-    finish_axes(axes[:1])
-    horizon = summary[0]["H"]
-    bars = {"product_sigma_max": f"largest singular value of dz_{horizon}/dz_0 (median)",
-            "grad_relative_variance": f"policy-gradient variance / squared mean norm (H={horizon})"}  # fmt: skip
-    for ax, (key, xlabel) in zip(axes[1:], bars.items()):
-        values = [float(r[key]) for r in summary]
-        ax.barh(range(len(names)), values, color=colours)
-        for i, v in enumerate(values):
-            ax.text(v, i, f" {v:.3g}", va="center", fontsize=7)
-        ax.set_yticks(range(len(names)), [""] * len(names))  # the legend names them
-        ax.invert_yaxis(), ax.set(xlabel=xlabel), ax.grid(alpha=0.3, axis="x")
-    axes[2].set_xscale("log")  # from a decade below the smallest, so that the bars' lengths compare on a log scale
-    axes[2].set_xlim(left=min(float(r["grad_relative_variance"]) for r in summary) / 10)
-    footnote(fig, note)
-    save_figure(fig, path)
-
-
 def run_gradients(cmd: Gradients) -> None:
     require_positive(episodes=cmd.episodes, horizon=cmd.horizon, starts=cmd.starts, minibatches=cmd.minibatches,
                      batch_size=cmd.batch_size)  # fmt: skip
     out, loaded = load_all(cmd)
     rows, summary = [], []
-    for path, name, agent, config, task_envs in loaded:
-        i, task = chosen_task(config, cmd.task)
+    for meta, agent, config, task_envs, (i, task) in loaded:
         obs = np.concatenate([tr["obs"] for tr in recorded(agent, task_envs[i], cmd.episodes, task, cmd.seed)[1]])
         obs = torch.as_tensor(obs, device=agent.device)
         with torch.no_grad():
@@ -540,30 +480,32 @@ def run_gradients(cmd: Gradients) -> None:
         jac = dynamics_jacobians(agent, z[torch.linspace(0, len(z) - 1, cmd.starts).long()], cmd.horizon, task)
         rank = z.shape[-1] - z.shape[-1] // agent.cfg.simnorm_dim  # SimNorm: one null direction per simplex
         s = torch.linalg.svdvals(jac)[..., :rank]  # (H, N, rank)
-        product = jac[0]
-        for j in range(1, cmd.horizon):
-            product = jac[j] @ product  # dz_j+1/dz_0 at fixed actions, (N, L, L)
+        product = functools.reduce(lambda dz, step: step @ dz, jac)  # dz_H/dz_0 at fixed actions, (N, L, L)
         log_cond = (s[:, :, 0] / s[:, :, -1].clamp_min(1e-12)).log10().median(1).values  # (H,), median over start states
-        rows += [{"model": name, "checkpoint": str(path), "j": j, "sigma_max": float(s[j, :, 0].median()),
-                  "sigma_min": float(s[j, :, -1].median()), "log10_condition": float(log_cond[j])}
-                 for j in range(cmd.horizon)]  # fmt: skip
+        rows += [meta | {"j": j, "sigma_max": float(s[j, :, 0].median()), "sigma_min": float(s[j, :, -1].median()),
+                         "log10_condition": float(log_cond[j])} for j in range(cmd.horizon)]  # fmt: skip
         agent.cfg = dataclasses.replace(agent.cfg, horizon=cmd.horizon)
         g = policy_gradients(agent, z, cmd.minibatches, cmd.batch_size, task)
         mean = g.mean(0)
         variance = float((g - mean).pow(2).sum(-1).mean() / mean.pow(2).sum().clamp_min(1e-30))  # relative to |mean|^2
-        summary.append({"model": name, "checkpoint": str(path), "H": cmd.horizon, "grad_norm": float(g.norm(dim=-1).mean()),
-                        "grad_relative_variance": variance,
-                        "product_sigma_max": float(torch.linalg.matrix_norm(product, ord=2).median()),
-                        "log10_condition": float(np.median(log_cond.tolist()))})  # fmt: skip
+        summary.append(meta | {"H": cmd.horizon, "grad_norm": float(g.norm(dim=-1).mean()), "grad_relative_variance": variance,
+                               "product_sigma_max": float(torch.linalg.matrix_norm(product, ord=2).median()),
+                               "log10_condition": float(np.median(log_cond.tolist()))})  # fmt: skip
+    fig, ax = pyplot().subplots(figsize=(9, 4.5))
+    for r in summary:  # per model: the Jacobian's condition number along the rollout, the summaries in the legend
+        steps = [row for row in rows if row["model"] == r["model"]]
+        legend = f"{r['model']}: sigma_max(dz_H/dz_0) {r['product_sigma_max']:.3g}, grad var {r['grad_relative_variance']:.3g}"
+        ax.plot([row["j"] for row in steps], [row["log10_condition"] for row in steps], marker="o", label=legend)
+    ax.set(xlabel="imagined step j", ylabel="log10 condition number of dz_j+1/dz_j (median)")
     note = f"{cmd.starts} start states, {cmd.minibatches} minibatches of {cmd.batch_size}"
-    plot_gradients(rows, summary, note, out / "gradients.png")
+    save_figure(fig, out / "gradients.png", f"H = {cmd.horizon}: sigma_max of dz_H/dz_0 (median), gradient variance / squared "
+                f"mean norm; {note}")  # fmt: skip
     write_csv(out / "gradients.csv", rows)
     write_csv(out / "gradients_summary.csv", summary)
     print_table(summary, ["model", "H", "log10_condition", "product_sigma_max", "grad_norm", "grad_relative_variance"])
     print(f"wrote {out / 'gradients.png'}, {out / 'gradients.csv'}, {out / 'gradients_summary.csv'}")
 
 
-# --------------------------------------------------------------------- gating: paper Fig. 9, §III-C
 @dataclass
 class Gating(OneTask):
     """Paper Fig. 9 and §III-C: gate weights and entropy under a push, recovery times, gate-contact mutual information."""
@@ -580,28 +522,25 @@ class Gating(OneTask):
     """recovery band half-width, in standard deviations of the pre-push window"""
     settle: int = 10
     """consecutive agent steps inside the band that count as recovered"""
-    bins: int = 4
-    """quantile bins of expert 1's gate weight for its MI with the contacts"""
     permutations: int = 200
     """shuffled-contact permutations of the MI baseline"""
 
 
-def gating_result(cmd: Gating, path: Path, name: str, agent: tdmpc.TDMPC2, config: dict, task_envs: list):
-    """One checkpoint's entry of gating.json, its unpushed and pushed episodes (same env seed and planner noise: they agree
-    until the push) with their gate weights w (L, K) and entropy (L,), and its env."""
-    (i, task), end, runs = chosen_task(config, cmd.task), cmd.push_at + cmd.push_steps, {}
+def gating_result(cmd: Gating, meta: dict, agent: tdmpc.TDMPC2, config: dict, task_envs: list, chosen: tuple) -> dict:
+    """One checkpoint's entry of gating.json, with per_step: the reward, gate weights w (L, K), entropy (L,) and contacts
+    of its unpushed and pushed episodes (same env seed and planner noise: they agree until the push)."""
+    (i, task), end, runs = chosen, cmd.push_at + cmd.push_steps, {}
     env = task_envs[i]
     if end + cmd.settle > env.episode_length:
         raise UsageError(f"--push-at + --push-steps + --settle must fit in an episode ({env.episode_length} agent steps)")
     for kind, push in (("unpushed", None), ("pushed", (cmd.push_at, cmd.push_steps, np.array(cmd.force)))):
-        returns, record = recorded(agent, make_eval_envs(config, cmd.seed)[i], 1, task, cmd.seed, push=push)
-        w = gate_weights(agent, record[0]["obs"], record[0]["action"], task)  # (L, K)
-        runs[kind] = {"return": returns[0], "w": w, "entropy": prism.gate_entropy(torch.from_numpy(w)).numpy(), **record[0]}
+        returns, (record,) = recorded(agent, make_eval_envs(config, cmd.seed)[i], 1, task, cmd.seed, push=push)
+        w = gate_weights(agent, record["obs"], record["action"], task)  # (L, K)
+        runs[kind] = {"return": returns[0], "w": w, "entropy": prism.gate_entropy(torch.from_numpy(w)).numpy(), **record}
     p, u = runs["pushed"], runs["unpushed"]
     dt = env._env.control_timestep() * env.action_repeat  # seconds per agent step (DMCEnv has no public accessor)
-    r = {"model": name, "checkpoint": str(path), "task": config_tasks(config)[i], "force_N": list(cmd.force),
-         "push_at": cmd.push_at, "push_steps": cmd.push_steps, "seconds_per_step": dt, "return_unpushed": u["return"],
-         "return_pushed": p["return"], "return_lost": u["return"] - p["return"]}  # fmt: skip
+    r = meta | {"force_N": list(cmd.force), "push_at": cmd.push_at, "push_steps": cmd.push_steps, "seconds_per_step": dt}
+    r |= {"return_unpushed": u["return"], "return_pushed": p["return"], "return_lost": u["return"] - p["return"]}
     windows = {"before": slice(max(0, cmd.push_at - cmd.window), cmd.push_at), "during": slice(cmd.push_at, end),
                "after": slice(end, end + cmd.window)}  # fmt: skip
     r |= {f"entropy_{k}": float(p["entropy"][window].mean()) for k, window in windows.items()}
@@ -614,63 +553,46 @@ def gating_result(cmd: Gating, path: Path, name: str, agent: tdmpc.TDMPC2, confi
     contacts, r["contact_names"] = u["contacts"], env.contact_names  # MI on the unpushed episode: the undisturbed gait
     if contacts.shape[1]:
         pattern = (contacts * (1 << np.arange(contacts.shape[1]))).sum(1)  # (L,) contact vector as one integer
-        w1_bins = np.digitize(u["w"][:, 0], np.quantile(u["w"][:, 0], np.linspace(0, 1, cmd.bins + 1)[1:-1]))
         r["mi_argmax"] = mi_test(u["w"].argmax(1), pattern, cmd.permutations, cmd.seed)
-        r["mi_w1_bins"] = mi_test(w1_bins, pattern, cmd.permutations, cmd.seed)
-    per_step = {kind: {k: run[k] for k in ("reward", "entropy", "w", "contacts")} for kind, run in runs.items()}
-    return r | {"per_step": per_step}, runs, env
-
-
-def plot_gating(axes, name: str, runs: dict, names: list[str], push: tuple[int, int]) -> None:
-    """One column of gating.png: the pushed episode's gate weights, the entropy of both episodes, the contacts."""
-    p, u = runs["pushed"], runs["unpushed"]
-    ax_w, ax_h, ax_c = axes
-    ax_w.stackplot(np.arange(len(p["w"])), p["w"].T, labels=[f"w{k + 1}" for k in range(p["w"].shape[1])])
-    ax_w.set(ylabel="gate weights w (pushed)", title=name, ylim=(0, 1))
-    ax_h.plot(p["entropy"], label="pushed")
-    ax_h.plot(u["entropy"], ls="--", lw=0.8, label="unpushed")
-    ax_h.set(ylabel="gate entropy H(w) (nats)")
-    if names:
-        ax_c.imshow(p["contacts"].T, aspect="auto", cmap="Greys", extent=(0, len(p["w"]), len(names), 0))
-    ax_c.set(yticks=np.arange(len(names)) + 0.5, yticklabels=names, xlabel="agent step",
-             ylabel="contacts (pushed)" if names else "no contact readout for this domain")  # fmt: skip
-    for ax in (ax_w, ax_h):
-        ax.legend(fontsize=6, loc="upper right")
-    for ax in (ax_w, ax_h, ax_c):
-        ax.axvspan(*push, color="red", alpha=0.2)
+    return r | {"per_step": {kind: {k: run[k] for k in ("reward", "entropy", "w", "contacts")} for kind, run in runs.items()}}
 
 
 def run_gating(cmd: Gating) -> None:
-    require_positive(push_steps=cmd.push_steps, window=cmd.window, tolerance=cmd.tolerance, settle=cmd.settle, bins=cmd.bins,
+    require_positive(push_steps=cmd.push_steps, window=cmd.window, tolerance=cmd.tolerance, settle=cmd.settle,
                      permutations=cmd.permutations)  # fmt: skip
     if cmd.push_at < 2:
         raise UsageError(f"--push-at must be at least 2 (got {cmd.push_at}): the band needs steps before the push")
     out, loaded = load_all(cmd)
-    for path, name, _, config, _ in loaded:
+    for meta, _, config, *_ in loaded:
         if config["agent"]["dynamics"] == "mlp":
-            print(f"{name} ({path}): mlp dynamics have no gate; skipped")
-    loaded = [entry for entry in loaded if entry[3]["agent"]["dynamics"] != "mlp"]
-    if not loaded:
+            print(f"{meta['model']} ({meta['checkpoint']}): mlp dynamics have no gate; skipped")
+    if not (loaded := [entry for entry in loaded if entry[2]["agent"]["dynamics"] != "mlp"]):
         raise UsageError("only mlp checkpoints given: the gate exists only in prism and moe dynamics")
+    results = [gating_result(cmd, *entry) for entry in loaded]
     fig, axes = pyplot().subplots(3, len(loaded), figsize=(5 * len(loaded), 7), squeeze=False, sharex=True)
-    results, end = [], cmd.push_at + cmd.push_steps
-    for col, (path, name, agent, config, task_envs) in enumerate(loaded):
-        result, runs, env = gating_result(cmd, path, name, agent, config, task_envs)
-        results.append(result)
-        plot_gating(axes[:, col], name, runs, env.contact_names, (cmd.push_at, end))
-    footnote(fig, f"shaded: push of {tuple(cmd.force)} N on the root body", y=0.005)
-    save_figure(fig, out / "gating.png")
+    for (ax_w, ax_h, ax_c), r in zip(axes.T, results):  # a column per model: pushed w, both entropies, pushed contacts
+        p, u, names = r["per_step"]["pushed"], r["per_step"]["unpushed"], r["contact_names"]
+        ax_w.stackplot(np.arange(len(p["w"])), p["w"].T, labels=[f"w{k + 1}" for k in range(p["w"].shape[1])])
+        ax_w.set(ylabel="gate weights w (pushed)", title=r["model"], ylim=(0, 1))
+        ax_w.legend(fontsize=6, loc="upper right")
+        ax_h.plot(p["entropy"], label="pushed")
+        ax_h.plot(u["entropy"], ls="--", lw=0.8, label="unpushed")
+        ax_h.set(ylabel="gate entropy H(w) (nats)")
+        if names:
+            ax_c.imshow(p["contacts"].T, aspect="auto", cmap="Greys", extent=(0, len(p["w"]), len(names), 0))
+        ax_c.set(yticks=np.arange(len(names)) + 0.5, yticklabels=names, xlabel="agent step",
+                 ylabel="contacts (pushed)" if names else "no contact readout for this domain")  # fmt: skip
+    for ax in axes.flat:
+        ax.axvspan(cmd.push_at, cmd.push_at + cmd.push_steps, color="red", alpha=0.2)
+    save_figure(fig, out / "gating.png", f"shaded: push of {tuple(cmd.force)} N on the root body", y=0.005)
     (out / "gating.json").write_text(json.dumps(results, indent=1, default=lambda x: x.tolist()) + "\n")
-    for r in results:
-        r.update({f"{k}_{s}": r[k][s] for k in ("mi_argmax", "mi_w1_bins") if k in r for s in ("mi_bits", "shuffled_p95")})
-    print_table(results, ["model", "entropy_episode", "load_max", "routing", "entropy_before", "entropy_during",
-                          "entropy_after", "return_lost", "entropy_recovery_s",
-                          "reward_recovery_s", "mi_argmax_mi_bits", "mi_argmax_shuffled_p95", "mi_w1_bins_mi_bits",
-                          "mi_w1_bins_shuffled_p95"])  # fmt: skip
+    table = [r | {f"mi_argmax_{k}": v for k, v in r.get("mi_argmax", {}).items()} for r in results]  # flat columns
+    print_table(table, ["model", "entropy_episode", "load_max", "routing", "entropy_before", "entropy_during", "entropy_after",
+                        "return_lost", "entropy_recovery_s", "reward_recovery_s", "mi_argmax_mi_bits",
+                        "mi_argmax_shuffled_p95"])  # fmt: skip
     print(f"wrote {out / 'gating.png'}, {out / 'gating.json'} (entropy in nats, MI in bits, recovery from the push end)")
 
 
-# ------------------------------------------------------------------------------ t-SNE: paper Fig. 3
 @dataclass
 class Tsne(Analysis):
     """Paper Fig. 3: 2-D embedding of the dynamics gate weights of a multi-task checkpoint, coloured by task."""
@@ -684,12 +606,12 @@ class Tsne(Analysis):
 def run_tsne(cmd: Tsne) -> None:
     require_positive(episodes=cmd.episodes, points_per_task=cmd.points_per_task)
     out, loaded = load_all(cmd)
-    for path, _, _, config, task_envs in loaded:
+    for meta, _, config, task_envs, _ in loaded:
         if len(task_envs) < 2 or config["agent"]["dynamics"] == "mlp":
-            raise UsageError(f"{path} is a single-task or mlp checkpoint: tsne needs the gates of a multi-task prism/moe run")
+            raise UsageError(f"{meta['checkpoint']} is a single-task or mlp checkpoint: tsne needs a multi-task prism/moe run")
     fig, axes = pyplot().subplots(1, len(loaded), figsize=(6 * len(loaded), 5), squeeze=False)
     rows = []
-    for ax, (path, name, agent, config, task_envs) in zip(axes[0], loaded):
+    for ax, (meta, agent, config, task_envs, _) in zip(axes[0], loaded):
         weights, tasks = [], config_tasks(config)
         for i, env in enumerate(task_envs):
             record = recorded(agent, env, cmd.episodes, i, cmd.seed)[1]
@@ -700,16 +622,14 @@ def run_tsne(cmd: Tsne) -> None:
         colours = pyplot().get_cmap("tab20" if len(tasks) > 10 else "tab10")
         for i, task in enumerate(tasks):
             ax.scatter(*points[index == i].T, s=4, color=colours(i % colours.N), label=task)
-        ax.set(title=f"{name}\n{method}", xticks=[], yticks=[])
+        ax.set(title=f"{meta['model']}\n{method}", xticks=[], yticks=[])
         ax.legend(fontsize=5, markerscale=2, ncol=2)
-        rows += [{"model": name, "checkpoint": str(path), "task": tasks[i], "x": float(x), "y": float(y), "method": method}
-                 for i, (x, y) in zip(index, points)]  # fmt: skip
+        rows += [meta | {"task": tasks[i], "x": float(x), "y": float(y), "method": method} for i, (x, y) in zip(index, points)]
     save_figure(fig, out / "tsne.png")
     write_csv(out / "tsne.csv", rows)
     print(f"embedding: {rows[0]['method']}; {len(rows)} points -> {out / 'tsne.png'}, {out / 'tsne.csv'}")
 
 
-# -------------------------------------------------------------------------- transfer: paper Table I
 @dataclass
 class Transfer(OneTask):
     """Zero-shot transfer to shifted physics (stands in for the paper's Table I): source and target returns, drop, success."""
@@ -722,67 +642,52 @@ class Transfer(OneTask):
     """mass (and inertia) multipliers, one target each"""
     solref: tuple[float, float] | None = (0.05, 1.0)
     """contact solref (timeconst dampratio) of one more target; DMC's is 0.02 1, a larger timeconst is softer"""
-    solimp: tuple[float, ...] | None = None
-    """contact solimp (dmin dmax width [midpoint power]) of one more target"""
     success_frac: float = 0.8
     """an episode succeeds if its return >= success_frac x the source mean return"""
-
-
-def plot_transfer(rows: list[dict], shifts: list, names: list[str], rule: str, path: Path) -> None:
-    """Grouped bars: each model's mean target return (std as error bar) per shift, labelled with its success rate."""
-    fig, ax = pyplot().subplots(figsize=(max(6, 1.2 * len(shifts) * len(names)), 4))
-    width = 0.8 / len(names)
-    for j, name in enumerate(names):
-        mine = [r for r in rows if r["model"] == name]
-        x = np.arange(len(shifts)) + (j - (len(names) - 1) / 2) * width
-        ax.bar(x, [r["target_mean"] for r in mine], width, yerr=[r["target_std"] for r in mine], label=name)
-        for xi, r in zip(x, mine):
-            ax.text(xi, r["target_mean"], f"{r['success_pct']:.0f}%", ha="center", va="bottom", fontsize=6)
-    tasks = ", ".join(sorted({r["task"] for r in rows}))
-    ax.set(xticks=np.arange(len(shifts)), ylabel="episode return")
-    ax.set_title(f"zero-shot transfer, {tasks} (numbers: success rate)")
-    ax.set_xticklabels([s for s, _ in shifts], fontsize=7)
-    ax.legend(fontsize=7)
-    footnote(fig, rule)
-    save_figure(fig, path)
 
 
 def run_transfer(cmd: Transfer) -> None:
     require_positive(episodes=cmd.episodes, success_frac=cmd.success_frac, friction_scale=min(cmd.friction_scale, default=1),
                      mass_scale=min(cmd.mass_scale, default=1))  # fmt: skip
-    if cmd.solimp is not None and len(cmd.solimp) not in (3, 5):
-        raise UsageError(f"--solimp needs 3 or 5 values (dmin dmax width [midpoint power]), got {len(cmd.solimp)}")
-    shifts = [("source", {})] + [(f"friction x{f:g}", {"friction_scale": f}) for f in cmd.friction_scale]
-    shifts += [(f"mass x{m:g}", {"mass_scale": m}) for m in cmd.mass_scale]
-    shifts += [(f"{k} {' '.join(map(str, v))}", {k: v}) for k, v in (("solref", cmd.solref), ("solimp", cmd.solimp)) if v]
+    shifts = {"source": {}} | {f"friction x{f:g}": {"friction_scale": f} for f in cmd.friction_scale}
+    shifts |= {f"mass x{m:g}": {"mass_scale": m} for m in cmd.mass_scale}
+    shifts |= {f"solref {' '.join(map(str, cmd.solref))}": {"solref": cmd.solref}} if cmd.solref else {}
     out, loaded = load_all(cmd)
     rows = []
-    for path, name, agent, config, _ in loaded:
-        returns, (i, task) = {}, chosen_task(config, cmd.task)
-        for shift, physics in shifts:
-            torch.manual_seed(cmd.seed)
+    for meta, agent, config, _, (i, task) in loaded:
+        returns = {}
+        for shift, physics in shifts.items():
             env = make_eval_envs(config, cmd.seed, **physics)[i]
-            returns[shift] = np.array(evaluate(agent, env, cmd.episodes, task=task))
+            returns[shift] = np.array(recorded(agent, env, cmd.episodes, task, cmd.seed)[0])
         source = returns["source"]
-        rows += [{"model": name, "checkpoint": str(path), "task": config_tasks(config)[i], "shift": shift,
-                  "episodes": cmd.episodes, "source_mean": float(source.mean()), "source_std": float(source.std()),
-                  "target_mean": float(target.mean()), "target_std": float(target.std()),
+        rows += [meta | {"shift": shift, "episodes": cmd.episodes, "source_mean": float(source.mean()),
+                  "source_std": float(source.std()), "target_mean": float(target.mean()), "target_std": float(target.std()),
                   "drop_pct": float(100 * (1 - target.mean() / source.mean())) if source.mean() else None,
                   "success_pct": float(100 * (target >= cmd.success_frac * source.mean()).mean())}
                  for shift, target in returns.items()]  # fmt: skip
+    fig, ax = pyplot().subplots(figsize=(max(6, 1.2 * len(shifts) * len(loaded)), 4))
+    width = 0.8 / len(loaded)  # grouped bars: each model's mean target return (std as error bar) labelled with its success
+    for j, (meta, *_) in enumerate(loaded):
+        mine = [r for r in rows if r["model"] == meta["model"]]
+        x = np.arange(len(shifts)) + (j - (len(loaded) - 1) / 2) * width
+        bars = ax.bar(x, [r["target_mean"] for r in mine], width, yerr=[r["target_std"] for r in mine], label=meta["model"])
+        ax.bar_label(bars, [f"{r['success_pct']:.0f}%" for r in mine], fontsize=6)
+    ax.set_xticks(np.arange(len(shifts)), list(shifts), fontsize=7)
+    ax.set(ylabel="episode return", title=f"zero-shot transfer, {', '.join(sorted({r['task'] for r in rows}))} (numbers: "
+           "success rate)")  # fmt: skip
+    ax.legend(fontsize=7)
     rule = f"success: episode return >= {cmd.success_frac:g} x the source mean return; {cmd.episodes} episodes per condition"
-    plot_transfer(rows, shifts, [name for _, name, *_ in loaded], rule, out / "transfer.png")
+    save_figure(fig, out / "transfer.png", rule)
     write_csv(out / "transfer.csv", rows)
     print_table(rows, ["model", "shift", "source_mean", "target_mean", "target_std", "drop_pct", "success_pct"])
     print(f"{rule} -> {out / 'transfer.png'}, {out / 'transfer.csv'}")
 
 
-# ---------------------------------------------------------------------------- speed: paper Table II
 @dataclass
 class Speed:
-    """Paper Table II: plan latency (one act()), plans/s, world-model steps/s (batched dynamics + reward), update time and
-    peak memory per model size, family and K, each variant in a fresh process; rel_speed = the mlp's plan time / this
-    one's."""
+    """Paper Table II: plan latency (one act()), plans/s and update time per model size, family and K, one variant after
+    another; rel_speed = the mlp's plan time / this one's, vs_mlp = plan + update over the mlp's. bench/speed.py adds fresh
+    processes, peak memory, world-model steps/s, sittings, interleaving and official TD-MPC2."""
 
     out: Path = Path("results/speed.csv")
     """output CSV"""
@@ -793,11 +698,11 @@ class Speed:
     num_experts: list[int] = field(default_factory=lambda: [2, 4, 6])
     """K of the prism/moe variants"""
     num_samples: int = 512
-    """MPPI samples per plan, also the batch of the timed world-model rollout"""
+    """MPPI samples per plan"""
     iterations: int = 6
     """MPPI iterations per plan"""
     task: str = "walker-run"
-    """task whose observation and action sizes are used (and whose env is stepped)"""
+    """task whose observation and action sizes are used"""
     repeats: int = 50
     """timed calls of each kind (after 5 warm-up calls)"""
     threads: int = 0
@@ -819,79 +724,45 @@ def median_seconds(fn, repeats: int, device: str, warmup: int = 0) -> float:
         fn()
         sync()
         times += [time.perf_counter() - start] if i >= warmup else []
-    return statistics.median(times)
+    return float(np.median(times))
 
 
-def speed_agent(cmd: Speed, size: int, family: str, num_experts: int, env, mlp_dim: int | None = None,
-                block: dict | None = None) -> tdmpc.TDMPC2:  # fmt: skip
+def speed_agent(cmd: Speed, size: int, family: str, num_experts: int, env, **settings) -> tdmpc.TDMPC2:
     """The timed agent: the model-size preset with --num-samples x --iterations planning, compiled with --compile;
-    block: AgentConfig settings of the MoE families (bench/speed.py's gate options)."""
-    n = cmd.num_samples
-    cfg = tdmpc.AgentConfig(dynamics=family, num_experts=num_experts, model_size=size, mlp_dim=mlp_dim, num_samples=n,
-                            iterations=cmd.iterations, num_pi_trajs=min(24, n // 4), num_elites=min(64, n // 4),
-                            **(block or {} if family != "mlp" else {}))  # fmt: skip
+    settings: further AgentConfig fields (bench/speed.py's mlp_dim and gate options)."""
+    n = cmd.num_samples  # TD-MPC2's 24 policy trajectories and 64 elites, at most a quarter of the samples each
+    planner = dict(num_samples=n, iterations=cmd.iterations, num_pi_trajs=min(24, n // 4), num_elites=min(64, n // 4))
+    cfg = tdmpc.AgentConfig(dynamics=family, num_experts=num_experts, model_size=size, **planner, **settings)
     agent = tdmpc.TDMPC2(cfg, env.obs_dim, env.action_dim, device=resolve_device(cmd.device), precision=cmd.precision)
     if cmd.compile:
         agent.compile()
     return agent
 
 
-def speed_row(cmd: Speed, size: int, name: str, family: str, num_experts: int, mlp_dim: int | None = None,
-              fused: bool | None = None, block: dict | None = None) -> dict:  # fmt: skip
-    """Time one variant (call it in a fresh process: peak memory is the process's): act(), a (num_samples x horizon)
-    world-model rollout, an update and an env step. fused: force PRISM's form of Gram-Schmidt (None: as in training)."""
-    if cmd.threads:
-        torch.set_num_threads(cmd.threads)
-    device, env, rng = resolve_device(cmd.device), envs.make_env(cmd.task, 0), np.random.default_rng(0)
-    torch.manual_seed(0)
-    speed_agent(dataclasses.replace(cmd, num_samples=8, compile=False), 1, family, 2, env, 16).act(env.reset(), t0=True)
-    rss0, cuda = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, device.startswith("cuda")  # KiB on Linux
-    if cuda:
-        torch.cuda.reset_peak_memory_stats()
-    agent = speed_agent(cmd, size, family, num_experts, env, mlp_dim, block)
-    for moe in agent.model.moe_blocks() if fused is not None else []:  # compilation is lazy: this form is traced
-        moe.fused = fused
-    m, cfg, obs = agent.model, agent.cfg, env.reset()
-    buffer = tdmpc.ReplayBuffer(5000, env.obs_dim, env.action_dim, cfg.horizon, env.episode_length)
-    for episode in random_episodes(cmd.task, 4, seed=0):
-        buffer.add(*episode)
-    z = m.encode(torch.as_tensor(obs, device=device)).expand(cfg.num_samples, -1)  # (N, latent)
-    actions = torch.rand(cfg.horizon, cfg.num_samples, env.action_dim, device=device) * 2 - 1  # (H, N, A)
+def random_batch(agent: tdmpc.TDMPC2, obs_dim: int) -> tuple[torch.Tensor, ...]:
+    """What update() takes, of random values (an update's cost does not depend on them): obs (H+1, B, O), action
+    (H, B, A), reward (H, B, 1)."""
+    (horizon, batch), device = (agent.cfg.horizon, agent.cfg.batch_size), agent.device
+    return (torch.randn(horizon + 1, batch, obs_dim, device=device), torch.rand(horizon, batch, agent.action_dim,
+            device=device) * 2 - 1, torch.randn(horizon, batch, 1, device=device))  # fmt: skip
 
-    @torch.no_grad()
-    def rollout():  # one world-model step = dynamics and reward at (z, a), as in the planner's value()
-        zt = z
-        with agent.autocast():
-            for a in actions:
-                m.reward_logits(zt, a)
-                zt = m.next(zt, a)
 
-    plan_s = median_seconds(lambda: agent.act(obs, t0=False), cmd.repeats, device, warmup=5)  # warm-up: also compilation
-    rollout_s = median_seconds(rollout, cmd.repeats, device, warmup=5)
-    peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0
-    update_s = median_seconds(lambda: agent.update(*buffer.sample(cfg.batch_size, device)[:3]), cmd.repeats, device, 5)
-    env_s = median_seconds(lambda: env.step(rng.uniform(-1, 1, env.action_dim)), cmd.repeats, device)
-    return {"model_size": size, "model": name, "mlp_dim": cfg.widths()["mlp"],
-            "params": prism.count_parameters(m) - prism.count_parameters(m.target_qs),
+def agent_timings(cmd: Speed, agent: tdmpc.TDMPC2, env) -> dict:
+    """An agent's parameter counts and median times of one act() and one update (on a random_batch), each after 5
+    warm-up calls (which also compile)."""
+    m, cfg, device, obs, batch = agent.model, agent.cfg, str(agent.device), env.reset(), random_batch(agent, env.obs_dim)
+    plan_s = median_seconds(lambda: agent.act(obs, t0=False), cmd.repeats, device, warmup=5)
+    update_s = median_seconds(lambda: agent.update(*batch), cmd.repeats, device, warmup=5)
+    return {"mlp_dim": cfg.widths()["mlp"], "params": prism.count_parameters(m) - prism.count_parameters(m.target_qs),
             "dyn_reward_params": prism.count_parameters(m.dynamics) + prism.count_parameters(m.reward),
-            "plan_s": plan_s, "plan_ms": plan_s * 1e3, "plans_per_s": 1 / plan_s,
-            "wm_steps_per_s": cfg.num_samples * cfg.horizon / rollout_s,
-            "peak_mem_mb": torch.cuda.max_memory_allocated() / 2**20 if cuda else peak_kib / 1024,
-            "update_s": update_s, "env_s": env_s, "agent_step_s": plan_s + update_s + env_s, "device": device,
+            "plan_s": plan_s, "plan_ms": plan_s * 1e3, "plans_per_s": 1 / plan_s, "update_s": update_s, "device": device,
             "threads": torch.get_num_threads(), "compile": cmd.compile, "precision": cmd.precision}  # fmt: skip
 
 
 def speed_variants(cmd: Speed) -> list[tuple]:
     """(size, name, family, K) of every row: the mlp once per size, prism and moe once per K."""
-    return [(size, family if family == "mlp" else f"{family} K={k}", family, k)
-            for size in cmd.sizes for family in cmd.dynamics for k in ([4] if family == "mlp" else cmd.num_experts)]
-
-
-def fresh_processes():
-    """A pool that runs each call in a fresh process forked from one that only imported torch (peak memory per row)."""
-    context = multiprocessing.get_context("forkserver")
-    context.set_forkserver_preload(["torch", "torch._dynamo", "envs", "tdmpc"])
-    return concurrent.futures.ProcessPoolExecutor(1, mp_context=context, max_tasks_per_child=1)
+    return [(size, family if family == "mlp" else f"{family} K={k}", family, k) for size in cmd.sizes
+            for family in cmd.dynamics for k in ([4] if family == "mlp" else cmd.num_experts)]  # fmt: skip
 
 
 def with_rel_speed(rows: list[dict]) -> list[dict]:
@@ -909,31 +780,27 @@ def run_speed(cmd: Speed) -> None:
                      num_experts=min(cmd.num_experts, default=1))  # fmt: skip
     if warning := tdmpc.bf16_warning(resolve_device(cmd.device), cmd.precision):
         print(warning, file=sys.stderr)
-    with fresh_processes() as pool:
-        rows = with_rel_speed([pool.submit(speed_row, cmd, *variant).result() for variant in speed_variants(cmd)])
+    if cmd.threads:
+        torch.set_num_threads(cmd.threads)
+    env, rows = envs.make_env(cmd.task, 0), []
+    for size, name, family, k in speed_variants(cmd):
+        torch.compiler.reset()  # every variant compiles afresh: torch.compile keeps only a few graphs per function
+        torch.manual_seed(0)
+        rows.append({"model_size": size, "model": name} | agent_timings(cmd, speed_agent(cmd, size, family, k, env), env))
+    with_rel_speed(rows)
     write_csv(cmd.out, rows)
-    print_table(rows, ["model_size", "model", "dyn_reward_params", "plan_ms", "plans_per_s", "wm_steps_per_s",
-                       "update_s", "peak_mem_mb", "rel_speed", "vs_mlp"])  # fmt: skip
-    memory = "peak CUDA memory allocated" if rows[0]["device"].startswith("cuda") else "growth of the process's peak RSS"
-    print(f"peak_mem_mb: {memory} while building the agent and planning; rel_speed: the mlp's plan time / this one; "
-          f"vs_mlp: plan + update / the mlp's -> {cmd.out}")
+    print_table(rows, ["model_size", "model", "dyn_reward_params", "plan_ms", "plans_per_s", "update_s", "rel_speed",
+                       "vs_mlp"])  # fmt: skip
+    print(f"rel_speed: the mlp's plan time / this one; vs_mlp: plan + update / the mlp's -> {cmd.out}")
 
 
-# ---------------------------------------------- probe: the world-model blocks on fixed offline data
-PROBE_VARIANTS = {  # name -> AgentConfig overrides of the small settings below
+PROBE_VARIANTS = {  # name -> AgentConfig overrides of PROBE_SETTINGS (bench/probe.py adds earlier blocks, fixed temperatures)
     "mlp": {"dynamics": "mlp"}, "prism": {}, "moe": {"dynamics": "moe"}, "prism-layernorm-gate": {"gate": "layernorm"},
     "prism-layernorm-gate-top2": {"gate": "layernorm", "gate_top_k": 2},
     "prism-layernorm-gate-balance0.01": {"gate": "layernorm", "gate_balance": 0.01, "gate_balance_warmup": 1000},
     "prism-layernorm-gate-balance0.1": {"gate": "layernorm", "gate_balance": 0.1, "gate_balance_warmup": 1000},
     "prism-feedback-tau": {"tau_schedule": "feedback", "tau_decay_updates": 10_000},  # the freeze: 5% = 500 updates
     "prism-layernorm-gate-feedback-tau": {"gate": "layernorm", "tau_schedule": "feedback", "tau_decay_updates": 10_000},
-    "prism-tau0.25": {"tau_start": 0.25, "tau_end": 0.25},  # a sharp gate from the start
-    "prism-tau0.1": {"tau_start": 0.1, "tau_end": 0.1},
-    "prism-tau2": {"tau_start": 2.0},
-    "prism-full-width": {"expert_dim": 128},
-    "prism-earlier": {"mixture": "unit", "residual": "log"},  # the block before the mixture and residual fixes
-    "prism-unit-mixture": {"mixture": "unit"}, "prism-log-residual": {"residual": "log"},
-    "prism-linear-residual": {"residual": "linear"},  # the paper's z_t+1 = z_t + sum_k w_k v_k, as SimNorm allows
 }  # fmt: skip
 PROBE_SETTINGS = {"model_size": 1, "mlp_dim": 128, "enc_dim": 128, "latent_dim": 64, "batch_size": 64}
 PROBE_METRICS = ("reward_loss", "consistency_loss", "identity_ratio", "gate_entropy", "gate_routing", "expert_load_max",
@@ -942,21 +809,18 @@ PROBE_METRICS = ("reward_loss", "consistency_loss", "identity_ratio", "gate_entr
 
 @dataclass
 class Probe:
-    """Offline probe of the world-model blocks: every variant trains on the same episodes and batches; prints and writes
-    the losses, latent health and both gates' entropy, routing information and largest load, and at the end the mutual
-    information (bits) of each gate's argmax with the known mode of every held-out transition, against shuffled labels.
-    --data synthetic: a piecewise-linear system whose mode (one of 4) is set by 2 hyperplanes of the state; agent: the
-    episodes of --checkpoint's planner on its own task (eval mode), the mode its foot-contact pattern; random: uniform
-    random actions on --task (no mode)."""
+    """Offline probe of the world-model blocks: every variant trains on the same episodes and batches; writes the losses,
+    latent health, both gates' entropy, routing information and largest load, at the end each gate's argmax's MI (bits)
+    with the known mode of the held-out transitions, against shuffled labels. --data synthetic: a piecewise-linear system
+    whose mode (one of 4) is set by 2 hyperplanes of the state; agent: --checkpoint's planner's episodes on its task (eval
+    mode), the mode its foot-contact pattern. bench/probe.py adds random-action episodes and earlier blocks."""
 
-    data: Literal["synthetic", "agent", "random"] = "synthetic"
+    data: Literal["synthetic", "agent"] = "synthetic"
     """what the blocks train on (see above)"""
     checkpoint: Path | None = None
     """with --data agent: the trained agent whose episodes are recorded"""
-    variants: list[str] = field(default_factory=lambda: list(PROBE_VARIANTS)[:9])
+    variants: list[str] = field(default_factory=lambda: list(PROBE_VARIANTS))
     """variants to train (names of eval.PROBE_VARIANTS)"""
-    task: str = "walker-run"
-    """with --data random: the task"""
     episodes: int = 5
     """episodes: all but the last train, the last is held out"""
     updates: int = 2000
@@ -969,20 +833,6 @@ class Probe:
     """seed of the data, the batches and the initial weights"""
     out: Path = Path("results/probe.csv")
     """output CSV"""
-
-
-def random_episodes(task: str, episodes: int, seed: int) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """Episodes of uniform random actions: (obs (L+1, O), action (L, A), reward (L,)) each."""
-    env, rng, out = envs.make_env(task, seed), np.random.default_rng(seed), []
-    for _ in range(episodes):
-        obs, done = [env.reset()], False
-        actions, rewards = [], []
-        while not done:
-            actions.append(rng.uniform(-1, 1, env.action_dim).astype(np.float32))
-            o, r, done, _ = env.step(actions[-1])
-            obs.append(o), rewards.append(r)
-        out.append((np.stack(obs), np.stack(actions), np.array(rewards, np.float32)))
-    return out
 
 
 def synthetic_episodes(episodes: int, seed: int, length: int = 200, obs_dim: int = 12, action_dim: int = 4):
@@ -1007,15 +857,6 @@ def synthetic_episodes(episodes: int, seed: int, length: int = 200, obs_dim: int
     return out, modes
 
 
-def agent_episodes(checkpoint: Path, episodes: int, seed: int):
-    """Episodes of the checkpoint's planner on its task (eval mode, evaluation seed), and each step's contacts as one int."""
-    agent, config, task_envs = load_agent(checkpoint, seed=seed)
-    record = []
-    evaluate(agent, task_envs[0], episodes, task=chosen_task(config, None)[1], record=record)
-    codes = [(r["contacts"] * (2 ** np.arange(r["contacts"].shape[1]))).sum(1) for r in record]
-    return [(r["obs"], r["action"], r["reward"]) for r in record], codes
-
-
 def probe_variant(cfg: tdmpc.AgentConfig, episodes: list, modes: list | None = None, updates: int = 2000, every: int = 500,
                   permutations: int = 200, seed: int = 0) -> list[dict]:  # fmt: skip
     """Train one agent on episodes[:-1] (the same batches for any cfg); every `every` updates a row of training metrics
@@ -1027,17 +868,16 @@ def probe_variant(cfg: tdmpc.AgentConfig, episodes: list, modes: list | None = N
     for episode in episodes[:-1]:
         buffer.add(*episode)
     held_obs, held_action = episodes[-1][0], episodes[-1][1]
-    rows, sums = [], {}
+    rows, window = [], []
     for i in range(1, updates + 1):
         metrics = agent.update(*buffer.sample(cfg.batch_size, agent.device)[:3])
-        for k in PROBE_METRICS:
-            sums[k] = sums.get(k, 0.0) + float(metrics.get(k, float("nan")))
+        window.append([float(metrics.get(k, float("nan"))) for k in PROBE_METRICS])
         if i % every == 0:
             with torch.no_grad():
                 z = agent.model.encode(torch.as_tensor(held_obs))  # (L+1, latent)
-            row = {"update": i, **{k: v / every for k, v in sums.items()}}
-            rows.append({**row, "latent_var": float(z.var(0).mean()), "latent_rank": float(tdmpc.effective_rank(z))})
-            sums = {}
+            rows.append({"update": i, **dict(zip(PROBE_METRICS, np.mean(window, 0).tolist())),
+                         "latent_var": float(z.var(0).mean()), "latent_rank": float(tdmpc.effective_rank(z))})  # fmt: skip
+            window = []
     if modes is not None and cfg.dynamics != "mlp":
         for name, reward in (("", False), ("reward_", True)):
             w = gate_weights(agent, held_obs, held_action, reward=reward)
@@ -1046,26 +886,30 @@ def probe_variant(cfg: tdmpc.AgentConfig, episodes: list, modes: list | None = N
     return rows
 
 
-def run_probe(cmd: Probe) -> None:
+def run_probe(cmd: Probe, variants: dict[str, dict] = PROBE_VARIANTS, data: tuple[list, list | None] | None = None) -> None:
+    """variants: the AgentConfig overrides --variants names; data: (episodes, modes or None) in place of --data's
+    (bench/probe.py passes earlier blocks and random-action episodes)."""
     require_positive(updates=cmd.updates, every=cmd.every, permutations=cmd.permutations)
-    unknown = [v for v in cmd.variants if v not in PROBE_VARIANTS]
-    if unknown:
-        raise UsageError(f"unknown probe variant {', '.join(unknown)}; choose from {', '.join(PROBE_VARIANTS)}")
+    if unknown := [v for v in cmd.variants if v not in variants]:
+        raise UsageError(f"unknown probe variant {', '.join(unknown)}; choose from {', '.join(variants)}")
     if cmd.episodes < 2:
         raise UsageError(f"--episodes must be at least 2 (one is held out), got {cmd.episodes}")
     if (cmd.data == "agent") != (cmd.checkpoint is not None):
         raise UsageError("--data agent needs --checkpoint (the agent whose episodes are recorded), and only it takes one")
-    if cmd.data == "synthetic":
+    if data is not None:
+        episodes, modes = data
+    elif cmd.data == "synthetic":
         episodes, modes = synthetic_episodes(cmd.episodes, cmd.seed)
-    elif cmd.data == "agent":
-        episodes, modes = agent_episodes(cmd.checkpoint, cmd.episodes, cmd.seed)
-    else:
-        episodes, modes = random_episodes(cmd.task, cmd.episodes, cmd.seed), None
+    else:  # the planner in eval mode at the evaluation seed; modes: each step's contacts as one int
+        agent, config, task_envs = load_agent(cmd.checkpoint, seed=cmd.seed)
+        evaluate(agent, task_envs[0], cmd.episodes, task=chosen_task(config, None)[1], record=(record := []))
+        episodes = [(r["obs"], r["action"], r["reward"]) for r in record]
+        modes = [(r["contacts"] * (2 ** np.arange(r["contacts"].shape[1]))).sum(1) for r in record]
     rows = []
     for name in cmd.variants:
-        cfg = tdmpc.AgentConfig(**{**PROBE_SETTINGS, **PROBE_VARIANTS[name]})
         start = time.perf_counter()
-        trained = probe_variant(cfg, episodes, modes, cmd.updates, cmd.every, cmd.permutations, cmd.seed)
+        trained = probe_variant(tdmpc.AgentConfig(**PROBE_SETTINGS | variants[name]), episodes, modes, cmd.updates, cmd.every,
+                                cmd.permutations, cmd.seed)  # fmt: skip
         rows += [{"data": cmd.data, "variant": name, **row} for row in trained]
         print(f"{name}: {cmd.updates} updates in {time.perf_counter() - start:.0f} s", flush=True)
     columns = ["variant", "update", "reward_loss", "identity_ratio", "latent_rank", "gate_entropy", "gate_routing",
@@ -1075,7 +919,6 @@ def run_probe(cmd: Probe) -> None:
     print(f"-> {cmd.out}")
 
 
-# ------------------------------------------------------------------------------------- command line
 COMMANDS = {"returns": (Returns, run_returns), "curves": (Curves, run_curves), "fidelity": (Fidelity, run_fidelity),
             "gating": (Gating, run_gating), "tsne": (Tsne, run_tsne), "transfer": (Transfer, run_transfer),
             "speed": (Speed, run_speed), "probe": (Probe, run_probe), "gradients": (Gradients, run_gradients)}  # fmt: skip

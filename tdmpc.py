@@ -51,6 +51,8 @@ class AgentConfig:
     """keep the N largest gate weights of each sample, renormalised to sum 1 (0 = dense, the paper's gate)"""
     gate_balance: float = 0.0
     """weight of minus each gate's routing information H(mean_B w) - mean_B H(w) in the world-model loss (0 = off)"""
+    gate_balance_gates: Literal["both", "dynamics"] = "both"
+    """which gates --gate-balance trains: both (dynamics and reward) or dynamics (the reward gate left to its losses)"""
     gate_balance_warmup: int = 10_000
     """updates over which the --gate-balance coefficient ramps linearly from 0 (experts first, then routing)"""
     tau_schedule: TauSchedule = "linear"
@@ -140,6 +142,7 @@ class AgentConfig:
             (self.gate != d["gate"].default, f"{self.gate}-gate", f"{self.gate} gate"),
             (self.gate_top_k > 0, f"top{self.gate_top_k}", f"top-{self.gate_top_k} gate"),
             (self.gate_balance > 0, f"balance{self.gate_balance:g}", f"gate balance {self.gate_balance:g}"),
+            (self.gate_balance > 0 and self.gate_balance_gates != "both", "dyn", "on the dynamics gate"),
             (self.tau_schedule != "linear", f"{self.tau_schedule}-tau", f"{self.tau_schedule} tau"),
         ]
         return [(name, text) for differs, name, text in options if differs]
@@ -231,6 +234,7 @@ class WorldModel(nn.Module):
         block = dict(eps=cfg.gs_eps, mixture=cfg.mixture, gate=cfg.gate, top_k=cfg.gate_top_k, routing=cfg.gate_balance > 0)
         head = prism.make_head(cfg.dynamics, xa_dim, latent_dim, mlp_dim, cfg.num_experts, expert_dim, **block)
         self.dynamics = prism.Dynamics(head, cfg.simnorm_dim, cfg.residual)
+        block["routing"] = cfg.gate_balance > 0 and cfg.gate_balance_gates == "both"
         self.reward = prism.make_head(cfg.dynamics, xa_dim, cfg.num_bins, mlp_dim, cfg.num_experts, expert_dim, **block)
         self.pi = prism.mlp(latent_dim + task_dim, [mlp_dim, mlp_dim], 2 * action_dim)
         q1 = prism.StackedLinear(num_q, xa_dim, mlp_dim, dropout=cfg.dropout)  # Q ensemble: num_q members stacked per layer
@@ -371,15 +375,11 @@ class TDMPC2:
     def set_tau(self) -> None:
         """Schedules that follow num_updates: the linear gate temperature (feedback's is in tau buffers), balance warm-up."""
         cfg = self.cfg
-        if cfg.tau_schedule == "linear":
+        if cfg.tau_schedule == "linear" or self.num_updates == 0:  # feedback: its start, then tau_feedback's steps
             tau = prism.tau_schedule(self.num_updates, cfg.tau_start, cfg.tau_end, cfg.tau_decay_updates)
             for block in self.model.moe_blocks():
-                block.tau.fill_(tau)
-        elif self.num_updates == 0:
-            for block in self.model.moe_blocks():
-                block.tau.fill_(prism.FEEDBACK_TAU_START)
-        ramp = min(self.num_updates / max(cfg.gate_balance_warmup, 1), 1.0)
-        self.balance_coef.fill_(cfg.gate_balance * ramp)
+                block.tau.fill_(tau if cfg.tau_schedule == "linear" else prism.FEEDBACK_TAU_START)
+        self.balance_coef.fill_(cfg.gate_balance * min(self.num_updates / max(cfg.gate_balance_warmup, 1), 1.0))
 
     def tau_feedback(self, entropies: list[torch.Tensor]) -> None:
         """The feedback schedule's step after an update, each gate from its own entropy; frozen for 5% of tau_decay_updates."""
@@ -511,7 +511,8 @@ class TDMPC2:
         out.update(latent_health(zs[0].detach(), next_z, consistency.detach(), rho))
         if infos[0]:
             if cfg.gate_balance > 0:  # maximise each gate's routing information (dynamics: per step, averaged over H)
-                routing = torch.stack([i["routing_objective"] for i in infos]).mean() + reward_info["routing_objective"]
+                routing = torch.stack([i["routing_objective"] for i in infos]).mean()  # the reward gate's with "both":
+                routing = routing + reward_info.get("routing_objective", 0.0)  # only then does its block compute it
                 loss = loss - self.balance_coef * routing
             out["gate_entropy"] = torch.stack([i["entropy"] for i in infos]).mean()
             out["gate_routing"] = torch.stack([i["routing"] for i in infos]).mean()
@@ -651,9 +652,7 @@ class ReplayBuffer:
     def load_state_dict(self, state: dict) -> None:
         n, s = state["counts"][0], state["counts"][1]
         if n > len(self.obs):
-            raise ValueError(
-                f"checkpoint buffer holds {n} rows but this run's buffer has room for {len(self.obs)}: raise --buffer-size"
-            )
+            raise ValueError(f"checkpoint buffer holds {n} rows, this run's has room for {len(self.obs)}: raise --buffer-size")
         self.obs[:n], self.action[:n], self.reward[:n] = state["obs"].numpy(), state["action"].numpy(), state["reward"].numpy()
         self.task[:n], self.starts[:s] = state["task"].numpy(), state["starts"].numpy()
         self.num_rows, self.num_starts, self.num_steps, self.num_episodes = state["counts"]
@@ -744,7 +743,5 @@ def load_checkpoint(path: Path, config: dict | None = None, keys=("agent",)) -> 
         for name in ["task", "tasks"] + [f.name for f in dataclasses.fields(AgentConfig)]:
             a, b = (c.get("agent", {}).get(name, c.get(name)) for c in (saved, config))
             if a != b:
-                raise CheckpointError(
-                    f"{path} was trained with {name}={a!r}, not {b!r}: use the run's own config or a new run"
-                )
+                raise CheckpointError(f"{path} was trained with {name}={a!r}, not {b!r}: use the run's config or a new run")
     return state

@@ -277,17 +277,20 @@ def test_routing_information_against_a_hand_count():
     torch.manual_seed(0)  # in the loss: minus the routing information, times the warm-up ramp
     buffer = filled_buffer()
     batch = buffer.sample(8, "cpu")[:3]
-    plain, balanced = tiny_agent(), tiny_agent(gate_balance=0.5, gate_balance_warmup=4)
-    balanced.model.load_state_dict(plain.model.state_dict())
-    balanced.num_updates = 2
-    balanced.set_tau()
-    assert float(balanced.balance_coef) == 0.25  # halfway through the ramp
+    plain = tiny_agent()
     torch.manual_seed(1)
     loss0, out0, _ = plain.world_model_loss(*batch)
-    torch.manual_seed(1)
-    loss1, out1, _ = balanced.world_model_loss(*batch)
-    expected = 0.25 * (float(out0["gate_routing"]) + float(out0["reward_gate_routing"]))
-    assert float((loss0 - loss1).detach()) == pytest.approx(expected, rel=1e-4, abs=1e-7)
+    for gates, routed in (("both", ("gate_routing", "reward_gate_routing")), ("dynamics", ("gate_routing",))):
+        balanced = tiny_agent(gate_balance=0.5, gate_balance_warmup=4, gate_balance_gates=gates)
+        balanced.model.load_state_dict(plain.model.state_dict())
+        balanced.num_updates = 2
+        balanced.set_tau()
+        assert float(balanced.balance_coef) == 0.25  # halfway through the ramp
+        torch.manual_seed(1)
+        loss1 = balanced.world_model_loss(*batch)[0]  # "dynamics": the reward gate's routing is not in the loss
+        expected = 0.25 * sum(float(out0[k]) for k in routed)
+        assert float((loss0 - loss1).detach()) == pytest.approx(expected, rel=1e-4, abs=1e-7)
+    assert balanced.cfg.family() == "prism-k4-balance0.5-dyn"
 
 
 def test_tau_schedules_against_their_formulas():
@@ -567,7 +570,10 @@ def test_latent_health_against_hand_computation():
 def test_world_model_blocks_learn_as_fast_as_the_mlp():
     """200 updates on the same walker batches: PRISM keeps the latent variance and learns the reward as fast as the mlp."""
     torch.set_num_threads(1)
-    episodes = ev.random_episodes("walker-run", 3, seed=0)
+    sys.path.insert(0, str(ROOT / "bench"))
+    from probe import random_episodes  # bench/probe.py
+
+    episodes = random_episodes("walker-run", 3, seed=0)
     small = dict(model_size=1, mlp_dim=64, enc_dim=64, latent_dim=32, batch_size=32)
     final = {}
     for name, kw in {"mlp": {"dynamics": "mlp"}, "prism": {}, "earlier": {"mixture": "unit", "residual": "log"}}.items():
@@ -845,7 +851,7 @@ def test_kill_and_resume_matches_uninterrupted(tiny_run, tmp_path):
     assert resumed["step"] == full["step"] == 600
     assert resumed["buffer"]["counts"] == full["buffer"]["counts"]
     assert torch.equal(resumed["buffer"]["obs"], full["buffer"]["obs"])  # identical data: RNG states came back too
-    untimed = lambda path: [{k: v for k, v in r.items() if k not in ("sps", "rss_mb")} for r in read_csv(path)]  # noqa: E731
+    untimed = lambda path: [{k: v for k, v in r.items() if k != "sps"} for r in read_csv(path)]  # noqa: E731
     for name in ("eval.csv", "train.csv"):  # the same curve and the same losses (timing columns aside)
         assert untimed(killed / name) == untimed(tiny_run / name), name
 
@@ -870,7 +876,7 @@ def test_eval_cli_errors(args, message, tmp_path, capsys):
 def figures(monkeypatch):
     """The figures eval.py makes, kept here instead of saved."""
     made = []
-    monkeypatch.setattr(ev, "save_figure", lambda fig, path: made.append(fig))
+    monkeypatch.setattr(ev, "save_figure", lambda fig, path, *note, **y: made.append(fig))
     return made
 
 
@@ -1269,7 +1275,7 @@ def test_speed_table_ii(tmp_path):
 
 
 def test_analysis_helpers():
-    """embed_2d, MI, bootstrap_ci and recovery_steps against known or hand-computed values; a --solimp error."""
+    """embed_2d, MI, bootstrap_ci and recovery_steps against known or hand-computed values."""
     rng = np.random.default_rng(0)
     centres = np.array([[0.85, 0.05, 0.05, 0.05], [0.05, 0.85, 0.05, 0.05], [0.05, 0.05, 0.05, 0.85]])
     w = np.concatenate([c + rng.normal(0, 0.01, (40, 4)) for c in centres])
@@ -1291,8 +1297,6 @@ def test_analysis_helpers():
     np.testing.assert_allclose((lo + hi) / 2, data.mean(0), atol=0.02)
     trace = np.r_[np.zeros(50), np.full(5, 10.0), np.full(7, 5.0), np.zeros(50)] + rng.normal(0, 0.1, 112)
     assert ev.recovery_steps(trace, 50, 55, window=30, tolerance=3.0, settle=5) == 7
-    with pytest.raises(ev.UsageError, match="--solimp needs 3 or 5 values"):
-        ev.run_transfer(ev.Transfer(checkpoints=[Path("unused.pt")], solimp=(0.9, 0.95)))
 
 
 # -------------------------------------------------------------------- envs.py
@@ -1491,7 +1495,7 @@ def test_multitask_outputs_and_analyses(mt_run, tmp_path):
     header = (run_dir / "train.csv").read_text().splitlines()[0].split(",")
     assert [h for h in header if h.startswith("gate_entropy/")] == [f"gate_entropy/{t}" for t in MT_TASKS]
     assert "mt3 (cartpole-swingup, reacher-easy, walker-stand), obs 24, action 6" in stdout
-    assert "MB per 1M transitions" in stdout and "| score " in stdout
+    assert "replay buffer:" in stdout and "| score " in stdout
     for episode, task in enumerate(MT_TASKS + MT_TASKS[:1], 1):
         assert f"| episode {episode} ({task}) |" in stdout
     buffer = torch.load(run_dir / "checkpoint.pt", weights_only=True)["buffer"]
@@ -1591,6 +1595,6 @@ def test_multitask_kill_and_resume_matches_uninterrupted(mt_run, tmp_path):
     assert resumed["step"] == reference["step"] == 400 and resumed["episode"] == 4
     for key in ("obs", "action", "reward", "task"):
         assert torch.equal(resumed["buffer"][key], reference["buffer"][key])  # RNG states of every task's env came back
-    assert resumed["rng"]["eval_env"] == reference["rng"]["eval_env"] and len(resumed["rng"]["env"]) == 3
+    assert resumed["rng"]["env"] == reference["rng"]["env"] and len(resumed["rng"]["env"]) == 6  # 3 train + 3 eval envs
     for name in ("eval.csv", "eval_summary.csv"):
         assert (killed / name).read_text() == (full / name).read_text()

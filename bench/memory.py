@@ -6,6 +6,7 @@ capacity: a check for leaks (growing lists, graphs kept alive), not a result of 
 
 import dataclasses
 import json
+import resource
 import sys
 import time
 from dataclasses import dataclass
@@ -19,6 +20,12 @@ import envs  # noqa: E402
 import eval as ev  # noqa: E402
 import tdmpc  # noqa: E402
 import train  # noqa: E402
+
+
+def rss_mb() -> float:
+    """Resident memory of this process in MB (0 off Linux)."""
+    statm = Path("/proc/self/statm")
+    return int(statm.read_text().split()[1]) * resource.getpagesize() / 2**20 if statm.exists() else 0.0
 
 
 @dataclass
@@ -75,12 +82,12 @@ def run_memory(cmd: Memory) -> None:
         if i % cmd.plan_every == 0:
             agent.act(obs, t0=False)
         if i % cmd.every == 0:
-            samples.append((i, train.rss_mb()))
+            samples.append((i, rss_mb()))
     steady = np.array(samples[len(samples) // 5 :])  # skip the allocator's warm-up
     slope = float(np.polyfit(steady[:, 0], steady[:, 1], 1)[0] * 10_000) if len(steady) > 1 else float("nan")
 
     # the replay buffer: bytes predicted from its capacity, and the growth of RSS when it is filled
-    before = train.rss_mb()
+    before = rss_mb()
     big = tdmpc.ReplayBuffer(cmd.capacity, env.obs_dim, env.action_dim, cfg.horizon, env.episode_length)
     length = env.episode_length
     chunk = (
@@ -102,7 +109,7 @@ def run_memory(cmd: Memory) -> None:
         "buffer_capacity_steps": cmd.capacity,
         "buffer_bytes_predicted": predicted,
         "buffer_nbytes": big.nbytes,
-        "buffer_rss_growth_mb": train.rss_mb() - before,
+        "buffer_rss_growth_mb": rss_mb() - before,
         "buffer_mb_per_million_steps": big.nbytes / 2**20 / cmd.capacity * 1e6,
         "task": cmd.task,
         "config": dataclasses.asdict(cfg),

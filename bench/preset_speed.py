@@ -2,7 +2,8 @@
 variants, timed in one process one call of each in turn (a rotating order), one thread; ratios to the mlp are medians
 of per-round ratios, so a slow spell of the machine hits every variant alike.
 
-    python bench/preset_speed.py --variants mlp prism prism-layernorm-gate-top2 --rounds 40 --out results/speed-preset-small.csv
+    python bench/preset_speed.py --variants mlp prism prism-layernorm-gate-top2 --rounds 40 \
+        --out results/speed-preset-small.csv
 """
 
 import statistics
@@ -37,24 +38,22 @@ class PresetSpeed:
 def main(cmd: PresetSpeed) -> None:
     torch.set_num_threads(cmd.threads)
     env, settings = envs.make_env(cmd.task, 0), train.PRESETS[cmd.preset][1]
-    buffer = tdmpc.ReplayBuffer(5000, env.obs_dim, env.action_dim, 3, env.episode_length)
-    for episode in ev.random_episodes(cmd.task, 4, seed=0):
-        buffer.add(*episode)
-    obs, agents = env.reset(), {}
+    obs, agents, batches = env.reset(), {}, {}
     for name in cmd.variants:
         torch.manual_seed(0)
         cfg = tdmpc.AgentConfig(**{**settings, **ev.PROBE_VARIANTS[name]})
         agents[name] = tdmpc.TDMPC2(cfg, env.obs_dim, env.action_dim)
+        batches[name] = ev.random_batch(agents[name], env.obs_dim)
         for _ in range(5):  # warm-up
-            agents[name].act(obs, t0=False), agents[name].update(*buffer.sample(cfg.batch_size, "cpu")[:3])
+            agents[name].act(obs, t0=False), agents[name].update(*batches[name])
     times = {name: {"plan_s": [], "update_s": []} for name in agents}
     for r in range(cmd.rounds):
-        for name in cmd.variants[r % len(agents):] + cmd.variants[: r % len(agents)]:
+        for name in cmd.variants[r % len(agents) :] + cmd.variants[: r % len(agents)]:
             agent = agents[name]
             start = time.perf_counter()
             agent.act(obs, t0=False)
             middle = time.perf_counter()
-            agent.update(*buffer.sample(agent.cfg.batch_size, "cpu")[:3])
+            agent.update(*batches[name])
             times[name]["plan_s"].append(middle - start), times[name]["update_s"].append(time.perf_counter() - middle)
     base = times.get("mlp")
     rows = []

@@ -1,5 +1,6 @@
-"""Lab timings beyond the paper's Table II (eval.py speed): several sittings of fresh processes, interleaved PRISM / mlp
-ratios, official TD-MPC2 timed beside ours, each row's matmul GFLOP and the rate it ran at, and a capacity-matched mlp.
+"""Lab timings beyond the paper's Table II (eval.py speed): each variant in a fresh process with its peak memory, the
+batched world-model rollout's steps/s and an env step, several sittings, interleaved PRISM / mlp ratios, official TD-MPC2
+timed beside ours, each row's matmul GFLOP and the rate it ran at, and a capacity-matched mlp.
 
     python bench/speed.py --sizes 1 5 --dynamics mlp prism --num-experts 4 --sittings 3 --compile
     python bench/speed.py --sizes 1 --dynamics mlp prism --num-experts 4 --interleave --repeats 40
@@ -9,9 +10,12 @@ On a shared or virtual machine one sitting's ratio can be 1.25-1.4x off (the hos
 minutes): ratios are medians of per-sitting ratios (--sittings) or of per-round ratios in one process (--interleave).
 """
 
+import concurrent.futures
 import dataclasses
 import json
+import multiprocessing
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -39,8 +43,10 @@ HERE = Path(__file__).resolve().parent
 
 @dataclass
 class BenchSpeed(ev.Speed):
-    """eval.py speed's table, and: --sittings, --interleave, --official, --gram-schmidt, a capacity-matched mlp, matmul
-    GFLOP per plan and update (plan_gflop, update_gflop) and the rate they ran at (gflop_per_s)."""
+    """eval.py speed's table, each variant in a fresh process, with peak memory (peak_mem_mb), world-model steps/s of a
+    (num_samples x horizon) dynamics + reward rollout (wm_steps_per_s), an env step (env_s, agent_step_s = plan + update +
+    env step), and: --sittings, --interleave, --official, --gram-schmidt, a capacity-matched mlp, matmul GFLOP per plan and
+    update (plan_gflop, update_gflop) and the rate they ran at (gflop_per_s)."""
 
     out: Path = Path("results/speed-bench.csv")
     match_k: int = 4
@@ -67,8 +73,19 @@ class BenchSpeed(ev.Speed):
     """train.py --gate-balance (its term is on from the first update here: no warm-up)"""
 
 
-def gate_options(cmd: "BenchSpeed") -> dict:
+def gate_options(cmd: "BenchSpeed", family: str) -> dict:
+    """The AgentConfig settings of --gate, --gate-top-k, --gate-balance (none for the mlp, which has no gate)."""
+    if family == "mlp":
+        return {}
     return {"gate": cmd.gate, "gate_top_k": cmd.gate_top_k, "gate_balance": cmd.gate_balance, "gate_balance_warmup": 0}
+
+
+def fresh_processes():
+    """A pool that runs each call in a fresh process forked from one that only imported torch (peak memory per row, and
+    no variant inherits another's compiled graphs, allocator state or warm caches)."""
+    context = multiprocessing.get_context("forkserver")
+    context.set_forkserver_preload(["torch", "torch._dynamo", "envs", "tdmpc"])
+    return concurrent.futures.ProcessPoolExecutor(1, mp_context=context, max_tasks_per_child=1)
 
 
 def gflop(fn) -> float:
@@ -94,29 +111,61 @@ def fused_form(cmd: BenchSpeed) -> bool | None:
 
 
 def timed_agent(cmd: BenchSpeed, size, family, num_experts, mlp_dim, env, compile: bool):
+    """eval.speed_agent with the gate options, PRISM in --gram-schmidt's form (compilation is lazy: this form is traced)."""
     timed = dataclasses.replace(cmd, compile=compile)
-    agent = ev.speed_agent(timed, size, family, num_experts, env, mlp_dim, gate_options(cmd))
+    agent = ev.speed_agent(timed, size, family, num_experts, env, mlp_dim=mlp_dim, **gate_options(cmd, family))
     for block in agent.model.moe_blocks() if fused_form(cmd) is not None else []:
         block.fused = fused_form(cmd)
-    buffer = tdmpc.ReplayBuffer(5000, env.obs_dim, env.action_dim, agent.cfg.horizon, env.episode_length)
-    for episode in ev.random_episodes(cmd.task, 4, seed=0):
-        buffer.add(*episode)
-    return agent, buffer
+    return agent, ev.random_batch(agent, env.obs_dim)
 
 
 def flop_columns(cmd: BenchSpeed, size, family, num_experts, mlp_dim) -> dict:
     """plan_gflop and update_gflop of one act() and one update(), counted on an eager copy (the compiled graph's FLOPs
     are the same), PRISM in the timed form of Gram-Schmidt."""
     env = envs.make_env(cmd.task, 0)
-    agent, buffer = timed_agent(cmd, size, family, num_experts, mlp_dim, env, compile=False)
-    batch, obs, device = buffer.sample(agent.cfg.batch_size, agent.device)[:3], env.reset(), str(agent.device)
+    agent, batch = timed_agent(cmd, size, family, num_experts, mlp_dim, env, compile=False)
+    obs, device = env.reset(), str(agent.device)
     return {"plan_gflop": gflop(lambda: agent.act(obs, t0=False)), "update_gflop": gflop(lambda: agent.update(*batch)),
             "machine": machine(device)}  # fmt: skip
 
 
+def rollout_seconds(agent: tdmpc.TDMPC2, obs, repeats: int) -> float:
+    """Median time of a (num_samples x horizon) world-model rollout: dynamics and reward at (z, a), as in the planner's
+    value(), at random actions."""
+    m, cfg, device = agent.model, agent.cfg, str(agent.device)
+    z = m.encode(torch.as_tensor(obs, device=device)).expand(cfg.num_samples, -1)  # (N, latent)
+    actions = torch.rand(cfg.horizon, cfg.num_samples, agent.action_dim, device=device) * 2 - 1  # (H, N, A)
+
+    @torch.no_grad()
+    def rollout():
+        zt = z
+        with agent.autocast():
+            for a in actions:
+                m.reward_logits(zt, a)
+                zt = m.next(zt, a)
+
+    return ev.median_seconds(rollout, repeats, device, warmup=5)
+
+
 def bench_row(cmd: BenchSpeed, size, name, family, num_experts, mlp_dim) -> dict:
-    """eval.speed_row with --gram-schmidt's form, plus the FLOP columns and the rate (run in a fresh process)."""
-    row = ev.speed_row(cmd, size, name, family, num_experts, mlp_dim, fused=fused_form(cmd), block=gate_options(cmd))
+    """eval.py speed's row (eval.agent_timings) of timed_agent, its peak memory, world-model steps/s and an env step, the
+    FLOP columns and the rate; run it in a fresh process (peak memory is the process's)."""
+    if cmd.threads:
+        torch.set_num_threads(cmd.threads)
+    device, env, rng = resolve_device(cmd.device), envs.make_env(cmd.task, 0), np.random.default_rng(0)
+    torch.manual_seed(0)  # below: torch's lazy set-up, so that it is not counted as the variant's memory
+    warm_up = dataclasses.replace(cmd, num_samples=8, compile=False)
+    ev.speed_agent(warm_up, 1, family, 2, env, mlp_dim=16).act(env.reset(), t0=True)
+    rss0, cuda = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, device.startswith("cuda")  # KiB on Linux
+    if cuda:
+        torch.cuda.reset_peak_memory_stats()
+    agent = timed_agent(cmd, size, family, num_experts, mlp_dim, env, cmd.compile)[0]
+    row = {"model_size": size, "model": name} | ev.agent_timings(cmd, agent, env)
+    peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - rss0
+    row["peak_mem_mb"] = torch.cuda.max_memory_allocated() / 2**20 if cuda else peak_kib / 1024
+    row["wm_steps_per_s"] = cmd.num_samples * agent.cfg.horizon / rollout_seconds(agent, env.reset(), cmd.repeats)
+    row["env_s"] = ev.median_seconds(lambda: env.step(rng.uniform(-1, 1, env.action_dim)), cmd.repeats, device)
+    row["agent_step_s"] = row["plan_s"] + row["update_s"] + row["env_s"]
     row |= flop_columns(cmd, size, family, num_experts, mlp_dim)
     return row | {"gflop_per_s": (row["plan_gflop"] + row["update_gflop"]) / (row["plan_s"] + row["update_s"])}
 
@@ -147,10 +196,9 @@ def interleaved_rows(cmd: BenchSpeed, variants: list[tuple]) -> list[dict]:
     sync, timed = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None), []
     for size, name, family, k, mlp_dim in variants:
         torch.manual_seed(0)
-        agent, buffer = timed_agent(cmd, size, family, k, mlp_dim, env, cmd.compile)
+        agent, batch = timed_agent(cmd, size, family, k, mlp_dim, env, cmd.compile)
         obs = env.reset()
-        calls = {"plan_s": lambda a=agent, o=obs: a.act(o, t0=False),
-                 "update_s": lambda a=agent, b=buffer: a.update(*b.sample(a.cfg.batch_size, device)[:3])}  # fmt: skip
+        calls = {"plan_s": lambda a=agent, o=obs: a.act(o, t0=False), "update_s": lambda a=agent, b=batch: a.update(*b)}
         for _ in range(5):  # warm-up, and compilation
             [call() for call in calls.values()]
         row = {"model_size": size, "model": name, "mlp_dim": agent.cfg.widths()["mlp"]}
@@ -245,7 +293,7 @@ def main(cmd: BenchSpeed) -> None:
     for size in cmd.sizes if cmd.match_k else []:
         width = matched_mlp_dim(cmd, size, env.obs_dim, env.action_dim)
         variants.append((size, f"mlp matched to prism K={cmd.match_k}", "mlp", 4, width))
-    with ev.fresh_processes() as pool:
+    with fresh_processes() as pool:
         if cmd.interleave:
             rows = []
             for size in cmd.sizes:
@@ -254,10 +302,13 @@ def main(cmd: BenchSpeed) -> None:
             sittings = [sitting(cmd, variants, pool, turn) for turn in range(cmd.sittings)]
             rows = sittings[0] if cmd.sittings == 1 else median_of_sittings(sittings)
     ev.write_csv(cmd.out, rows)
-    columns = ["model_size", "model", "plan_ms", "update_s", "agent_step_s", "vs_mlp", "gflop_per_s"]
+    columns = ["model_size", "model", "plan_ms", "update_s", "agent_step_s", "vs_mlp", "gflop_per_s", "peak_mem_mb"]
     ev.print_table(rows, columns + (["vs_mlp_q1", "vs_mlp_q3"] if cmd.interleave else ["rel_speed"])
                    + (["vs_official"] if cmd.official is not None else []))  # fmt: skip
-    print(f"vs_mlp: plan + update / the mlp's; gflop_per_s: matmul GFLOP of plan + update / their time -> {cmd.out}")
+    print(
+        f"vs_mlp: plan + update / the mlp's; gflop_per_s: matmul GFLOP of plan + update / their time; peak_mem_mb: peak "
+        f"CUDA memory allocated, or the growth of the process's peak RSS, over building, planning and updating -> {cmd.out}"
+    )
 
 
 if __name__ == "__main__":
