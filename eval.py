@@ -10,11 +10,10 @@
     python eval.py speed --sizes 5 --dynamics mlp prism --num-experts 2 4 6 # Table II: plan latency, throughput, update
     python eval.py probe --updates 1000                                   # world-model blocks on fixed offline data
 
-The analyses take model.pt files (or checkpoint.pt: both hold the weights; prism, moe and mlp runs compared in one
-figure) and write a PNG and the numbers behind it (CSV or JSON) into --out (default: analysis/ next to the first one).
-Episodes come from train.py's evaluate(), so training and offline numbers cannot drift apart. Reading order: load_agent(),
-the shared helpers, one section per subcommand (a dataclass of its flags, whose docstring is its --help, and a run_*
-function), the command line last. Lab tooling (timing sittings, peak memory, earlier blocks in the probe) is in bench/.
+The analyses take model.pt files (or checkpoint.pt; prism, moe and mlp runs compared in one figure) and write a PNG and
+its numbers (CSV or JSON) into --out (default: analysis/ next to the first). Episodes come from train.py's evaluate(), so
+training and offline numbers cannot drift apart. Reading order: load_agent(), the shared helpers, one section per
+subcommand (a dataclass of its flags, whose docstring is its --help, and a run_* function), the command line last.
 """
 
 import csv
@@ -55,9 +54,8 @@ def load_agent(checkpoint: Path, device: str = "cpu", seed: int = 0) -> tuple[td
     config = state["config"]
     task_envs = make_eval_envs(config, seed)
     obs_dim, action_dim = task_envs[0].obs_dim, task_envs[0].action_dim
-    masks = None  # multi-task: 1 on each task's own action dimensions, 0 on the padding
-    if len(task_envs) > 1:
-        masks = [[1.0] * e.env.action_dim + [0.0] * (action_dim - e.env.action_dim) for e in task_envs]
+    own = [getattr(e, "env", e).action_dim for e in task_envs]  # multi-task: 1 on each task's own action dims, 0 on padding
+    masks = [[1.0] * d + [0.0] * (action_dim - d) for d in own] if len(task_envs) > 1 else None
     agent = tdmpc.TDMPC2(tdmpc.agent_config(config["agent"]), obs_dim, action_dim, num_tasks=len(task_envs),
                          action_masks=masks, episode_lengths=[e.episode_length for e in task_envs], device=device)  # fmt: skip
     agent.load_state_dict(state["agent"])
@@ -196,11 +194,9 @@ def print_table(rows: list[dict], columns: list[str]) -> None:
 
 
 def pyplot():
-    import matplotlib  # needed only for figures
+    import matplotlib.pyplot as plt  # needed only for figures
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt.switch_backend("Agg")  # files, no display
     return plt
 
 
@@ -267,8 +263,6 @@ class Curves:
     """run directories (each with eval.csv and config.json)"""
     out: Path = Path("results/curves.png")
     """output PNG"""
-    published: Path = PUBLISHED
-    """folder of published curves (tdmpc2/, tdmpc/, sac/, dreamerv3/ with {task}.csv)"""
     group_seeds: bool = False
     """pool runs that differ only in seed: their mean, a 95% Student-t band, at the steps all have (also a CSV by --out)"""
 
@@ -325,7 +319,7 @@ def plot_panel(ax, panel: str, runs: list, cmd: Curves, multitask: bool) -> list
         return table
     max_step = max((row["step"] for row in table), default=0) or 100_000
     for algo in ("tdmpc2", "tdmpc", "sac", "dreamerv3"):
-        if (path := cmd.published / algo / f"{panel}.csv").is_file():
+        if (path := PUBLISHED / algo / f"{panel}.csv").is_file():
             curve = {s: v for s, v in read_curve(path).items() if s <= max(max_step, 100_000)}
             mean, std = np.array([np.mean(v) for v in curve.values()]), np.array([np.std(v) for v in curve.values()])
             seeds = max(len(v) for v in curve.values())  # a point may lack some seeds (dreamerv3 at step 0)
@@ -686,8 +680,7 @@ def run_transfer(cmd: Transfer) -> None:
 @dataclass
 class Speed:
     """Paper Table II: plan latency (one act()), plans/s and update time per model size, family and K, one variant after
-    another; rel_speed = the mlp's plan time / this one's, vs_mlp = plan + update over the mlp's. bench/speed.py adds fresh
-    processes, peak memory, world-model steps/s, sittings, interleaving and official TD-MPC2."""
+    another; rel_speed = the mlp's plan time / this one's, vs_mlp = plan + update over the mlp's (more in bench/speed.py)."""
 
     out: Path = Path("results/speed.csv")
     """output CSV"""
@@ -740,11 +733,9 @@ def speed_agent(cmd: Speed, size: int, family: str, num_experts: int, env, **set
 
 
 def random_batch(agent: tdmpc.TDMPC2, obs_dim: int) -> tuple[torch.Tensor, ...]:
-    """What update() takes, of random values (an update's cost does not depend on them): obs (H+1, B, O), action
-    (H, B, A), reward (H, B, 1)."""
-    (horizon, batch), device = (agent.cfg.horizon, agent.cfg.batch_size), agent.device
-    return (torch.randn(horizon + 1, batch, obs_dim, device=device), torch.rand(horizon, batch, agent.action_dim,
-            device=device) * 2 - 1, torch.randn(horizon, batch, 1, device=device))  # fmt: skip
+    """update()'s obs (H+1, B, O), action (H, B, A), reward (H, B, 1), of random values (an update's cost ignores them)."""
+    (H, B), A, dev = (agent.cfg.horizon, agent.cfg.batch_size), agent.action_dim, agent.device
+    return torch.randn(H + 1, B, obs_dim, device=dev), torch.rand(H, B, A, device=dev) * 2 - 1, torch.randn(H, B, 1).to(dev)
 
 
 def agent_timings(cmd: Speed, agent: tdmpc.TDMPC2, env) -> dict:

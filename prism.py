@@ -19,9 +19,8 @@ initialisation lets the consistency loss be met by an encoder that stops moving.
     python -c "import torch, prism; print(prism.PrismBlock(10, 3, num_experts=4, expert_dim=16)(torch.randn(5, 10)).shape)"
 """
 
-from typing import Literal, get_args
-
 import math
+from typing import Literal, get_args
 
 import torch
 import torch.nn as nn

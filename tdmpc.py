@@ -510,17 +510,12 @@ class TDMPC2:
         out = dict(consistency_loss=consistency.detach(), reward_loss=reward_loss.detach(), value_loss=value_loss.detach())
         out.update(latent_health(zs[0].detach(), next_z, consistency.detach(), rho))
         if infos[0]:
-            if cfg.gate_balance > 0:  # maximise each gate's routing information (dynamics: per step, averaged over H)
-                routing = torch.stack([i["routing_objective"] for i in infos]).mean()  # the reward gate's with "both":
-                routing = routing + reward_info.get("routing_objective", 0.0)  # only then does its block compute it
-                loss = loss - self.balance_coef * routing
-            out["gate_entropy"] = torch.stack([i["entropy"] for i in infos]).mean()
-            out["gate_routing"] = torch.stack([i["routing"] for i in infos]).mean()
-            out["ortho_error"] = torch.stack([i["ortho_error"] for i in infos]).mean()
-            out["expert_load_max"] = torch.stack([i["load"] for i in infos]).mean(0).max()
-            out["reward_gate_entropy"] = reward_info["entropy"]
-            out["reward_gate_routing"] = reward_info["routing"]
-            out["reward_expert_load_max"] = reward_info["load"].max()
+            mean = lambda key: torch.stack([i[key] for i in infos]).mean(0)  # noqa: E731  the dynamics', over the H steps
+            if cfg.gate_balance > 0:  # maximise each gate's routing information (the reward block has one under "both")
+                loss = loss - self.balance_coef * (mean("routing_objective") + reward_info.get("routing_objective", 0.0))
+            out |= {"gate_entropy": mean("entropy"), "gate_routing": mean("routing"), "ortho_error": mean("ortho_error"),
+                    "expert_load_max": mean("load").max(), "reward_gate_entropy": reward_info["entropy"],
+                    "reward_gate_routing": reward_info["routing"], "reward_expert_load_max": reward_info["load"].max()}  # fmt: skip
             if task is not None:  # per-task sums over the batch (index_add: no host sync); the caller divides
                 w = torch.stack([i["w"] for i in infos])  # (H, B, K)
                 entropy = prism.gate_entropy(w).mean(0)  # (B,)

@@ -202,9 +202,9 @@ class CSVLog:
         self.file.flush()
 
 
-TRAIN_FIELDS = ("step agent_step episode episode_reward sps skipped_updates consistency_loss reward_loss value_loss "
-                "pi_loss pi_entropy grad_norm q_scale tau latent_var latent_rank identity_ratio gate_entropy gate_routing "
-                "ortho_error expert_load_max reward_gate_entropy reward_gate_routing reward_expert_load_max").split()
+TRAIN_FIELDS = ("step agent_step episode episode_reward sps skipped_updates consistency_loss reward_loss value_loss pi_loss "
+                "pi_entropy grad_norm q_scale tau latent_var latent_rank identity_ratio gate_entropy gate_routing ortho_error "
+                "expert_load_max reward_gate_entropy reward_gate_routing reward_expert_load_max").split()  # fmt: skip
 
 
 def prepare(args: Args) -> tuple[Args, Path, str]:
@@ -229,7 +229,7 @@ def prepare(args: Args) -> tuple[Args, Path, str]:
     logs = [] if args.resume else [name for name in ("eval.csv", "train.csv") if (run_dir / name).is_file()]
     if logs:  # a finished run (a clone keeps no checkpoint.pt) or one that died before its first checkpoint
         raise UsageError(f"{run_dir} holds another run's {' and '.join(logs)} but no checkpoint.pt to resume: choose "
-                         "another --run-dir, or delete the directory to start it over (a new run would append to them)")
+                         "another --run-dir, or delete it to start the run over (a new run would append to them)")  # fmt: skip
     return args, run_dir, run_name
 
 
@@ -246,7 +246,7 @@ class Run:
             print(warning, file=sys.stderr)
         if device == "cpu" and args.preset is None:
             print("note: no GPU here: the default model plans ~2 agent steps/s on a 2-core CPU (its first evaluation takes "
-                  "~40 min); --preset small trains the committed runs' CPU settings, walker-run in about an hour")
+                  "~40 min); --preset small trains the committed runs' CPU settings, walker-run in about an hour")  # fmt: skip
         cfg, self.task_names, self.multitask = args.agent, args.tasks or [args.task], args.tasks is not None
         self.train_envs = envs.make_envs(self.task_names, args.seed, args.episode_length)
         self.eval_envs = envs.make_envs(self.task_names, args.seed + 10_000, args.episode_length)
@@ -406,7 +406,7 @@ def evaluate_tasks(run: Run, step: int, logs: Logs, stop: "Stop", final: bool = 
         for i, (name, env) in enumerate(zip(run.task_names, run.eval_envs)):
             video = run.run_dir / "videos" / (f"step{env_step}_{name}.mp4" if run.multitask else f"step{env_step}.mp4")
             returns = evaluate(run.agent, env, run.args.eval_episodes, i if run.multitask else None,
-                               video if run.args.save_video and not final else None, log=say, on_step=bar.update)
+                               video if run.args.save_video and not final else None, log=say, on_step=bar.update)  # fmt: skip
             means.append(float(np.mean(returns)))
     stop.in_eval = False
     for name, mean in zip(run.task_names, means):  # eval.csv rows (one per task), eval_summary.csv (multi-task), W&B
@@ -468,7 +468,7 @@ def main(args: Args) -> None:
     (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
     logs, stop, saved = Logs(run, run_name, step * AR if args.resume else None), Stop(), False
     bar = tqdm(total=args.steps, initial=step * AR, unit="env step", disable=None, dynamic_ncols=True,
-               bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")  # on a terminal only
+               bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")  # on a terminal only  # fmt: skip
     last_log_step, last_time = step, time.time()
     try:
         while step < run.total_steps and not stop.requested:
@@ -521,7 +521,7 @@ def main(args: Args) -> None:
         bar.close()  # before the message, which the bar's redraw would overwrite
         kept = "checkpoint saved" if saved else "stopped at once, the last checkpoint is kept"
         print(f"interrupted at env step {step * AR}, {kept}; continue with: python train.py --resume {run_dir}",
-              file=sys.stderr)
+              file=sys.stderr)  # fmt: skip
         sys.exit(130)
     finally:
         bar.close()
