@@ -326,7 +326,7 @@ def plot_panel(ax, panel: str, runs: list, cmd: Curves, multitask: bool) -> list
             legend = f"{algo} (published, {seeds} seed{'s' if seeds > 1 else ''})"
             band(ax, list(curve), mean, mean - std, mean + std, 0.1, ls="--", lw=1, label=legend)
     xlabel = "environment steps on this task" if multitask else "environment steps"
-    ax.set(xlabel=xlabel, ylabel="episode return", title=panel, xlim=(0, max_step * 1.02))
+    ax.set(xlabel=xlabel, ylabel="episode return", title=panel, xlim=(0, max_step * 1.02), ylim=(0, envs.EPISODE_ENV_STEPS))
     return table
 
 
@@ -341,7 +341,7 @@ def run_curves(cmd: Curves) -> None:
     panels = list(dict.fromkeys(t for _, ts, _ in runs for t in ts)) + ([SCORE] if multitask else [])  # every run's tasks
     cols = min(len(panels), 4)
     rows = -(-len(panels) // cols)
-    fig, axes = pyplot().subplots(rows, cols, figsize=(6 * cols, 4 * rows), squeeze=False)
+    fig, axes = pyplot().subplots(rows, cols, figsize=(max(6 * cols, 10), 4 * rows), squeeze=False)
     table = [row for ax, panel in zip(axes.flat, panels) for row in plot_panel(ax, panel, runs, cmd, multitask)]
     for ax in axes.flat[len(panels) :]:
         ax.axis("off")
