@@ -496,7 +496,7 @@ def main(args: Args) -> None:
             episode += 1
             now = time.time()  # logging and checkpoints, at episode ends; the ETA at the SPS since the last row, once
             sps = (step - last_log_step) * AR / max(now - last_time, 1e-9)  # past the seed phase (it runs far faster)
-            eta = f"{(run.total_steps - step) * AR / sps / 3600:5.2f} h" if step > run.seed_steps else "after pretraining"
+            eta = f"{(args.steps - step * AR) / sps / 3600:5.2f} h" if sps and step > run.seed_steps else "after pretraining"
             if (step - last_log_step) * AR >= args.log_freq or step >= run.total_steps:
                 row = {"step": step * AR, "agent_step": step, "episode": episode, "episode_reward": f"{sum(ep_reward):.2f}"}
                 logs.write_train(row | {"sps": f"{sps:.2f}", "skipped_updates": skipped})
