@@ -10,25 +10,24 @@
     python eval.py speed --sizes 5 --dynamics mlp prism --num-experts 2 4 6 # Table II: plan latency, throughput, update
     python eval.py probe --updates 1000                                   # world-model blocks on fixed offline data
 
-The analyses take model.pt files (or checkpoint.pt; prism, moe and mlp runs compared in one figure) and write a PNG and
-its numbers (CSV or JSON) into --out (default: analysis/ next to the first). Episodes come from train.py's evaluate(), so
-training and offline numbers cannot drift apart. Reading order: load_agent(), the shared helpers, one section per
-subcommand (a dataclass of its flags, whose docstring is its --help, and a run_* function), the command line last.
+The analyses take model.pt (or checkpoint.pt) files of prism, moe and mlp runs and write a PNG and its numbers (CSV, JSON)
+into --out (default: analysis/ next to the first). Episodes come from train.py's evaluate(): training and offline numbers
+cannot drift apart. Order: load_agent(), shared helpers, per subcommand a dataclass (its --help) and a run_*, the CLI.
 """
 
 import csv
-import dataclasses
 import functools
 import json
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 import torch
 import tyro
+from scipy import stats  # comes with dm-control
 
 import envs
 import prism
@@ -53,12 +52,9 @@ def load_agent(checkpoint: Path, device: str = "cpu", seed: int = 0) -> tuple[td
     state = tdmpc.load_checkpoint(checkpoint)
     config = state["config"]
     task_envs = make_eval_envs(config, seed)
-    obs_dim, action_dim = task_envs[0].obs_dim, task_envs[0].action_dim
-    own = [getattr(e, "env", e).action_dim for e in task_envs]  # multi-task: 1 on each task's own action dims, 0 on padding
-    masks = [[1.0] * d + [0.0] * (action_dim - d) for d in own] if len(task_envs) > 1 else None
-    agent = tdmpc.TDMPC2(tdmpc.agent_config(config["agent"]), obs_dim, action_dim, num_tasks=len(task_envs),
-                         action_masks=masks, episode_lengths=[e.episode_length for e in task_envs], device=device)  # fmt: skip
-    agent.load_state_dict(state["agent"])
+    agent = tdmpc.TDMPC2(tdmpc.agent_config(config["agent"]), task_envs[0].obs_dim, task_envs[0].action_dim, len(task_envs),
+                         episode_lengths=[e.episode_length for e in task_envs], device=device)  # fmt: skip
+    agent.load_state_dict(state["agent"])  # with the multi-task action masks (a buffer of the model)
     return agent, config, task_envs
 
 
@@ -91,8 +87,8 @@ class OneTask(Analysis):
 
 
 def load_all(cmd: Analysis) -> tuple[Path, list[tuple]]:
-    """The output folder and, per checkpoint, (meta, agent, config, evaluation envs, chosen_task of --task); meta, the
-    first columns of its rows: model (a unique label), checkpoint, task (tsne, which has no --task: the first)."""
+    """The output folder and per checkpoint (meta: its rows' first columns model, checkpoint, task; agent, config, eval
+    envs, chosen_task of --task, the first task for tsne)."""
     device, loaded, labels = resolve_device(cmd.device), [], []
     for path in cmd.checkpoints:
         agent, config, task_envs = load_agent(path, device, cmd.seed)
@@ -121,8 +117,7 @@ def require_positive(**values) -> None:
 def recorded(agent: tdmpc.TDMPC2, env, episodes: int, task: int | None, seed: int, **kwargs) -> tuple[list[float], list]:
     """evaluate()'s returns and records (obs, action, reward, contacts of each episode), with the planner noise seeded."""
     torch.manual_seed(seed)
-    record = []
-    return evaluate(agent, env, episodes, task=task, record=record, **kwargs), record
+    return evaluate(agent, env, episodes, task=task, record=(record := []), **kwargs), record
 
 
 def bootstrap_ci(x: np.ndarray, resamples: int = 1000, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -144,12 +139,8 @@ def gate_weights(agent: tdmpc.TDMPC2, obs: np.ndarray, action: np.ndarray, task:
 
 def mutual_information(x: np.ndarray, y: np.ndarray) -> float:
     """Plug-in mutual information I(x; y) = H(x) + H(y) - H(x, y) in bits of two discrete label arrays (L,)."""
-
-    def entropy(*labels):  # of the labels' joint values
-        p = np.unique(np.stack(labels, 1), axis=0, return_counts=True)[1] / len(x)
-        return -(p * np.log2(p)).sum()
-
-    return float(max(entropy(x) + entropy(y) - entropy(x, y), 0.0))
+    h = lambda *labels: stats.entropy(np.unique(np.stack(labels, 1), axis=0, return_counts=True)[1], base=2)  # noqa: E731
+    return float(max(h(x) + h(y) - h(x, y), 0.0))
 
 
 def mi_test(x: np.ndarray, y: np.ndarray, permutations: int, seed: int) -> dict:
@@ -161,8 +152,7 @@ def mi_test(x: np.ndarray, y: np.ndarray, permutations: int, seed: int) -> dict:
 
 
 def recovery_steps(x: np.ndarray, push_at: int, push_end: int, window: int, tolerance: float, settle: int) -> int | None:
-    """Agent steps after the push ends until x stays for `settle` steps within mean +- tolerance * std of the `window`
-    steps before the push (None: never)."""
+    """Agent steps from the push end until x stays `settle` steps in mean +- tolerance std of the `window` before (or None)."""
     ref = x[max(0, push_at - window) : push_at]
     inside = np.abs(x - ref.mean()) <= tolerance * ref.std() + 1e-6
     return next((t - push_end for t in range(push_end, len(x) - settle + 1) if inside[t : t + settle].all()), None)
@@ -256,8 +246,7 @@ def run_returns(cmd: Returns) -> None:
 
 @dataclass
 class Curves:
-    """Plot learning curves (eval.csv) of one or more runs, one panel per task, with the published curves overlaid; for
-    multi-task runs also the mean normalised score (eval_summary.csv)."""
+    """Learning curves (eval.csv) of runs: a panel per task with the published curves; multi-task: mean normalised score."""
 
     runs: list[Path]
     """run directories (each with eval.csv and config.json)"""
@@ -267,13 +256,13 @@ class Curves:
     """pool runs that differ only in seed: their mean, a 95% Student-t band, at the steps all have (also a CSV by --out)"""
 
 
-def read_curve(path: Path, task: str | None = None, divide: int = 1) -> dict[int, list[float]]:
-    """step -> rewards (one per seed) from a step,reward,seed[,task] CSV: the rows of `task` if given, steps // divide."""
+def read_curve(path: Path, task: str | None = None, divide: int = 1, column: str = "reward") -> dict[int, list[float]]:
+    """step -> `column` values (one per seed) of a step,reward,seed[,task] CSV: `task`'s rows if given, steps // divide."""
     curve: dict[int, list[float]] = {}
     with open(path, newline="") as f:
         for row in csv.DictReader(f):
             if task is None or row.get("task") == task:
-                curve.setdefault(int(float(row["step"])) // divide, []).append(float(row["reward"]))
+                curve.setdefault(int(float(row["step"])) // divide, []).append(float(row[column]))
     return dict(sorted(curve.items()))
 
 
@@ -281,13 +270,11 @@ SCORE = "mean normalised score"  # the multi-task panel: the paper's 0-1 score a
 
 
 def run_curve(run: Path, run_tasks: list[str], panel: str) -> dict[int, float]:
-    """A run's {step: value} on a panel ({} if none yet): on a task's, its mean return against env steps on that task (a
-    multi-task run's total / its number of tasks); on SCORE, a multi-task run's eval_summary.csv score."""
+    """A run's {step: value} on a panel ({} if none): its mean return per env step on that task, or eval_summary's score."""
     if panel == SCORE:
-        if len(run_tasks) < 2 or not (run / "eval_summary.csv").is_file():
-            return {}
-        with open(run / "eval_summary.csv", newline="") as f:
-            return {int(r["step"]): float(r["score"]) for r in csv.DictReader(f)}
+        summary = run / "eval_summary.csv"
+        scored = len(run_tasks) > 1 and summary.is_file()
+        return {s: v[0] for s, v in read_curve(summary, column="score").items()} if scored else {}
     if panel not in run_tasks:
         return {}
     curve = read_curve(run / "eval.csv", panel if len(run_tasks) > 1 else None, len(run_tasks))
@@ -295,11 +282,8 @@ def run_curve(run: Path, run_tasks: list[str], panel: str) -> dict[int, float]:
 
 
 def plot_panel(ax, panel: str, runs: list, cmd: Curves, multitask: bool) -> list[dict]:
-    """One panel: each run's curve (with --group-seeds, the mean of a label's runs at the steps all have and its 95%
-    Student-t interval: with 2-5 seeds a bootstrap is far too narrow), then on a task's panel the published curves up to
-    the longest run; the CSV rows."""
-    from scipy import stats  # scipy comes with dm-control
-
+    """One panel: each run's curve (--group-seeds: a label's mean at the steps all its runs have, 95% Student-t interval, as
+    a bootstrap of 2-5 seeds is far too narrow), on a task's panel the published curves up to the longest run; CSV rows."""
     curves, table = {}, []  # (label, number of tasks, run or None when pooled) -> one {step: value} per run
     for name, run_tasks, run in runs:
         if curve := run_curve(run, run_tasks, panel):
@@ -339,8 +323,7 @@ def run_curves(cmd: Curves) -> None:
         runs.append((label(config, seed=not cmd.group_seeds), config_tasks(config), run))
     multitask = any(len(ts) > 1 for _, ts, _ in runs)
     panels = list(dict.fromkeys(t for _, ts, _ in runs for t in ts)) + ([SCORE] if multitask else [])  # every run's tasks
-    cols = min(len(panels), 4)
-    rows = -(-len(panels) // cols)
+    cols, rows = min(len(panels), 4), -(-len(panels) // min(len(panels), 4))
     fig, axes = pyplot().subplots(rows, cols, figsize=(max(6 * cols, 10), 4 * rows), squeeze=False)
     table = [row for ax, panel in zip(axes.flat, panels) for row in plot_panel(ax, panel, runs, cmd, multitask)]
     for ax in axes.flat[len(panels) :]:
@@ -398,12 +381,12 @@ def run_fidelity(cmd: Fidelity) -> None:
         elif [trajectories[0][k].shape[-1] for k in ("obs", "action")] != [task_envs[i].obs_dim, task_envs[i].action_dim]:
             raise UsageError(f"--shared-episodes: {meta['checkpoint']} has other observation or action sizes than the first")
         parts = [open_loop_fidelity(agent, tr, cmd.max_horizon, task) for tr in trajectories]
-        stats = {k: bootstrap_ci(np.concatenate([p[k] for p in parts])) for k in parts[0]}  # k -> (mean, lo, hi), each (H,)
+        ci = {k: bootstrap_ci(np.concatenate([p[k] for p in parts])) for k in parts[0]}  # k -> (mean, lo, hi), each (H,)
         for h in range(cmd.max_horizon):
-            values = {f"{k}{s}": float(v[h]) for k, vs in stats.items() for s, v in zip(("", "_lo", "_hi"), vs)}
+            values = {f"{k}{s}": float(v[h]) for k, vs in ci.items() for s, v in zip(("", "_lo", "_hi"), vs)}
             rows.append(meta | {"H": h + 1, "starts": sum(len(p["mse"]) for p in parts)} | values)
         for ax, k in zip(axes, ("cosine", "reward_fidelity")):
-            band(ax, np.arange(1, cmd.max_horizon + 1), *stats[k], 0.2, label=meta["model"])
+            band(ax, np.arange(1, cmd.max_horizon + 1), *ci[k], 0.2, label=meta["model"])
     for ax, ylabel in zip(axes, ("latent cosine similarity", "reward fidelity exp(-|r_hat - r|)")):
         ax.set(xlabel="open-loop horizon H (agent steps)", ylabel=ylabel)
     fig.suptitle(", ".join(sorted({r["task"] for r in rows})), fontsize=9)
@@ -433,6 +416,7 @@ class Gradients(OneTask):
     """start states per minibatch"""
 
 
+@torch.no_grad()  # torch.func's jacrev differentiates all the same: a function transform ignores an outer no_grad
 def dynamics_jacobians(agent: tdmpc.TDMPC2, z: torch.Tensor, horizon: int, task: int | None) -> torch.Tensor:
     """Roll pi's mean action through the model from z (N, L); returns dz_j+1/dz_j at fixed a_j, (H, N, L, L)."""
     m, jacobians = agent.model, []
@@ -440,18 +424,15 @@ def dynamics_jacobians(agent: tdmpc.TDMPC2, z: torch.Tensor, horizon: int, task:
     task_n = None if task is None else task_t.expand(len(z))
     step = lambda z1, a1: m.next(z1[None], a1[None], task_t)[0]  # noqa: E731  (L,), (A,) -> (L,)
     for _ in range(horizon):
-        with torch.no_grad():
-            a = m.policy(z, task_n)[1]  # tanh(mean), (N, A)
+        a = m.policy(z, task_n)[1]  # tanh(mean), (N, A)
         jacobians.append(torch.func.vmap(torch.func.jacrev(step))(z, a))
-        with torch.no_grad():
-            z = m.next(z, a, task_n)
-    return torch.stack(jacobians).detach()
+        z = m.next(z, a, task_n)
+    return torch.stack(jacobians)
 
 
 def policy_gradients(agent: tdmpc.TDMPC2, z: torch.Tensor, minibatches: int, batch_size: int, task: int | None):
     """Algorithm 1's policy gradient on random minibatches of the start states z (N, L): (minibatches, policy parameters)."""
-    params, grads = list(agent.model.pi.parameters()), []
-    generator = torch.Generator().manual_seed(0)
+    params, grads, generator = list(agent.model.pi.parameters()), [], torch.Generator().manual_seed(0)
     for _ in range(minibatches):
         z0 = z[torch.randint(len(z), (batch_size,), generator=generator)]
         task_t = None if task is None else torch.full((batch_size,), task, device=z.device)
@@ -465,7 +446,7 @@ def run_gradients(cmd: Gradients) -> None:
     require_positive(episodes=cmd.episodes, horizon=cmd.horizon, starts=cmd.starts, minibatches=cmd.minibatches,
                      batch_size=cmd.batch_size)  # fmt: skip
     out, loaded = load_all(cmd)
-    rows, summary = [], []
+    (fig, ax), rows, summary = pyplot().subplots(figsize=(9, 4.5)), [], []
     for meta, agent, config, task_envs, (i, task) in loaded:
         obs = np.concatenate([tr["obs"] for tr in recorded(agent, task_envs[i], cmd.episodes, task, cmd.seed)[1]])
         obs = torch.as_tensor(obs, device=agent.device)
@@ -478,22 +459,19 @@ def run_gradients(cmd: Gradients) -> None:
         log_cond = (s[:, :, 0] / s[:, :, -1].clamp_min(1e-12)).log10().median(1).values  # (H,), median over start states
         rows += [meta | {"j": j, "sigma_max": float(s[j, :, 0].median()), "sigma_min": float(s[j, :, -1].median()),
                          "log10_condition": float(log_cond[j])} for j in range(cmd.horizon)]  # fmt: skip
-        agent.cfg = dataclasses.replace(agent.cfg, horizon=cmd.horizon)
+        agent.cfg = replace(agent.cfg, horizon=cmd.horizon)
         g = policy_gradients(agent, z, cmd.minibatches, cmd.batch_size, task)
         mean = g.mean(0)
         variance = float((g - mean).pow(2).sum(-1).mean() / mean.pow(2).sum().clamp_min(1e-30))  # relative to |mean|^2
         summary.append(meta | {"H": cmd.horizon, "grad_norm": float(g.norm(dim=-1).mean()), "grad_relative_variance": variance,
                                "product_sigma_max": float(torch.linalg.matrix_norm(product, ord=2).median()),
                                "log10_condition": float(np.median(log_cond.tolist()))})  # fmt: skip
-    fig, ax = pyplot().subplots(figsize=(9, 4.5))
-    for r in summary:  # per model: the Jacobian's condition number along the rollout, the summaries in the legend
-        steps = [row for row in rows if row["model"] == r["model"]]
+        r = summary[-1]  # the Jacobian's condition number along the rollout, the summaries in the legend
         legend = f"{r['model']}: sigma_max(dz_H/dz_0) {r['product_sigma_max']:.3g}, grad var {r['grad_relative_variance']:.3g}"
-        ax.plot([row["j"] for row in steps], [row["log10_condition"] for row in steps], marker="o", label=legend)
+        ax.plot(range(cmd.horizon), log_cond.tolist(), marker="o", label=legend)
     ax.set(xlabel="imagined step j", ylabel="log10 condition number of dz_j+1/dz_j (median)")
-    note = f"{cmd.starts} start states, {cmd.minibatches} minibatches of {cmd.batch_size}"
     save_figure(fig, out / "gradients.png", f"H = {cmd.horizon}: sigma_max of dz_H/dz_0 (median), gradient variance / squared "
-                f"mean norm; {note}")  # fmt: skip
+                f"mean norm; {cmd.starts} start states, {cmd.minibatches} minibatches of {cmd.batch_size}")  # fmt: skip
     write_csv(out / "gradients.csv", rows)
     write_csv(out / "gradients_summary.csv", summary)
     print_table(summary, ["model", "H", "log10_condition", "product_sigma_max", "grad_norm", "grad_relative_variance"])
@@ -580,10 +558,9 @@ def run_gating(cmd: Gating) -> None:
         ax.axvspan(cmd.push_at, cmd.push_at + cmd.push_steps, color="red", alpha=0.2)
     save_figure(fig, out / "gating.png", f"shaded: push of {tuple(cmd.force)} N on the root body", y=0.005)
     (out / "gating.json").write_text(json.dumps(results, indent=1, default=lambda x: x.tolist()) + "\n")
-    table = [r | {f"mi_argmax_{k}": v for k, v in r.get("mi_argmax", {}).items()} for r in results]  # flat columns
-    print_table(table, ["model", "entropy_episode", "load_max", "routing", "entropy_before", "entropy_during", "entropy_after",
-                        "return_lost", "entropy_recovery_s", "reward_recovery_s", "mi_argmax_mi_bits",
-                        "mi_argmax_shuffled_p95"])  # fmt: skip
+    columns = ["model", "entropy_episode", "load_max", "routing", "entropy_before", "entropy_during", "entropy_after",
+               "return_lost", "entropy_recovery_s", "reward_recovery_s", "mi_bits", "shuffled_p95"]  # fmt: skip
+    print_table([r | r.get("mi_argmax", {}) for r in results], columns)  # mi_argmax's columns flat
     print(f"wrote {out / 'gating.png'}, {out / 'gating.json'} (entropy in nats, MI in bits, recovery from the push end)")
 
 
@@ -667,8 +644,7 @@ def run_transfer(cmd: Transfer) -> None:
         bars = ax.bar(x, [r["target_mean"] for r in mine], width, yerr=[r["target_std"] for r in mine], label=meta["model"])
         ax.bar_label(bars, [f"{r['success_pct']:.0f}%" for r in mine], fontsize=6)
     ax.set_xticks(np.arange(len(shifts)), list(shifts), fontsize=7)
-    ax.set(ylabel="episode return", title=f"zero-shot transfer, {', '.join(sorted({r['task'] for r in rows}))} (numbers: "
-           "success rate)")  # fmt: skip
+    ax.set(ylabel="episode return", title=f"zero-shot transfer, {', '.join(sorted({r['task'] for r in rows}))}: success rates")
     ax.legend(fontsize=7)
     rule = f"success: episode return >= {cmd.success_frac:g} x the source mean return; {cmd.episodes} episodes per condition"
     save_figure(fig, out / "transfer.png", rule)
@@ -721,8 +697,7 @@ def median_seconds(fn, repeats: int, device: str, warmup: int = 0) -> float:
 
 
 def speed_agent(cmd: Speed, size: int, family: str, num_experts: int, env, **settings) -> tdmpc.TDMPC2:
-    """The timed agent: the model-size preset with --num-samples x --iterations planning, compiled with --compile;
-    settings: further AgentConfig fields (bench/speed.py's mlp_dim and gate options)."""
+    """The model-size preset planning --num-samples x --iterations, compiled with --compile; settings: more AgentConfig."""
     n = cmd.num_samples  # TD-MPC2's 24 policy trajectories and 64 elites, at most a quarter of the samples each
     planner = dict(num_samples=n, iterations=cmd.iterations, num_pi_trajs=min(24, n // 4), num_elites=min(64, n // 4))
     cfg = tdmpc.AgentConfig(dynamics=family, num_experts=num_experts, model_size=size, **planner, **settings)
@@ -739,8 +714,7 @@ def random_batch(agent: tdmpc.TDMPC2, obs_dim: int) -> tuple[torch.Tensor, ...]:
 
 
 def agent_timings(cmd: Speed, agent: tdmpc.TDMPC2, env) -> dict:
-    """An agent's parameter counts and median times of one act() and one update (on a random_batch), each after 5
-    warm-up calls (which also compile)."""
+    """Parameter counts, median times of one act() and one update() (of a random_batch) after 5 warm-ups (and compiles)."""
     m, cfg, device, obs, batch = agent.model, agent.cfg, str(agent.device), env.reset(), random_batch(agent, env.obs_dim)
     plan_s = median_seconds(lambda: agent.act(obs, t0=False), cmd.repeats, device, warmup=5)
     update_s = median_seconds(lambda: agent.update(*batch), cmd.repeats, device, warmup=5)
@@ -771,8 +745,7 @@ def run_speed(cmd: Speed) -> None:
                      num_experts=min(cmd.num_experts, default=1))  # fmt: skip
     if warning := tdmpc.bf16_warning(resolve_device(cmd.device), cmd.precision):
         print(warning, file=sys.stderr)
-    if cmd.threads:
-        torch.set_num_threads(cmd.threads)
+    torch.set_num_threads(cmd.threads or torch.get_num_threads())
     env, rows = envs.make_env(cmd.task, 0), []
     for size, name, family, k in speed_variants(cmd):
         torch.compiler.reset()  # every variant compiles afresh: torch.compile keeps only a few graphs per function
@@ -794,17 +767,14 @@ PROBE_VARIANTS = {  # name -> AgentConfig overrides of PROBE_SETTINGS (bench/pro
     "prism-layernorm-gate-feedback-tau": {"gate": "layernorm", "tau_schedule": "feedback", "tau_decay_updates": 10_000},
 }  # fmt: skip
 PROBE_SETTINGS = {"model_size": 1, "mlp_dim": 128, "enc_dim": 128, "latent_dim": 64, "batch_size": 64}
-PROBE_METRICS = ("reward_loss", "consistency_loss", "identity_ratio", "gate_entropy", "gate_routing", "expert_load_max",
-                 "reward_gate_entropy", "reward_gate_routing", "reward_expert_load_max")  # fmt: skip
 
 
 @dataclass
 class Probe:
-    """Offline probe of the world-model blocks: every variant trains on the same episodes and batches; writes the losses,
-    latent health, both gates' entropy, routing information and largest load, at the end each gate's argmax's MI (bits)
-    with the known mode of the held-out transitions, against shuffled labels. --data synthetic: a piecewise-linear system
-    whose mode (one of 4) is set by 2 hyperplanes of the state; agent: --checkpoint's planner's episodes on its task (eval
-    mode), the mode its foot-contact pattern. bench/probe.py adds random-action episodes and earlier blocks."""
+    """Offline probe of the world-model blocks, every variant on the same episodes and batches: the losses, latent health,
+    both gates' entropy, routing information and largest load, and at the end each gate's argmax's MI (bits) with the known
+    mode of held-out transitions, against shuffled labels. --data synthetic: a piecewise-linear system, its mode (of 4) set
+    by 2 hyperplanes of the state; agent: --checkpoint's planner's episodes (eval mode), the mode its foot contacts."""
 
     data: Literal["synthetic", "agent"] = "synthetic"
     """what the blocks train on (see above)"""
@@ -842,8 +812,7 @@ def synthetic_episodes(episodes: int, seed: int, length: int = 200, obs_dim: int
             a, m = rng.uniform(-1, 1, action_dim), int(2 * (hyperplanes[0] @ x > 0) + (hyperplanes[1] @ x > 0))
             xs.append(x), actions.append(a), mode.append(m), rewards.append(np.tanh(reward_w[m] @ x + reward_v[m] @ a))
             x = 0.9 * rotations[m] @ x + inputs[m] @ a + offsets[m] + 0.01 * rng.normal(size=obs_dim)
-        f32 = lambda v: np.array(v, np.float32)  # noqa: E731
-        out.append((f32(xs + [x]), f32(actions), f32(rewards)))
+        out.append((np.array(xs + [x], np.float32), np.array(actions, np.float32), np.array(rewards, np.float32)))
         modes.append(np.array(mode))
     return out, modes
 
@@ -862,11 +831,11 @@ def probe_variant(cfg: tdmpc.AgentConfig, episodes: list, modes: list | None = N
     rows, window = [], []
     for i in range(1, updates + 1):
         metrics = agent.update(*buffer.sample(cfg.batch_size, agent.device)[:3])
-        window.append([float(metrics.get(k, float("nan"))) for k in PROBE_METRICS])
+        window.append({k: float(v) for k, v in metrics.items() if v.numel() == 1})  # the losses and gate statistics
         if i % every == 0:
             with torch.no_grad():
                 z = agent.model.encode(torch.as_tensor(held_obs))  # (L+1, latent)
-            rows.append({"update": i, **dict(zip(PROBE_METRICS, np.mean(window, 0).tolist())),
+            rows.append({"update": i, **{k: float(np.mean([w[k] for w in window])) for k in window[0]},
                          "latent_var": float(z.var(0).mean()), "latent_rank": float(tdmpc.effective_rank(z))})  # fmt: skip
             window = []
     if modes is not None and cfg.dynamics != "mlp":

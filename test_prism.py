@@ -1510,11 +1510,11 @@ def test_multitask_outputs_and_analyses(mt_run, tmp_path):
     ev.run_tsne(ev.Tsne(checkpoints=[ckpt], out=tmp_path, points_per_task=30))
     rows = read_csv(tmp_path / "tsne.csv")
     assert [r["task"] for r in rows] == [t for t in MT_TASKS for _ in range(30)]
-    assert all(np.isfinite([float(r["x"]), float(r["y"])]).all() for r in rows)
-    assert (tmp_path / "tsne.png").stat().st_size > 5000
+    assert np.isfinite([[float(r["x"]), float(r["y"])] for r in rows]).all() and (tmp_path / "tsne.png").stat().st_size > 5000
     ev.run_returns(ev.Returns(checkpoint=ckpt, episodes=1, task="walker-stand", out=tmp_path / "returns.json"))
     result = json.loads((tmp_path / "returns.json").read_text())
     agent, config, task_envs = ev.load_agent(ckpt)
+    assert agent.model.action_masks.tolist() == [[1.0] * d + [0.0] * (6 - d) for d in (1, 2, 6)]  # from the checkpoint
     torch.manual_seed(0)
     assert result["task"] == "walker-stand" and result["returns"] == train.evaluate(agent, task_envs[2], 1, task=2)
     ev.run_gating(ev.Gating(checkpoints=[ckpt], task="walker-stand", push_at=20, window=10, permutations=5, out=tmp_path))
