@@ -133,8 +133,7 @@ def gate_weights(agent: tdmpc.TDMPC2, obs: np.ndarray, action: np.ndarray, task:
     m, dev = agent.model, agent.device
     task_t = None if task is None else torch.full((len(action),), task, device=dev)
     z, a = m.encode(torch.as_tensor(obs[:-1], device=dev), task_t), torch.as_tensor(action, device=dev)  # (L, latent)
-    info = m.reward_logits(z, a, task_t, diagnostics=True)[1] if reward else m.next(z, a, task_t, diagnostics=True)[1]
-    return info["w"].cpu().numpy()
+    return (m.reward_logits if reward else m.next)(z, a, task_t, diagnostics=True)[1]["w"].cpu().numpy()
 
 
 def mutual_information(x: np.ndarray, y: np.ndarray) -> float:
@@ -758,13 +757,14 @@ def run_speed(cmd: Speed) -> None:
     print(f"rel_speed: the mlp's plan time / this one; vs_mlp: plan + update / the mlp's -> {cmd.out}")
 
 
-PROBE_VARIANTS = {  # name -> AgentConfig overrides of PROBE_SETTINGS (bench/probe.py adds earlier blocks, fixed temperatures)
-    "mlp": {"dynamics": "mlp"}, "prism": {}, "moe": {"dynamics": "moe"}, "prism-layernorm-gate": {"gate": "layernorm"},
-    "prism-layernorm-gate-top2": {"gate": "layernorm", "gate_top_k": 2},
-    "prism-layernorm-gate-balance0.01": {"gate": "layernorm", "gate_balance": 0.01, "gate_balance_warmup": 1000},
-    "prism-layernorm-gate-balance0.1": {"gate": "layernorm", "gate_balance": 0.1, "gate_balance_warmup": 1000},
-    "prism-feedback-tau": {"tau_schedule": "feedback", "tau_decay_updates": 10_000},  # the freeze: 5% = 500 updates
-    "prism-layernorm-gate-feedback-tau": {"gate": "layernorm", "tau_schedule": "feedback", "tau_decay_updates": 10_000},
+OFF, WARM = {"gate_balance": 0.0}, {"gate_balance_warmup": 1000}  # no routing objective; its ramp over 1000 probe updates
+PROBE_VARIANTS = {  # name -> AgentConfig overrides of PROBE_SETTINGS; "prism": the default (balance 0.01, dynamics)
+    "mlp": {"dynamics": "mlp"}, "prism": WARM, "prism-linear-gate": {"gate": "linear"} | OFF,
+    "moe": {"dynamics": "moe"} | WARM, "prism-layernorm-gate": OFF, "prism-layernorm-gate-top2": {"gate_top_k": 2} | OFF,
+    "prism-layernorm-gate-balance0.01-both": {"gate_balance_gates": "both"} | WARM,
+    "prism-layernorm-gate-balance0.1-both": {"gate_balance": 0.1, "gate_balance_gates": "both"} | WARM,
+    "prism-linear-gate-feedback-tau": {"gate": "linear", "tau_schedule": "feedback", "tau_decay_updates": 10_000} | OFF,
+    "prism-layernorm-gate-feedback-tau": {"tau_schedule": "feedback", "tau_decay_updates": 10_000} | OFF,  # 500 frozen
 }  # fmt: skip
 PROBE_SETTINGS = {"model_size": 1, "mlp_dim": 128, "enc_dim": 128, "latent_dim": 64, "batch_size": 64}
 

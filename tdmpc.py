@@ -45,14 +45,14 @@ class AgentConfig:
     """prism/moe dynamics ending: none (SimNorm(LayerNorm(y)), TD-MPC2's), log (SimNorm(log z + y)), linear (SimNorm(z + y))"""
     mixture: prism.Mixture = "layernorm"
     """what the prism/moe output head reads: layernorm (LayerNorm(m), norm ~sqrt(h)) or unit (m itself, ||m|| <= 1)"""
-    gate: prism.GateNet = "linear"
-    """gate network G(c): linear (a Linear on the raw c, init std 0.02) or layernorm (on LayerNorm(c), init std 1/sqrt(d_c))"""
+    gate: prism.GateNet = "layernorm"
+    """gate network G(c): layernorm (a Linear on LayerNorm(c), init std 1/sqrt(d_c)) or linear (on the raw c, init std 0.02)"""
     gate_top_k: int = 0
     """keep the N largest gate weights of each sample, renormalised to sum 1 (0 = dense, the paper's gate)"""
-    gate_balance: float = 0.0
+    gate_balance: float = 0.01
     """weight of minus each gate's routing information H(mean_B w) - mean_B H(w) in the world-model loss (0 = off)"""
-    gate_balance_gates: Literal["both", "dynamics"] = "both"
-    """which gates --gate-balance trains: both (dynamics and reward) or dynamics (the reward gate left to its losses)"""
+    gate_balance_gates: Literal["dynamics", "both"] = "dynamics"
+    """which gates --gate-balance trains: dynamics (the reward gate left to its losses) or both (dynamics and reward)"""
     gate_balance_warmup: int = 10_000
     """updates over which the --gate-balance coefficient ramps linearly from 0 (experts first, then routing)"""
     tau_schedule: TauSchedule = "linear"
@@ -134,15 +134,15 @@ class AgentConfig:
                     num_q=num_q, task=self.task_dim or 96)  # fmt: skip
 
     def block_options(self) -> list[tuple[str, str]]:
-        """The block's non-default settings as (run-name part, description): [("layernorm-gate", "layernorm gate"), ...]."""
-        d = AgentConfig.__dataclass_fields__
+        """The block's non-default settings as (run-name part, description): [("linear-gate", "linear gate"), ...]."""
+        d, balance = AgentConfig.__dataclass_fields__, f"{self.gate_balance:g}"
         options = [
             (self.residual != d["residual"].default, f"{self.residual}-residual", f"{self.residual} residual"),
             (self.mixture != d["mixture"].default, f"{self.mixture}-mixture", f"{self.mixture} mixture"),
             (self.gate != d["gate"].default, f"{self.gate}-gate", f"{self.gate} gate"),
             (self.gate_top_k > 0, f"top{self.gate_top_k}", f"top-{self.gate_top_k} gate"),
-            (self.gate_balance > 0, f"balance{self.gate_balance:g}", f"gate balance {self.gate_balance:g}"),
-            (self.gate_balance > 0 and self.gate_balance_gates != "both", "dyn", "on the dynamics gate"),
+            (self.gate_balance != d["gate_balance"].default, f"balance{balance}", f"gate balance {balance}"),
+            (self.gate_balance > 0 and self.gate_balance_gates != d["gate_balance_gates"].default, "both", "on both gates"),
             (self.tau_schedule != "linear", f"{self.tau_schedule}-tau", f"{self.tau_schedule} tau"),
         ]
         return [(name, text) for differs, name, text in options if differs]

@@ -239,8 +239,7 @@ def test_gates_against_their_formulas():
     torch.testing.assert_close(gate(c, tau), torch.softmax(logits / 0.7, -1))
     assert abs(float(gate.weight.detach().std()) - 10**-0.5) < 0.1  # init scaled to the input width, not 0.02
     assert abs(float(prism.Gate(10, 4, "linear").weight.detach().std()) - 0.02) < 0.01
-    with pytest.raises(ValueError, match="unknown gate"):
-        prism.Gate(10, 4, "mlp")
+    pytest.raises(ValueError, prism.Gate, 10, 4, "mlp").match("unknown gate")
     dense, sparse = prism.Gate(6, 5), prism.Gate(6, 5, top_k=2)
     sparse.load_state_dict(dense.state_dict())
     c = torch.randn(9, 6) * 50  # logits far apart enough to have no ties
@@ -277,7 +276,7 @@ def test_routing_information_against_a_hand_count():
     torch.manual_seed(0)  # in the loss: minus the routing information, times the warm-up ramp
     buffer = filled_buffer()
     batch = buffer.sample(8, "cpu")[:3]
-    plain = tiny_agent()
+    plain = tiny_agent(gate_balance=0.0)
     torch.manual_seed(1)
     loss0, out0, _ = plain.world_model_loss(*batch)
     for gates, routed in (("both", ("gate_routing", "reward_gate_routing")), ("dynamics", ("gate_routing",))):
@@ -290,7 +289,7 @@ def test_routing_information_against_a_hand_count():
         loss1 = balanced.world_model_loss(*batch)[0]  # "dynamics": the reward gate's routing is not in the loss
         expected = 0.25 * sum(float(out0[k]) for k in routed)
         assert float((loss0 - loss1).detach()) == pytest.approx(expected, rel=1e-4, abs=1e-7)
-    assert balanced.cfg.family() == "prism-k4-balance0.5-dyn"
+    assert balanced.cfg.family() == "prism-k4-balance0.5"  # on the dynamics gate, the default
 
 
 def test_tau_schedules_against_their_formulas():
@@ -826,10 +825,10 @@ def test_small_preset_and_run_names():
     assert (args.steps, args.eval_episodes) == (100_000, 3)  # the run's length and evaluation of the committed results
     assert train.apply_preset(train.Args(preset="small", steps=20_000)).steps == 20_000
     assert train.apply_preset(train.Args()) == train.Args()
-    cfg = tdmpc.AgentConfig(gate="layernorm", gate_top_k=2, gate_balance=0.01, tau_schedule="feedback")
-    assert cfg.family() == "prism-k4-layernorm-gate-top2-balance0.01-feedback-tau"
-    assert tdmpc.AgentConfig().family() == "prism-k4"
-    assert "layernorm gate, top-2 gate" in cfg.describe()
+    cfg = tdmpc.AgentConfig(gate="linear", gate_top_k=2, gate_balance=0.0, tau_schedule="feedback")
+    assert cfg.family() == "prism-k4-linear-gate-top2-balance0-feedback-tau"
+    assert [tdmpc.AgentConfig(gate_balance_gates=g).family() for g in ("dynamics", "both")] == ["prism-k4", "prism-k4-both"]
+    assert "linear gate, top-2 gate" in cfg.describe()
 
 
 def killed_and_resumed(args, marker, delay, run_dir):
@@ -892,7 +891,8 @@ def fake_run(run_dir, config, evals, summary=None):
 
 def test_curves_group_seeds_and_published_curves(tmp_path, figures):
     """--group-seeds: a line per family, the mean over seeds and Student-t band by hand, in the CSV; published/ ships."""
-    config = json.loads((ROOT / "runs/walker-run__prism-k4__small-v2__s1/config.json").read_text())
+    run = "walker-run__prism-k4-layernorm-gate-balance0.01-dyn__small-v3__s1"  # the default block's settings
+    config = json.loads((ROOT / "runs" / run / "config.json").read_text())
     curves = {("prism", 1): [(0, 10.0), (10_000, 100.0), (20_000, 300.0)], ("prism", 2): [(0, 20.0), (10_000, 140.0)],
               ("mlp", 1): [(0, 5.0), (10_000, 50.0)]}  # fmt: skip
     runs = [fake_run(tmp_path / f"{family}{seed}", config | {"seed": seed, "agent": config["agent"] | {"dynamics": family}},
