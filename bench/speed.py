@@ -65,11 +65,11 @@ class BenchSpeed(ev.Speed):
     """also time official TD-MPC2 at each size: the tdmpc2/ directory of a CPU-patched checkout (bench/README.md)"""
     official_python: str = "python"
     """the Python of official's environment (a venv with tensordict, torchrl, hydra-core)"""
-    gate: prism.GateNet = "layernorm"
+    gate: prism.GateNet = tdmpc.AgentConfig.gate  # the defaults are train.py's, read from AgentConfig
     """the prism/moe gate network (train.py --gate)"""
-    gate_top_k: int = 0
+    gate_top_k: int = tdmpc.AgentConfig.gate_top_k
     """train.py --gate-top-k"""
-    gate_balance: float = 0.01
+    gate_balance: float = tdmpc.AgentConfig.gate_balance
     """train.py --gate-balance (its term is on from the first update here: no warm-up)"""
 
 
