@@ -4,6 +4,7 @@ of per-round ratios, so a slow spell of the machine hits every variant alike.
 
     python bench/preset_speed.py --variants mlp prism prism-layernorm-gate-top2 --rounds 40 \
         --out results/speed-preset-small.csv
+    python bench/preset_speed.py --variants mlp prism --compile --out results/speed-preset-small-compiled.csv
 """
 
 import statistics
@@ -32,6 +33,8 @@ class PresetSpeed:
     rounds: int = 40
     """timed rounds (one act() and one update() of every variant each)"""
     threads: int = 1
+    compile: bool = False
+    """TDMPC2.compile every agent first (train.py --compile); more warm-up calls then, for the graphs to settle"""
     out: Path = Path("results/speed-preset-small.csv")
 
 
@@ -44,7 +47,9 @@ def main(cmd: PresetSpeed) -> None:
         cfg = tdmpc.AgentConfig(**{**settings, **ev.PROBE_VARIANTS[name]})
         agents[name] = tdmpc.TDMPC2(cfg, env.obs_dim, env.action_dim)
         batches[name] = ev.random_batch(agents[name], env.obs_dim)
-        for _ in range(5):  # warm-up
+        if cmd.compile:
+            agents[name].compile()
+        for _ in range(20 if cmd.compile else 5):  # warm-up
             agents[name].act(obs, t0=False), agents[name].update(*batches[name])
     times = {name: {"plan_s": [], "update_s": []} for name in agents}
     for r in range(cmd.rounds):
@@ -64,7 +69,7 @@ def main(cmd: PresetSpeed) -> None:
         if base is not None:
             ratios = [s / (p + u) for s, p, u in zip(steps, base["plan_s"], base["update_s"])]
             row["vs_mlp"], (row["vs_mlp_q1"], _, row["vs_mlp_q3"]) = statistics.median(ratios), statistics.quantiles(ratios)
-        rows.append(row | {"rounds": cmd.rounds, "threads": cmd.threads, "preset": cmd.preset})
+        rows.append(row | {"rounds": cmd.rounds, "threads": cmd.threads, "preset": cmd.preset, "compile": cmd.compile})
     ev.write_csv(cmd.out, rows)
     ev.print_table(rows, ["variant", "plan_ms", "update_ms", "step_ms", "vs_mlp", "vs_mlp_q1", "vs_mlp_q3"])
     print(f"vs_mlp: median over rounds of (plan + update) / the mlp's in the same round -> {cmd.out}")
