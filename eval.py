@@ -50,8 +50,7 @@ def make_eval_envs(config: dict, seed: int = 0, **physics) -> list:
 def load_agent(checkpoint: Path, device: str = "cpu", seed: int = 0) -> tuple[tdmpc.TDMPC2, dict, list]:
     """The agent a checkpoint was trained with (built from the config inside it, its weights loaded), config, eval envs."""
     state = tdmpc.load_checkpoint(checkpoint)
-    config = state["config"]
-    task_envs = make_eval_envs(config, seed)
+    config, task_envs = state["config"], make_eval_envs(state["config"], seed)
     agent = tdmpc.TDMPC2(tdmpc.agent_config(config["agent"]), task_envs[0].obs_dim, task_envs[0].action_dim, len(task_envs),
                          episode_lengths=[e.episode_length for e in task_envs], device=device)  # fmt: skip
     agent.load_state_dict(state["agent"])  # with the multi-task action masks (a buffer of the model)
@@ -109,9 +108,8 @@ def chosen_task(config: dict, task: str | None) -> tuple[int, int | None]:
 
 
 def require_positive(**values) -> None:
-    for name, value in values.items():
-        if not value > 0:
-            raise UsageError(f"--{name.replace('_', '-')} must be positive (got {value})")
+    if bad := [(name, value) for name, value in values.items() if not value > 0]:
+        raise UsageError(f"--{bad[0][0].replace('_', '-')} must be positive (got {bad[0][1]})")
 
 
 def recorded(agent: tdmpc.TDMPC2, env, episodes: int, task: int | None, seed: int, **kwargs) -> tuple[list[float], list]:
@@ -565,7 +563,8 @@ def run_gating(cmd: Gating) -> None:
 
 @dataclass
 class Tsne(Analysis):
-    """Paper Fig. 3: 2-D embedding of the dynamics gate weights of a multi-task checkpoint, coloured by task."""
+    """Paper Fig. 3: 2-D embedding of the dynamics gate weights of a multi-task checkpoint, coloured by task, and the MI
+    (bits) of the task with the argmax expert against 200 shuffles: t-SNE draws clusters out of differences of 0.01."""
 
     episodes: int = 1
     """episodes per task"""
@@ -576,9 +575,8 @@ class Tsne(Analysis):
 def run_tsne(cmd: Tsne) -> None:
     require_positive(episodes=cmd.episodes, points_per_task=cmd.points_per_task)
     out, loaded = load_all(cmd)
-    for meta, _, config, task_envs, _ in loaded:
-        if len(task_envs) < 2 or config["agent"]["dynamics"] == "mlp":
-            raise UsageError(f"{meta['checkpoint']} is a single-task or mlp checkpoint: tsne needs a multi-task prism/moe run")
+    if bad := [m["checkpoint"] for m, _, c, task_envs, _ in loaded if len(task_envs) < 2 or c["agent"]["dynamics"] == "mlp"]:
+        raise UsageError(f"{bad[0]} is a single-task or mlp checkpoint: tsne needs a multi-task prism/moe run")
     fig, axes = pyplot().subplots(1, len(loaded), figsize=(6 * len(loaded), 5), squeeze=False)
     rows = []
     for ax, (meta, agent, config, task_envs, _) in zip(axes[0], loaded):
@@ -587,17 +585,19 @@ def run_tsne(cmd: Tsne) -> None:
             record = recorded(agent, env, cmd.episodes, i, cmd.seed)[1]
             w = np.concatenate([gate_weights(agent, tr["obs"], tr["action"], i) for tr in record])  # (steps, K)
             weights.append(w[np.linspace(0, len(w) - 1, min(cmd.points_per_task, len(w))).astype(int)])
-        points, method = embed_2d(np.concatenate(weights), cmd.seed)
-        index = np.repeat(np.arange(len(tasks)), [len(w) for w in weights])
+        weights, index = np.concatenate(weights), np.repeat(np.arange(len(tasks)), [len(w) for w in weights])
+        (points, method), mi = embed_2d(weights, cmd.seed), mi_test(index, weights.argmax(1), 200, cmd.seed)
         colours = pyplot().get_cmap("tab20" if len(tasks) > 10 else "tab10")
         for i, task in enumerate(tasks):
             ax.scatter(*points[index == i].T, s=4, color=colours(i % colours.N), label=task)
-        ax.set(title=f"{meta['model']}\n{method}", xticks=[], yticks=[])
-        ax.legend(fontsize=5, markerscale=2, ncol=2)
-        rows += [meta | {"task": tasks[i], "x": float(x), "y": float(y), "method": method} for i, (x, y) in zip(index, points)]
+        ax.set(title=f"{meta['model']}\n{method}; task MI {mi['mi_bits']:.3f} (p95 {mi['shuffled_p95']:.2f})", xticks=[])
+        ax.set_yticks([]), ax.legend(fontsize=5, markerscale=2, ncol=2)
+        rows += [meta | {"task": tasks[i], "x": x, "y": y, "method": method, "task_mi_bits": mi["mi_bits"],
+                 "task_mi_shuffled_p95": mi["shuffled_p95"]} | {f"w{k}": v for k, v in enumerate(w)}
+                 for i, (x, y), w in zip(index, points.tolist(), weights.tolist())]  # fmt: skip
     save_figure(fig, out / "tsne.png")
     write_csv(out / "tsne.csv", rows)
-    print(f"embedding: {rows[0]['method']}; {len(rows)} points -> {out / 'tsne.png'}, {out / 'tsne.csv'}")
+    print(f"embedding: {rows[0]['method']}; {len(rows)} points, MI(task; argmax expert) in the titles -> {out / 'tsne.csv'}")
 
 
 @dataclass

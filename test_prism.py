@@ -150,8 +150,7 @@ def test_gram_schmidt_stays_float32_under_bf16_autocast(fused):
     with torch.autocast("cpu", dtype=torch.bfloat16):
         y, info = block(x, diagnostics=True)
         v = prism.gram_schmidt(block.expert2(block.expert1(x)).transpose(0, 1))
-    assert y.dtype == torch.bfloat16 and v.dtype == torch.float32
-    assert info["ortho_error"] < 1e-5
+    assert y.dtype == torch.bfloat16 and v.dtype == torch.float32 and info["ortho_error"] < 1e-5
     torch.testing.assert_close(v @ v.transpose(-1, -2), torch.eye(4).expand(256, 4, 4), rtol=0, atol=1e-5)
 
 
@@ -384,8 +383,7 @@ def test_update_and_plan(dynamics):
     enc_before = agent.model.encoder[0][0].weight.clone()
     for _ in range(3):
         out = agent.update(*buffer.sample(8, "cpu")[:3])
-    assert all(torch.isfinite(v).all() for v in out.values())
-    assert ("gate_entropy" in out) == (dynamics != "mlp")
+    assert all(torch.isfinite(v).all() for v in out.values()) and ("gate_entropy" in out) == (dynamics != "mlp")
     assert not torch.equal(enc_before, agent.model.encoder[0][0].weight)
     a = agent.act(np.zeros(5, np.float32), t0=True)
     assert a.shape == (2,) and np.isfinite(a).all()
@@ -847,8 +845,7 @@ def test_kill_and_resume_matches_uninterrupted(tiny_run, tmp_path):
     killed_and_resumed([*TINY_RUN, "--run-dir", killed], "(agent 400)", 0.3, killed)  # episode 4 checkpointed
     full = torch.load(tiny_run / "checkpoint.pt", weights_only=True)
     resumed = torch.load(killed / "checkpoint.pt", weights_only=True)
-    assert resumed["step"] == full["step"] == 600
-    assert resumed["buffer"]["counts"] == full["buffer"]["counts"]
+    assert resumed["step"] == full["step"] == 600 and resumed["buffer"]["counts"] == full["buffer"]["counts"]
     assert torch.equal(resumed["buffer"]["obs"], full["buffer"]["obs"])  # identical data: RNG states came back too
     untimed = lambda path: [{k: v for k, v in r.items() if k != "sps"} for r in read_csv(path)]  # noqa: E731
     for name in ("eval.csv", "train.csv"):  # the same curve and the same losses (timing columns aside)
@@ -1511,6 +1508,9 @@ def test_multitask_outputs_and_analyses(mt_run, tmp_path):
     rows = read_csv(tmp_path / "tsne.csv")
     assert [r["task"] for r in rows] == [t for t in MT_TASKS for _ in range(30)]
     assert np.isfinite([[float(r["x"]), float(r["y"])] for r in rows]).all() and (tmp_path / "tsne.png").stat().st_size > 5000
+    w = np.array([[float(r[f"w{k}"]) for k in range(4)] for r in rows])  # the embedded gate weights; the task MI by hand
+    hand = hand_mutual_information([r["task"] for r in rows], w.argmax(1))
+    assert w.sum(1) == pytest.approx(1, abs=1e-5) and float(rows[0]["task_mi_bits"]) == pytest.approx(hand, abs=1e-6)
     ev.run_returns(ev.Returns(checkpoint=ckpt, episodes=1, task="walker-stand", out=tmp_path / "returns.json"))
     result = json.loads((tmp_path / "returns.json").read_text())
     agent, config, task_envs = ev.load_agent(ckpt)
