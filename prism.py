@@ -126,8 +126,7 @@ def gram_schmidt(u: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
     u_k = 0) instead of a division by zero. Loops over K only."""
     vs = []
     for k in range(u.shape[-2]):
-        u_k = u[..., k, :]  # (..., h)
-        v_tilde = u_k
+        v_tilde = u_k = u[..., k, :]  # (..., h)
         for v_i in vs:  # elementwise products: faster than batched tiny matmuls over the samples
             v_tilde = v_tilde - (v_i * u_k).sum(-1, keepdim=True) * v_i
         vs.append(v_tilde / (torch.linalg.vector_norm(v_tilde, dim=-1, keepdim=True) + eps))
@@ -135,9 +134,8 @@ def gram_schmidt(u: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
 
 
 def gram_schmidt_coefficients(u: torch.Tensor, eps: float = 1e-6) -> tuple[torch.Tensor, torch.Tensor]:
-    """Eq. 5 in coefficient space: the lower-triangular C (..., K, K) with v = C u, and the Gram matrix G = u u^T.
-
-    The same recursion as gram_schmidt, on K x K numbers instead of h-vectors: writing v_i = sum_j C_ij u_j,
+    """Eq. 5 in coefficient space: the lower-triangular C (..., K, K) with v = C u, and the Gram matrix G = u u^T. The
+    same recursion as gram_schmidt, on K x K numbers instead of h-vectors: writing v_i = sum_j C_ij u_j,
     <v_i, u_k> = (C G)_ik and ||v~_k||^2 = r_k G r_k^T for the coefficients r_k of v~_k. A mixture sum_k w_k v_k =
     (w^T C) u then needs no (..., K, h) tensor v at all: the form the compiled block uses (PrismBlock.fused). It agrees
     with gram_schmidt to float32 rounding; both lose digits as experts become collinear, this one (squared norms) more."""
@@ -156,9 +154,8 @@ def gram_schmidt_coefficients(u: torch.Tensor, eps: float = 1e-6) -> tuple[torch
 
 class Gate(nn.Module):
     """The gate network G(c) -> (N, K) logits; the paper leaves it unspecified. 'linear': a Linear on the raw c, init std
-    0.02 (TD-MPC2's). 'layernorm': a Linear on LayerNorm(c) (no affine: the Linear absorbs it), init std 1/sqrt(d_c), so
-    that logits vary by O(1) across a batch from the start: SimNorm latents are mostly a constant vector, on which a
-    0.02-init gate stays uniform. top_k > 0 keeps the top_k largest logits (the top-k weights renormalised to sum 1)."""
+    0.02 (TD-MPC2's). 'layernorm': on LayerNorm(c) (no affine), init std 1/sqrt(d_c), so that logits vary by O(1) across
+    a batch from the start (SimNorm latents are mostly a constant vector). top_k > 0: the top_k weights, renormalised."""
 
     def __init__(self, in_dim: int, num_experts: int, net: str = "linear", top_k: int = 0):
         super().__init__()
@@ -186,7 +183,7 @@ class PrismBlock(nn.Module):
     orthogonal=False it is the `moe` family, the paper's vanilla-MoE ablation: the same block without Gram-Schmidt.
 
     forward(x, diagnostics=True) also returns moe_diagnostics' detached statistics and, with `routing` (--gate-balance),
-    `routing_objective` (the routing information, with a graph to the gate only). The learner sets the buffer `tau`; `fused`
+    `routing_w`: the gate's weights with a graph to the gate only, for routing_information. The learner sets `tau`; `fused`
     (TDMPC2.compile) computes the mixture as (w^T C) u with gram_schmidt_coefficients; Eq. 5 as written is the reference."""
 
     def __init__(self, in_dim: int, out_dim: int, num_experts: int, expert_dim: int, orthogonal: bool = True,
@@ -229,7 +226,7 @@ class PrismBlock(nn.Module):
             gram = coef @ gram_u @ coef.transpose(-1, -2) if fused else v @ v.transpose(-1, -2)
         info = moe_diagnostics(w, gram)
         if self.routing:  # --gate-balance's objective trains the gate alone: from a detached c, it cannot move the latent
-            info["routing_objective"] = routing_information(self.gate(x.detach(), self.tau))
+            info["routing_w"] = self.gate(x.detach(), self.tau)
         return y, info
 
 
@@ -238,19 +235,23 @@ def gate_entropy(w: torch.Tensor) -> torch.Tensor:
     return -(w * torch.log(w + 1e-12)).sum(-1)
 
 
-def routing_information(w: torch.Tensor) -> torch.Tensor:
-    """H(mean_N w) - mean_N H(w) of gate weights w (N, K): the mutual information between a sample and its expert
-    under the gate. 0 for a gate that gives every sample the same weights, however sharp; log K for a one-hot gate
-    that uses every expert equally often. Differentiable: --gate-balance maximises it."""
-    return gate_entropy(w.mean(0)) - gate_entropy(w).mean()
+def routing_information(w: torch.Tensor, groups: torch.Tensor | None = None, num_groups: int = 1) -> torch.Tensor:
+    """H(mean_N w) - mean_N H(w) of gate weights w (N, K), I(sample; expert) under the gate: 0 for a gate giving every
+    sample the same weights, however sharp; log K for a one-hot gate using every expert equally. With groups (N,) in
+    [0, num_groups) (tasks): I(sample; expert | group), which a gate giving each task its own experts does not raise."""
+    if groups is None:
+        return gate_entropy(w.mean(0)) - gate_entropy(w).mean()
+    counts = w.new_zeros(num_groups).index_add(0, groups, w.new_ones(len(w)))  # (G,)
+    means = w.new_zeros(num_groups, w.shape[-1]).index_add(0, groups, w) / counts.clamp_min(1).unsqueeze(-1)  # (G, K)
+    return (counts * gate_entropy(means)).sum() / len(w) - gate_entropy(w).mean()
 
 
 @torch.no_grad()
 def moe_diagnostics(w: torch.Tensor, gram: torch.Tensor) -> dict[str, torch.Tensor]:
     """Gate weights w (N, K), mean gate entropy H(w) in nats, routing information H(mean w) - mean H(w), mean
-    ||V V^T - I||_F from the basis' Gram matrix V V^T (N, K, K), per-expert load (mean w, (K,))."""
+    ||V V^T - I||_F from the basis' Gram matrix V V^T (N, K, K), per-expert load (mean w, (K,)). w is detached: no_grad
+    does not detach an input, and an undetached w would keep the update's graph alive."""
     eye = torch.eye(gram.shape[-1], device=gram.device)
-    # w.detach(): no_grad does not detach an input, and an undetached w would keep the update's graph alive
     return {"w": w.detach(), "entropy": gate_entropy(w).mean(), "routing": routing_information(w),
             "ortho_error": torch.linalg.matrix_norm(gram - eye).mean(), "load": w.mean(0)}  # fmt: skip
 

@@ -53,6 +53,8 @@ class AgentConfig:
     """weight of minus each gate's routing information H(mean_B w) - mean_B H(w) in the world-model loss (0 = off)"""
     gate_balance_gates: Literal["dynamics", "both"] = "dynamics"
     """which gates --gate-balance trains: dynamics (the reward gate left to its losses) or both (dynamics and reward)"""
+    gate_balance_within: Literal["task", "batch"] = "task"
+    """multi-task --gate-balance: routing information within each task, I(sample; expert | task), or over the batch"""
     gate_balance_warmup: int = 10_000
     """updates over which the --gate-balance coefficient ramps linearly from 0 (experts first, then routing)"""
     tau_schedule: TauSchedule = "linear"
@@ -143,6 +145,7 @@ class AgentConfig:
             (self.gate_top_k > 0, f"top{self.gate_top_k}", f"top-{self.gate_top_k} gate"),
             (self.gate_balance != d["gate_balance"].default, f"balance{balance}", f"gate balance {balance}"),
             (self.gate_balance > 0 and self.gate_balance_gates != d["gate_balance_gates"].default, "both", "on both gates"),
+            (self.gate_balance > 0 and self.gate_balance_within != "task", "batchwide", "batch-wide balance"),
             (self.tau_schedule != "linear", f"{self.tau_schedule}-tau", f"{self.tau_schedule} tau"),
         ]
         return [(name, text) for differs, name, text in options if differs]
@@ -512,7 +515,12 @@ class TDMPC2:
         if infos[0]:
             mean = lambda key: torch.stack([i[key] for i in infos]).mean(0)  # noqa: E731  the dynamics', over the H steps
             if cfg.gate_balance > 0:  # maximise each gate's routing information (the reward block has one under "both")
-                loss = loss - self.balance_coef * (mean("routing_objective") + reward_info.get("routing_objective", 0.0))
+                groups = task if cfg.gate_balance_within == "task" else None  # None: single-task, or over the batch
+                route = lambda w, g: prism.routing_information(w, g, len(m.action_masks))  # noqa: E731
+                objective = torch.stack([route(i["routing_w"], groups) for i in infos]).mean()
+                if "routing_w" in reward_info:  # its samples are (H, B) flattened
+                    objective = objective + route(reward_info["routing_w"], None if groups is None else groups.repeat(H))
+                loss = loss - self.balance_coef * objective
             out |= {"gate_entropy": mean("entropy"), "gate_routing": mean("routing"), "ortho_error": mean("ortho_error"),
                     "expert_load_max": mean("load").max(), "reward_gate_entropy": reward_info["entropy"],
                     "reward_gate_routing": reward_info["routing"], "reward_expert_load_max": reward_info["load"].max()}  # fmt: skip

@@ -107,8 +107,7 @@ def test_gram_schmidt_and_its_coefficient_form_match_qr(K, h):
     torch.testing.assert_close(prism.gram_schmidt_coefficients(u, eps=0.0)[0] @ u, qr_basis(u), rtol=1e-8, atol=1e-8)
     for degenerate in (torch.zeros(2, K, h), torch.randn(2, 1, h).expand(2, K, h)):  # zero and collinear experts
         for form in (prism.gram_schmidt, lambda x: prism.gram_schmidt_coefficients(x)[0] @ x):
-            x = degenerate.clone().requires_grad_(True)
-            v = form(x)
+            v = form(x := degenerate.clone().requires_grad_(True))
             v.sum().backward()
             assert torch.isfinite(v).all() and torch.isfinite(x.grad).all()
             u1 = degenerate[:, 0]  # v_1 = u_1 / (||u_1|| + eps): zero experts give zero vectors, not NaN
@@ -263,19 +262,22 @@ def test_routing_information_against_a_hand_count():
     h = lambda p: -sum(x * math.log(x) for x in p)  # noqa: E731
     expected = h([0.4, 0.1, 0.1, 0.4]) - h([0.7, 0.1, 0.1, 0.1])
     assert float(prism.routing_information(w)) == pytest.approx(expected, rel=1e-5)
+    per_task, tasks = torch.eye(K)[[0, 1, 2, 0, 1, 2]], torch.tensor([0, 1, 2, 0, 1, 2])  # each task its own expert:
+    got = [float(prism.routing_information(per_task, *groups)) for groups in ((), (tasks, 4))]  # routed over the batch,
+    assert got == pytest.approx([math.log(3), 0.0], abs=1e-6)  # not within a task
+    w, tasks = torch.softmax(torch.randn(9, K), -1), torch.tensor([2, 0, 2, 2, 0, 3, 3, 0, 2])  # task 1 absent
+    hand = sum((tasks == t).sum() / 9 * prism.routing_information(w[tasks == t]) for t in (0, 2, 3))  # share x I within
+    assert float(prism.routing_information(w, tasks, 4)) == pytest.approx(float(hand), rel=1e-5)
     torch.manual_seed(0)  # --gate-balance's objective trains the gate alone
     block = prism.PrismBlock(6, 3, num_experts=4, expert_dim=8, gate="layernorm", routing=True)
     x = torch.randn(10, 6, requires_grad=True)
     _, info = block(x, diagnostics=True)
-    info["routing_objective"].backward()
+    prism.routing_information(info["routing_w"]).backward()
     grads = {n: p.grad for n, p in block.named_parameters()}
-    assert grads["gate.weight"].abs().sum() > 0
-    assert all(g is None for n, g in grads.items() if not n.startswith("gate."))
+    assert grads["gate.weight"].abs().sum() > 0 and all(g is None for n, g in grads.items() if not n.startswith("gate."))
     assert x.grad is None  # the latent cannot be reshaped to make routing easy
     torch.manual_seed(0)  # in the loss: minus the routing information, times the warm-up ramp
-    buffer = filled_buffer()
-    batch = buffer.sample(8, "cpu")[:3]
-    plain = tiny_agent(gate_balance=0.0)
+    batch, plain = filled_buffer().sample(8, "cpu")[:3], tiny_agent(gate_balance=0.0)
     torch.manual_seed(1)
     loss0, out0, _ = plain.world_model_loss(*batch)
     for gates, routed in (("both", ("gate_routing", "reward_gate_routing")), ("dynamics", ("gate_routing",))):
@@ -557,8 +559,7 @@ def test_latent_health_against_hand_computation():
     torch.testing.assert_close(tdmpc.effective_rank(line), torch.tensor(1.0), atol=1e-3, rtol=0)
     for shape in [(256, 128), (64, 512)]:  # both Gram sides, against the SVD in float64
         latent = F.softmax(torch.randn(shape[0], shape[1] // 8, 8) * 3, dim=-1).view(shape)  # SimNorm-like, as z is
-        s = torch.linalg.svdvals((latent - latent.mean(0)).double())
-        p = s / s.sum()
+        p = F.normalize(torch.linalg.svdvals((latent - latent.mean(0)).double()), p=1, dim=0)  # singular values / their sum
         reference = torch.exp(-(p * torch.log(p + 1e-12)).sum())
         torch.testing.assert_close(tdmpc.effective_rank(latent).double(), reference, rtol=1e-6, atol=0)
 
@@ -571,8 +572,7 @@ def test_world_model_blocks_learn_as_fast_as_the_mlp():
     from probe import random_episodes  # bench/probe.py
 
     episodes = random_episodes("walker-run", 3, seed=0)
-    small = dict(model_size=1, mlp_dim=64, enc_dim=64, latent_dim=32, batch_size=32)
-    final = {}
+    small, final = dict(model_size=1, mlp_dim=64, enc_dim=64, latent_dim=32, batch_size=32), {}
     for name, kw in {"mlp": {"dynamics": "mlp"}, "prism": {}, "earlier": {"mixture": "unit", "residual": "log"}}.items():
         final[name] = ev.probe_variant(tdmpc.AgentConfig(**small, **kw), episodes, updates=200, every=100)[-1]
     mlp, new, old = final["mlp"], final["prism"], final["earlier"]
@@ -609,8 +609,7 @@ def test_policy_gradient_crosses_the_dynamics_only_when_imagined(policy_update):
     before = {n: p.clone() for n, p in agent.model.named_parameters()}
     agent.update_pi(zs, None)
     for name, p in agent.model.named_parameters():
-        assert torch.equal(p, before[name]) != name.startswith("pi."), name
-        assert p.grad is None, name
+        assert torch.equal(p, before[name]) != name.startswith("pi.") and p.grad is None, name
 
 
 def test_imagined_loss_matches_a_hand_rollout():
@@ -826,6 +825,7 @@ def test_small_preset_and_run_names():
     cfg = tdmpc.AgentConfig(gate="linear", gate_top_k=2, gate_balance=0.0, tau_schedule="feedback")
     assert cfg.family() == "prism-k4-linear-gate-top2-balance0-feedback-tau"
     assert [tdmpc.AgentConfig(gate_balance_gates=g).family() for g in ("dynamics", "both")] == ["prism-k4", "prism-k4-both"]
+    assert tdmpc.AgentConfig(gate_balance_within="batch").family() == "prism-k4-batchwide"
     assert "linear gate, top-2 gate" in cfg.describe()
 
 
