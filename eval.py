@@ -590,14 +590,14 @@ def run_tsne(cmd: Tsne) -> None:
         colours = pyplot().get_cmap("tab20" if len(tasks) > 10 else "tab10")
         for i, task in enumerate(tasks):
             ax.scatter(*points[index == i].T, s=4, color=colours(i % colours.N), label=task)
-        ax.set(title=f"{meta['model']}\n{method}; task MI {mi['mi_bits']:.3f} (p95 {mi['shuffled_p95']:.2f})", xticks=[])
-        ax.set_yticks([]), ax.legend(fontsize=5, markerscale=2, ncol=2)
-        rows += [meta | {"task": tasks[i], "x": x, "y": y, "method": method, "task_mi_bits": mi["mi_bits"],
-                 "task_mi_shuffled_p95": mi["shuffled_p95"]} | {f"w{k}": v for k, v in enumerate(w)}
+        ax.set(title=f"{meta['model']}\n{method}; MI(task; argmax) {mi['mi_bits']:.3f} bits", xticks=[], yticks=[])
+        ax.legend(fontsize=5, markerscale=2, ncol=2)
+        stats = {"method": method, "task_mi_bits": mi["mi_bits"], "task_mi_shuffled_p95": mi["shuffled_p95"]}
+        rows += [meta | {"task": tasks[i], "x": x, "y": y} | stats | {f"w{k}": v for k, v in enumerate(w)}
                  for i, (x, y), w in zip(index, points.tolist(), weights.tolist())]  # fmt: skip
     save_figure(fig, out / "tsne.png")
     write_csv(out / "tsne.csv", rows)
-    print(f"embedding: {rows[0]['method']}; {len(rows)} points, MI(task; argmax expert) in the titles -> {out / 'tsne.csv'}")
+    print(f"embedding: {rows[0]['method']}; {len(rows)} points; MI(task; argmax), shuffled p95 -> {out / 'tsne.csv'}")
 
 
 @dataclass
