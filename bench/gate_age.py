@@ -1,0 +1,75 @@
+"""What a trained gate routes by: the dynamics gate's weights over a finished run's whole replay buffer, grouped by the age
+of the data (equal bins of episode index, oldest first): each bin's mean weight per expert (its load) and mean per-sample
+entropy, and the information the age carries about the expert, I(age bin; expert) = H(mean load) - mean_bin H(load),
+nats: 0 when every bin has the same load, however sharp the gate. Needs the run's checkpoint.pt (the buffer), which
+stays on the machine that trained it.
+
+    python bench/gate_age.py --runs runs/walker-run__prism-k4-layernorm-gate-balance0.01-dyn__small-v3__s1 \
+        --out results/analysis/gate-age.csv
+"""
+
+import csv
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import tyro
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+import eval as ev  # noqa: E402
+import prism  # noqa: E402
+
+
+@dataclass
+class GateAge:
+    runs: list[Path]
+    """run directories, each with checkpoint.pt"""
+    bins: int = 5
+    """age bins of equal episode counts"""
+    out: Path = Path("results/analysis/gate-age.csv")
+
+
+def buffer_gates(run: Path) -> tuple[torch.Tensor, np.ndarray]:
+    """Dynamics-gate weights (N, K) at every stored (obs, action) of the run's buffer, and each row's episode."""
+    agent, config, _ = ev.load_agent(run / "checkpoint.pt")
+    buf = torch.load(run / "checkpoint.pt", map_location="cpu", weights_only=True)["buffer"]
+    rows, per = np.arange(buf["counts"][0]), config["episode_length"] + 1  # an episode: L + 1 rows, the last without action
+    acted = rows % per != per - 1
+    obs, action, task = buf["obs"][acted], buf["action"][acted], buf["task"][acted]
+    head, m = agent.model.dynamics.head, agent.model
+    if not isinstance(head, prism.PrismBlock):
+        raise SystemExit(f"{run}: the dynamics of this run has no gate (family {config['agent']['dynamics']})")
+    with torch.no_grad():
+        w = head.gate(m.with_task(torch.cat([m.encode(obs, task), action], -1), task), head.tau)
+    return w, rows[acted] // per
+
+
+def main(cmd: GateAge) -> None:
+    out = []
+    for run in cmd.runs:
+        w, episode = buffer_gates(run)
+        age = np.minimum(episode * cmd.bins // (episode.max() + 1), cmd.bins - 1)
+        loads = torch.stack([w[torch.from_numpy(age == b)].mean(0) for b in range(cmd.bins)])  # (bins, K), equal-sized bins
+        age_info = float(prism.gate_entropy(loads.mean(0)) - prism.gate_entropy(loads).mean())
+        print(f"{run.name}: I(age bin; expert) {age_info:.3f} nats")
+        for b, load in enumerate(loads):
+            entropy = prism.gate_entropy(w[torch.from_numpy(age == b)]).mean()
+            print(f"  episodes {episode[age == b].min():3d}-{episode[age == b].max():3d}: load "
+                  + " ".join(f"{x:.2f}" for x in load) + f", entropy {entropy:.2f} nats")  # fmt: skip
+            out.append({"run": run.name, "age_bin": b, "first_episode": int(episode[age == b].min()),
+                        "last_episode": int(episode[age == b].max()), "entropy": round(float(entropy), 4),
+                        "age_information": round(age_info, 4),
+                        **{f"load{k}": round(float(x), 4) for k, x in enumerate(load)}})  # fmt: skip
+    cmd.out.parent.mkdir(parents=True, exist_ok=True)
+    with open(cmd.out, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(out[0]))
+        writer.writeheader()
+        writer.writerows(out)
+    print(f"wrote {cmd.out}")
+
+
+if __name__ == "__main__":
+    torch.set_num_threads(1)
+    main(tyro.cli(GateAge))
