@@ -45,11 +45,11 @@ class AgentConfig:
     """prism/moe dynamics ending: none (SimNorm(LayerNorm(y)), TD-MPC2's), log (SimNorm(log z + y)), linear (SimNorm(z + y))"""
     mixture: prism.Mixture = "layernorm"
     """what the prism/moe output head reads: layernorm (LayerNorm(m), norm ~sqrt(h)) or unit (m itself, ||m|| <= 1)"""
-    gate: prism.GateNet = "layernorm"
-    """gate network G(c): layernorm (a Linear on LayerNorm(c), init std 1/sqrt(d_c)) or linear (on the raw c, init std 0.02)"""
+    gate: prism.GateNet = "linear"
+    """gate network G(c): linear (on the raw c, init std 0.02) or layernorm (a Linear on LayerNorm(c), init std 1/sqrt(d_c))"""
     gate_top_k: int = 0
     """keep the N largest gate weights of each sample, renormalised to sum 1 (0 = dense, the paper's gate)"""
-    gate_balance: float = 0.01
+    gate_balance: float = 0.0
     """weight of minus each gate's routing information H(mean_B w) - mean_B H(w) in the world-model loss (0 = off)"""
     gate_balance_gates: Literal["dynamics", "both"] = "dynamics"
     """which gates --gate-balance trains: dynamics (the reward gate left to its losses) or both (dynamics and reward)"""

@@ -817,16 +817,16 @@ def test_resume_continues_the_run(tiny_run, tmp_path, capsys):
 
 def test_small_preset_and_run_names():
     args = train.apply_preset(train.Args(preset="small", agent=tdmpc.AgentConfig(num_samples=128)))
-    assert args.agent.mlp_dim == 128 and args.agent.latent_dim == 64 and args.agent.batch_size == 64
-    assert args.agent.num_samples == 128  # given on the command line: kept
+    assert (args.agent.mlp_dim, args.agent.latent_dim, args.agent.batch_size, args.agent.num_samples) == (128, 64, 64, 128)
     assert (args.steps, args.eval_episodes) == (100_000, 3)  # the run's length and evaluation of the committed results
     assert train.apply_preset(train.Args(preset="small", steps=20_000)).steps == 20_000
     assert train.apply_preset(train.Args()) == train.Args()
     cfg = tdmpc.AgentConfig(gate="linear", gate_top_k=2, gate_balance=0.0, tau_schedule="feedback")
-    assert cfg.family() == "prism-k4-linear-gate-top2-balance0-feedback-tau"
-    assert [tdmpc.AgentConfig(gate_balance_gates=g).family() for g in ("dynamics", "both")] == ["prism-k4", "prism-k4-both"]
-    assert tdmpc.AgentConfig(gate_balance_within="batch").family() == "prism-k4-batchwide"
-    assert "linear gate, top-2 gate" in cfg.describe()
+    assert cfg.family() == "prism-k4-top2-feedback-tau" and "top-2 gate, feedback tau" in cfg.describe()
+    routing = [tdmpc.AgentConfig(gate="layernorm", gate_balance=0.01, gate_balance_gates=g, gate_balance_within=w).family()
+               for g, w in (("dynamics", "task"), ("both", "batch"))]  # the routing gate, its objective's options  # fmt: skip
+    assert routing == ["prism-k4-layernorm-gate-balance0.01", "prism-k4-layernorm-gate-balance0.01-both-batchwide"]
+    assert tdmpc.AgentConfig(gate_balance_within="batch").family() == "prism-k4"  # no balance: nothing to take within
 
 
 def killed_and_resumed(args, marker, delay, run_dir):
@@ -888,7 +888,7 @@ def fake_run(run_dir, config, evals, summary=None):
 
 def test_curves_group_seeds_and_published_curves(tmp_path, figures):
     """--group-seeds: a line per family, the mean over seeds and Student-t band by hand, in the CSV; published/ ships."""
-    run = "walker-run__prism-k4-layernorm-gate-balance0.01-dyn__small-v3__s1"  # the default block's settings
+    run = "walker-run__prism-k4__small-v3__s1"  # the default block's settings
     config = json.loads((ROOT / "runs" / run / "config.json").read_text())
     curves = {("prism", 1): [(0, 10.0), (10_000, 100.0), (20_000, 300.0)], ("prism", 2): [(0, 20.0), (10_000, 140.0)],
               ("mlp", 1): [(0, 5.0), (10_000, 50.0)]}  # fmt: skip

@@ -22,16 +22,15 @@ import eval as ev  # noqa: E402
 import train  # noqa: E402
 from tdmpc import UsageError  # noqa: E402
 
-LINEAR = {"gate": "linear", "gate_balance": 0.0}  # the gate these probes were made with, before the routing default
 VARIANTS = ev.PROBE_VARIANTS | {  # name -> AgentConfig overrides of eval.PROBE_SETTINGS
-    "prism-tau0.25": {"tau_start": 0.25, "tau_end": 0.25} | LINEAR,  # a sharp gate from the start
-    "prism-tau0.1": {"tau_start": 0.1, "tau_end": 0.1} | LINEAR,
-    "prism-tau2": {"tau_start": 2.0} | LINEAR,
-    "prism-full-width": {"expert_dim": 128} | LINEAR,
-    "prism-earlier": {"mixture": "unit", "residual": "log"} | LINEAR,  # the block before the mixture and residual fixes
-    "prism-unit-mixture": {"mixture": "unit"} | LINEAR,
-    "prism-log-residual": {"residual": "log"} | LINEAR,
-    "prism-linear-residual": {"residual": "linear"} | LINEAR,  # the paper's z_t+1 = z_t + sum_k w_k v_k, as SimNorm allows
+    "prism-tau0.25": {"tau_start": 0.25, "tau_end": 0.25},  # a sharp gate from the start
+    "prism-tau0.1": {"tau_start": 0.1, "tau_end": 0.1},
+    "prism-tau2": {"tau_start": 2.0},
+    "prism-full-width": {"expert_dim": 128},
+    "prism-earlier": {"mixture": "unit", "residual": "log"},  # the block before the mixture and residual fixes
+    "prism-unit-mixture": {"mixture": "unit"},
+    "prism-log-residual": {"residual": "log"},
+    "prism-linear-residual": {"residual": "linear"},  # the paper's z_t+1 = z_t + sum_k w_k v_k, as SimNorm allows
 }
 
 

@@ -158,7 +158,7 @@ def run_cell(cell: Cell) -> int:
     if status == "start":  # logs of an attempt that died before its first checkpoint would be appended to
         for name in ("config.json", "eval.csv", "train.csv"):
             (cell.run_dir / name).unlink(missing_ok=True)
-    command = [sys.executable, str(ROOT / 'train.py'), *cell_flags(cell, status)]
+    command = [sys.executable, str(ROOT / "train.py"), *cell_flags(cell, status)]
     # one OpenMP pool of `threads` per cell; PASSIVE: threads sleep at barriers instead of spinning on shared cores
     env = {**os.environ, "OMP_NUM_THREADS": str(cell.threads), "OMP_WAIT_POLICY": "PASSIVE"}
     with open(cell.run_dir / "sweep.log", "a") as log:
