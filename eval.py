@@ -757,14 +757,14 @@ def run_speed(cmd: Speed) -> None:
     print(f"rel_speed: the mlp's plan time / this one; vs_mlp: plan + update / the mlp's -> {cmd.out}")
 
 
-LN, ROUTING = {"gate": "layernorm"}, {"gate": "layernorm", "gate_balance": 0.01, "gate_balance_warmup": 1000}  # fmt: skip
-PROBE_VARIANTS = {  # name -> AgentConfig overrides of PROBE_SETTINGS; "prism": the default; balance ramps in over 1000 updates
+LN, FEEDBACK = {"gate": "layernorm"}, {"tau_schedule": "feedback", "tau_decay_updates": 10_000}  # feedback: 500 frozen updates
+ROUTING = LN | {"gate_balance": 0.01, "gate_balance_warmup": 1000}  # the balance ramps in over 1000 probe updates
+PROBE_VARIANTS = {  # name -> AgentConfig overrides of PROBE_SETTINGS; "prism": the default
     "mlp": {"dynamics": "mlp"}, "prism": {}, "moe": {"dynamics": "moe"}, "prism-layernorm-gate": LN,
     "prism-layernorm-gate-top2": LN | {"gate_top_k": 2}, "prism-routing-gate": ROUTING,
     "prism-layernorm-gate-balance0.01-both": ROUTING | {"gate_balance_gates": "both"},
     "prism-layernorm-gate-balance0.1-both": ROUTING | {"gate_balance": 0.1, "gate_balance_gates": "both"},
-    "prism-feedback-tau": {"tau_schedule": "feedback", "tau_decay_updates": 10_000},
-    "prism-layernorm-gate-feedback-tau": LN | {"tau_schedule": "feedback", "tau_decay_updates": 10_000},  # 500 frozen
+    "prism-feedback-tau": FEEDBACK, "prism-layernorm-gate-feedback-tau": LN | FEEDBACK,
 }  # fmt: skip
 PROBE_SETTINGS = {"model_size": 1, "mlp_dim": 128, "enc_dim": 128, "latent_dim": 64, "batch_size": 64}
 

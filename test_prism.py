@@ -821,7 +821,7 @@ def test_small_preset_and_run_names():
     assert (args.steps, args.eval_episodes) == (100_000, 3)  # the run's length and evaluation of the committed results
     assert train.apply_preset(train.Args(preset="small", steps=20_000)).steps == 20_000
     assert train.apply_preset(train.Args()) == train.Args()
-    cfg = tdmpc.AgentConfig(gate="linear", gate_top_k=2, gate_balance=0.0, tau_schedule="feedback")
+    cfg = tdmpc.AgentConfig(gate_top_k=2, tau_schedule="feedback")  # on the default linear gate, no balance
     assert cfg.family() == "prism-k4-top2-feedback-tau" and "top-2 gate, feedback tau" in cfg.describe()
     routing = [tdmpc.AgentConfig(gate="layernorm", gate_balance=0.01, gate_balance_gates=g, gate_balance_within=w).family()
                for g, w in (("dynamics", "task"), ("both", "batch"))]  # the routing gate, its objective's options  # fmt: skip

@@ -51,15 +51,15 @@ def main(cmd: GateAge) -> None:
     for run in cmd.runs:
         w, episode = buffer_gates(run)
         age = np.minimum(episode * cmd.bins // (episode.max() + 1), cmd.bins - 1)
-        loads = torch.stack([w[torch.from_numpy(age == b)].mean(0) for b in range(cmd.bins)])  # (bins, K), equal-sized bins
+        bins = [age == b for b in range(cmd.bins)]
+        loads = torch.stack([w[torch.from_numpy(m)].mean(0) for m in bins])  # (bins, K), equal-sized bins
         age_info = float(prism.gate_entropy(loads.mean(0)) - prism.gate_entropy(loads).mean())
         print(f"{run.name}: I(age bin; expert) {age_info:.3f} nats")
-        for b, load in enumerate(loads):
-            entropy = prism.gate_entropy(w[torch.from_numpy(age == b)]).mean()
-            print(f"  episodes {episode[age == b].min():3d}-{episode[age == b].max():3d}: load "
-                  + " ".join(f"{x:.2f}" for x in load) + f", entropy {entropy:.2f} nats")  # fmt: skip
-            out.append({"run": run.name, "age_bin": b, "first_episode": int(episode[age == b].min()),
-                        "last_episode": int(episode[age == b].max()), "entropy": round(float(entropy), 4),
+        for b, (m, load) in enumerate(zip(bins, loads)):
+            entropy, first, last = prism.gate_entropy(w[torch.from_numpy(m)]).mean(), episode[m].min(), episode[m].max()
+            print(f"  episodes {first:3d}-{last:3d}: load {' '.join(f'{x:.2f}' for x in load)}, entropy {entropy:.2f} nats")
+            out.append({"run": run.name, "age_bin": b, "first_episode": int(first), "last_episode": int(last),
+                        "entropy": round(float(entropy), 4),
                         "age_information": round(age_info, 4),
                         **{f"load{k}": round(float(x), 4) for k, x in enumerate(load)}})  # fmt: skip
     cmd.out.parent.mkdir(parents=True, exist_ok=True)
