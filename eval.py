@@ -758,13 +758,16 @@ def run_speed(cmd: Speed) -> None:
 
 
 LN, FEEDBACK = {"gate": "layernorm"}, {"tau_schedule": "feedback", "tau_decay_updates": 10_000}  # feedback: 500 frozen updates
-ROUTING = LN | {"gate_balance": 0.01, "gate_balance_warmup": 1000}  # the balance ramps in over 1000 probe updates
+ROUTING = LN | {"gate_objective": "routing", "gate_warmup": 1000}  # the objective ramps in over 1000 probe updates
+RESP = {"gate_objective": "responsibility", "gate_warmup": 1000}
 PROBE_VARIANTS = {  # name -> AgentConfig overrides of PROBE_SETTINGS; "prism": the default
     "mlp": {"dynamics": "mlp"}, "prism": {}, "moe": {"dynamics": "moe"}, "prism-layernorm-gate": LN,
     "prism-layernorm-gate-top2": LN | {"gate_top_k": 2}, "prism-routing-gate": ROUTING,
-    "prism-layernorm-gate-balance0.01-both": ROUTING | {"gate_balance_gates": "both"},
-    "prism-layernorm-gate-balance0.1-both": ROUTING | {"gate_balance": 0.1, "gate_balance_gates": "both"},
     "prism-feedback-tau": FEEDBACK, "prism-layernorm-gate-feedback-tau": LN | FEEDBACK,
+    "prism-responsibility": RESP, "prism-responsibility0.1": RESP | {"gate_coef": 0.1},
+    "prism-layernorm-responsibility": LN | RESP, "prism-layernorm-responsibility0.1": LN | RESP | {"gate_coef": 0.1},
+    "prism-responsibility-compete": RESP | {"expert_compete": 0.1},
+    "prism-layernorm-responsibility-compete": LN | RESP | {"expert_compete": 0.1},
 }  # fmt: skip
 PROBE_SETTINGS = {"model_size": 1, "mlp_dim": 128, "enc_dim": 128, "latent_dim": 64, "batch_size": 64}
 
@@ -774,10 +777,15 @@ class Probe:
     """Offline probe of the world-model blocks, every variant on the same episodes and batches: the losses, latent health,
     both gates' entropy, routing information and largest load, and at the end each gate's argmax's MI (bits) with the known
     mode of held-out transitions, against shuffled labels. --data synthetic: a piecewise-linear system, its mode (of 4) set
-    by 2 hyperplanes of the state; agent: --checkpoint's planner's episodes (eval mode), the mode its foot contacts."""
+    by 2 hyperplanes of the state; synthetic-offset: the same with every other episode moved --offset along a direction
+    that changes no mode (a nuisance, as posture is for contacts; the last two episodes are held out, one of each, and the
+    gate's I(offset; argmax) in nats is reported); agent: --checkpoint's planner's episodes (eval mode), the mode its
+    foot contacts."""
 
-    data: Literal["synthetic", "agent"] = "synthetic"
+    data: Literal["synthetic", "synthetic-offset", "agent"] = "synthetic"
     """what the blocks train on (see above)"""
+    offset: float = 10.0
+    """with --data synthetic-offset: the nuisance offset's length (the state's own norm is ~2)"""
     checkpoint: Path | None = None
     """with --data agent: the trained agent whose episodes are recorded"""
     variants: list[str] = field(default_factory=lambda: list(PROBE_VARIANTS))
@@ -796,12 +804,15 @@ class Probe:
     """output CSV"""
 
 
-def synthetic_episodes(episodes: int, seed: int, length: int = 200, obs_dim: int = 12, action_dim: int = 4):
+def synthetic_episodes(episodes: int, seed: int, length: int = 200, obs_dim: int = 12, action_dim: int = 4,
+                       offset: float = 0.0):  # fmt: skip
     """A switched linear system with known modes: mode(x) = 2 [h1.x > 0] + [h2.x > 0], x' = 0.9 Q_m x + B_m a + c_m + noise
     with Q_m orthogonal, r = tanh(w_m.x + v_m.a). Returns episodes (obs (L+1, O), action (L, A), reward (L,)) of uniform
-    random actions, and each transition's mode (L,)."""
+    random actions, and each transition's mode (L,). offset: every other episode is observed at x + offset d, d a unit
+    vector orthogonal to h1 and h2, so the shift changes neither the mode nor the dynamics of x."""
     rng = np.random.default_rng(1000 + seed)
     hyperplanes = rng.normal(size=(2, obs_dim))
+    direction = np.linalg.qr(np.concatenate([hyperplanes.T, rng.normal(size=(obs_dim, 1))], 1))[0][:, 2]  # _|_ h1, h2
     rotations = np.linalg.qr(rng.normal(size=(4, obs_dim, obs_dim)))[0]  # (4, O, O)
     inputs, offsets = rng.normal(size=(4, obs_dim, action_dim)) * 0.3, rng.normal(size=(4, obs_dim)) * 0.3
     reward_w, reward_v = rng.normal(size=(4, obs_dim)) * 0.5, rng.normal(size=(4, action_dim)) * 0.5
@@ -812,37 +823,44 @@ def synthetic_episodes(episodes: int, seed: int, length: int = 200, obs_dim: int
             a, m = rng.uniform(-1, 1, action_dim), int(2 * (hyperplanes[0] @ x > 0) + (hyperplanes[1] @ x > 0))
             xs.append(x), actions.append(a), mode.append(m), rewards.append(np.tanh(reward_w[m] @ x + reward_v[m] @ a))
             x = 0.9 * rotations[m] @ x + inputs[m] @ a + offsets[m] + 0.01 * rng.normal(size=obs_dim)
-        out.append((np.array(xs + [x], np.float32), np.array(actions, np.float32), np.array(rewards, np.float32)))
+        shift = offset * (len(out) % 2) * direction
+        out.append((np.array(xs + [x], np.float32) + shift.astype(np.float32), np.array(actions, np.float32),
+                    np.array(rewards, np.float32)))  # fmt: skip
         modes.append(np.array(mode))
     return out, modes
 
 
 def probe_variant(cfg: tdmpc.AgentConfig, episodes: list, modes: list | None = None, updates: int = 2000, every: int = 500,
-                  permutations: int = 200, seed: int = 0) -> list[dict]:  # fmt: skip
-    """Train one agent on episodes[:-1] (the same batches for any cfg); every `every` updates a row of training metrics
-    averaged since the last, the held-out episode's latent variance and rank, at the end each gate's MI with its modes."""
+                  permutations: int = 200, seed: int = 0, held_out: int = 1) -> list[dict]:  # fmt: skip
+    """Train one agent on all but the last `held_out` episodes (the same batches for any cfg); every `every` updates a row
+    of training metrics averaged since the last, the held-out latent variance and rank, at the end each gate's MI with the
+    modes and, with held_out 2 (synthetic-offset: one episode of each), the dynamics gate's I(offset; argmax) in nats."""
     torch.manual_seed(seed)
     obs_dim, action_dim, length = episodes[0][0].shape[1], episodes[0][1].shape[1], len(episodes[0][1])
     agent = tdmpc.TDMPC2(cfg, obs_dim, action_dim, episode_lengths=(length,))
     buffer = tdmpc.ReplayBuffer(len(episodes) * length, obs_dim, action_dim, cfg.horizon, length, seed=seed)
-    for episode in episodes[:-1]:
+    for episode in episodes[:-held_out]:
         buffer.add(*episode)
-    held_obs, held_action = episodes[-1][0], episodes[-1][1]
+    held = episodes[-held_out:]
     rows, window = [], []
     for i in range(1, updates + 1):
         metrics = agent.update(*buffer.sample(cfg.batch_size, agent.device)[:3])
         window.append({k: float(v) for k, v in metrics.items() if v.numel() == 1})  # the losses and gate statistics
         if i % every == 0:
             with torch.no_grad():
-                z = agent.model.encode(torch.as_tensor(held_obs))  # (L+1, latent)
+                z = agent.model.encode(torch.as_tensor(np.concatenate([obs for obs, *_ in held])))  # (., latent)
             rows.append({"update": i, **{k: float(np.mean([w[k] for w in window])) for k in window[0]},
                          "latent_var": float(z.var(0).mean()), "latent_rank": float(tdmpc.effective_rank(z))})  # fmt: skip
             window = []
     if modes is not None and cfg.dynamics != "mlp":
+        mode = np.concatenate(modes[-held_out:])
         for name, reward in (("", False), ("reward_", True)):
-            w = gate_weights(agent, held_obs, held_action, reward=reward)
-            mi = mi_test(w.argmax(1), modes[-1], permutations, seed)
+            w = np.concatenate([gate_weights(agent, obs, action, reward=reward) for obs, action, _ in held])
+            mi = mi_test(w.argmax(1), mode, permutations, seed)
             rows[-1] |= {f"{name}mode_mi_bits": mi["mi_bits"], f"{name}mode_mi_shuffled_p95": mi["shuffled_p95"]}
+            if held_out == 2 and not reward:  # one episode of each offset: I(offset; argmax) in nats
+                offset = np.repeat([0, 1], [len(held[0][1]), len(held[1][1])])
+                rows[-1]["offset_mi_nats"] = mutual_information(w.argmax(1), offset) * np.log(2)
     return rows
 
 
@@ -852,14 +870,15 @@ def run_probe(cmd: Probe, variants: dict[str, dict] = PROBE_VARIANTS, data: tupl
     require_positive(updates=cmd.updates, every=cmd.every, permutations=cmd.permutations)
     if unknown := [v for v in cmd.variants if v not in variants]:
         raise UsageError(f"unknown probe variant {', '.join(unknown)}; choose from {', '.join(variants)}")
-    if cmd.episodes < 2:
-        raise UsageError(f"--episodes must be at least 2 (one is held out), got {cmd.episodes}")
+    held_out = 2 if cmd.data == "synthetic-offset" else 1
+    if cmd.episodes < held_out + 1:
+        raise UsageError(f"--episodes must be at least {held_out + 1} ({held_out} held out), got {cmd.episodes}")
     if (cmd.data == "agent") != (cmd.checkpoint is not None):
         raise UsageError("--data agent needs --checkpoint (the agent whose episodes are recorded), and only it takes one")
     if data is not None:
         episodes, modes = data
-    elif cmd.data == "synthetic":
-        episodes, modes = synthetic_episodes(cmd.episodes, cmd.seed)
+    elif cmd.data.startswith("synthetic"):
+        episodes, modes = synthetic_episodes(cmd.episodes, cmd.seed, offset=cmd.offset * (cmd.data == "synthetic-offset"))
     else:  # the planner in eval mode at the evaluation seed; modes: each step's contacts as one int
         agent, config, task_envs = load_agent(cmd.checkpoint, seed=cmd.seed)
         evaluate(agent, task_envs[0], cmd.episodes, task=chosen_task(config, None)[1], record=(record := []))
@@ -869,12 +888,13 @@ def run_probe(cmd: Probe, variants: dict[str, dict] = PROBE_VARIANTS, data: tupl
     for name in cmd.variants:
         start = time.perf_counter()
         trained = probe_variant(tdmpc.AgentConfig(**PROBE_SETTINGS | variants[name]), episodes, modes, cmd.updates, cmd.every,
-                                cmd.permutations, cmd.seed)  # fmt: skip
+                                cmd.permutations, cmd.seed, held_out)  # fmt: skip
         rows += [{"data": cmd.data, "variant": name, **row} for row in trained]
         print(f"{name}: {cmd.updates} updates in {time.perf_counter() - start:.0f} s", flush=True)
     columns = ["variant", "update", "reward_loss", "identity_ratio", "latent_rank", "gate_entropy", "gate_routing",
                "expert_load_max", "reward_gate_entropy", "reward_gate_routing"]  # fmt: skip
-    print_table(rows, columns + (["mode_mi_bits", "mode_mi_shuffled_p95", "reward_mode_mi_bits"] if modes else []))
+    mi = ["mode_mi_bits", "mode_mi_shuffled_p95", "reward_mode_mi_bits"] + ["offset_mi_nats"] * (held_out == 2)
+    print_table(rows, columns + ["gate_loss"] + (mi if modes else []))
     write_csv(cmd.out, rows)
     print(f"-> {cmd.out}")
 

@@ -31,7 +31,8 @@ FAMILIES = get_args(Family)
 Residual = Literal["none", "log", "linear"]
 Mixture = Literal["layernorm", "unit"]
 GateNet = Literal["linear", "layernorm"]
-RESIDUALS, MIXTURES, GATE_NETS = get_args(Residual), get_args(Mixture), get_args(GateNet)
+GateObjective = Literal["none", "routing", "responsibility"]  # what trains the gate besides the world-model loss
+RESIDUALS, MIXTURES, GATE_NETS, GATE_OBJECTIVES = get_args(Residual), get_args(Mixture), get_args(GateNet), get_args(GateObjective)
 
 
 def mish(x: torch.Tensor) -> torch.Tensor:
@@ -182,13 +183,15 @@ class PrismBlock(nn.Module):
     """The PRISM block: K experts, Gram-Schmidt (Eq. 5), a softmax gate with temperature, a shared head. With
     orthogonal=False it is the `moe` family, the paper's vanilla-MoE ablation: the same block without Gram-Schmidt.
 
-    forward(x, diagnostics=True) also returns moe_diagnostics' detached statistics and, with `routing` (--gate-balance),
-    `routing_w`: the gate's weights with a graph to the gate only, for routing_information. The learner sets `tau`; `fused`
-    (TDMPC2.compile) computes the mixture as (w^T C) u with gram_schmidt_coefficients; Eq. 5 as written is the reference."""
+    forward(x, diagnostics=True) also returns moe_diagnostics' detached statistics and, with `gate_objective` set, the
+    weights `gate_w` with a graph to the gate only (from a detached x: a gate objective cannot move its input), and for
+    "responsibility" `expert_y` (N, K, out), each expert's own output through the shared head, the mixture being that
+    expert's v_k alone (a one-hot gate). The learner sets `tau`; `fused` computes the mixture as (w^T C) u with
+    gram_schmidt_coefficients (the compiled form); Eq. 5 as written is the reference."""
 
     def __init__(self, in_dim: int, out_dim: int, num_experts: int, expert_dim: int, orthogonal: bool = True,
                  eps: float = 1e-6, mixture: str = "layernorm", gate: str = "linear", top_k: int = 0,
-                 routing: bool = False):  # fmt: skip
+                 gate_objective: str = "none"):  # fmt: skip
         super().__init__()
         if mixture not in MIXTURES:
             raise ValueError(f"unknown mixture {mixture!r}; choose one of {', '.join(MIXTURES)}")
@@ -204,7 +207,9 @@ class PrismBlock(nn.Module):
         self.mixture_norm = LayerNorm(expert_dim) if mixture == "layernorm" else nn.Identity()
         self.head = nn.Linear(expert_dim, out_dim)
         self.register_buffer("tau", torch.ones(()))
-        self.fused, self.routing = False, routing
+        if gate_objective not in GATE_OBJECTIVES:
+            raise ValueError(f"unknown gate objective {gate_objective!r}; choose one of {', '.join(GATE_OBJECTIVES)}")
+        self.fused, self.gate_objective = False, gate_objective
 
     def forward(self, x: torch.Tensor, diagnostics: bool = False):
         lead = x.shape[:-1]
@@ -225,8 +230,13 @@ class PrismBlock(nn.Module):
         with torch.no_grad(), torch.autocast(x.device.type, enabled=False):  # V V^T (N, K, K) in float32
             gram = coef @ gram_u @ coef.transpose(-1, -2) if fused else v @ v.transpose(-1, -2)
         info = moe_diagnostics(w, gram)
-        if self.routing:  # --gate-balance's objective trains the gate alone: from a detached c, it cannot move the latent
-            info["routing_w"] = self.gate(x.detach(), self.tau)
+        if self.gate_objective != "none":  # the objective trains the gate alone: from a detached c, it cannot move the latent
+            info["gate_w"] = self.gate(x.detach(), self.tau)
+        if self.gate_objective == "responsibility":  # y_k = head(LayerNorm(v_k)), (N, K, out)
+            if fused:
+                with torch.autocast(x.device.type, enabled=False):
+                    v = coef @ u  # (N, K, h), v_k = sum_j C_kj u_j
+            info["expert_y"] = self.head(self.mixture_norm(v))
         return y, info
 
 
@@ -244,6 +254,21 @@ def routing_information(w: torch.Tensor, groups: torch.Tensor | None = None, num
     counts = w.new_zeros(num_groups).index_add(0, groups, w.new_ones(len(w)))  # (G,)
     means = w.new_zeros(num_groups, w.shape[-1]).index_add(0, groups, w) / counts.clamp_min(1).unsqueeze(-1)  # (G, K)
     return (counts * gate_entropy(means)).sum() / len(w) - gate_entropy(w).mean()
+
+
+@torch.no_grad()
+def responsibilities(w: torch.Tensor, errors: torch.Tensor, temperature: float) -> torch.Tensor:
+    """Each expert's posterior responsibility for each sample, detached: r_k proportional to w_k exp(-e_k / s) for gate
+    weights w (N, K) and each expert's own prediction error e (N, K) >= 0, with s = temperature x mean_k e_k per sample,
+    so that r depends on how much better one expert predicts a sample than the others, not on how hard the sample is."""
+    scale = temperature * errors.mean(-1, keepdim=True) + 1e-12
+    return F.softmax(torch.log(w + 1e-12) - errors / scale, dim=-1)
+
+
+def responsibility_loss(w: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+    """Cross-entropy -mean_N sum_k r_k log w_k of gate weights w (N, K) toward responsibilities r (N, K): its gradient in
+    the gate's logits is (w - r) / tau, so each sample's weight moves to the expert that predicts it best (Jacobs et al.)."""
+    return -(r * torch.log(w + 1e-12)).sum(-1).mean()
 
 
 @torch.no_grad()
@@ -286,14 +311,22 @@ class Dynamics(nn.Module):
             self.out_norm = LayerNorm(head.head.out_features)
 
     def forward(self, z: torch.Tensor, x: torch.Tensor, diagnostics: bool = False):
-        delta, info = self.head(x, diagnostics=True) if diagnostics and self.moe else (self.head(x), {})
-        delta = self.out_norm(delta)
-        if self.residual == "log":
-            delta = delta + torch.log(z.clamp_min(1e-6))
-        elif self.residual == "linear":
-            delta = delta + z
-        z_next = self.simnorm(delta)
+        """z' (..., L); with diagnostics also the block's info, where `expert_y` becomes `expert_z` (N, K, L): each
+        expert's own next latent, for the responsibility objective."""
+        y, info = self.head(x, diagnostics=True) if diagnostics and self.moe else (self.head(x), {})
+        z_next = self.end(z, y)
+        if "expert_y" in info:
+            info["expert_z"] = self.end(z.reshape(-1, 1, z.shape[-1]), info.pop("expert_y"))
         return (z_next, info) if diagnostics else z_next
+
+    def end(self, z: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """The transition's ending: SimNorm of the head's output y, normalised or added to z by `residual`."""
+        y = self.out_norm(y)
+        if self.residual == "log":
+            y = y + torch.log(z.clamp_min(1e-6))
+        elif self.residual == "linear":
+            y = y + z
+        return self.simnorm(y)
 
 
 def tau_schedule(update: int, tau_start: float, tau_end: float, decay_updates: int) -> float:

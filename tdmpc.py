@@ -49,14 +49,21 @@ class AgentConfig:
     """gate network G(c): linear (on the raw c, init std 0.02) or layernorm (a Linear on LayerNorm(c), init std 1/sqrt(d_c))"""
     gate_top_k: int = 0
     """keep the N largest gate weights of each sample, renormalised to sum 1 (0 = dense, the paper's gate)"""
-    gate_balance: float = 0.0
-    """weight of minus each gate's routing information H(mean_B w) - mean_B H(w) in the world-model loss (0 = off)"""
-    gate_balance_gates: Literal["dynamics", "both"] = "dynamics"
-    """which gates --gate-balance trains: dynamics (the reward gate left to its losses) or both (dynamics and reward)"""
-    gate_balance_within: Literal["task", "batch"] = "task"
-    """multi-task --gate-balance: routing information within each task, I(sample; expert | task), or over the batch"""
-    gate_balance_warmup: int = 10_000
-    """updates over which the --gate-balance coefficient ramps linearly from 0 (experts first, then routing)"""
+    gate_objective: prism.GateObjective = "none"
+    """what trains the dynamics gate besides the world-model loss: none; routing (maximise I(sample; expert) =
+    H(mean_B w) - mean_B H(w)); responsibility (a cross-entropy toward each expert's posterior responsibility for the
+    transition, r_k ~ w_k exp(-e_k / s), e_k the error of that expert's own prediction of the next latent)"""
+    gate_coef: float = 0.01
+    """weight of the gate objective in the world-model loss"""
+    gate_warmup: int = 10_000
+    """updates over which the gate objective's weight ramps linearly from 0 (experts first, then the gate)"""
+    gate_within: Literal["task", "batch"] = "task"
+    """multi-task routing objective: I(sample; expert | task) within each task, or over the batch"""
+    gate_temperature: float = 0.1
+    """responsibility: s = this x the sample's mean expert error (smaller: sharper responsibilities)"""
+    expert_compete: float = 0.0
+    """responsibility: weight, relative to the consistency loss, of sum_k r_k e_k: each expert trained on the transitions it
+    is responsible for (the mixture likelihood's gradient), so that the experts compete rather than only blend"""
     tau_schedule: TauSchedule = "linear"
     """gate temperature schedule: linear (--tau-start to --tau-end over --tau-decay-updates) or feedback (the authors': from
     1.8, tau += --tau-feedback-step * tanh(0.75 ln K - H), H the gate's entropy, in [0.5, 2], frozen for 5% of the decay)"""
@@ -137,15 +144,16 @@ class AgentConfig:
 
     def block_options(self) -> list[tuple[str, str]]:
         """The block's non-default settings as (run-name part, description): [("linear-gate", "linear gate"), ...]."""
-        d, balance = AgentConfig.__dataclass_fields__, f"{self.gate_balance:g}"
+        d, coef = AgentConfig.__dataclass_fields__, f"{self.gate_coef:g}"
+        objective = self.gate_objective != "none"
         options = [
             (self.residual != d["residual"].default, f"{self.residual}-residual", f"{self.residual} residual"),
             (self.mixture != d["mixture"].default, f"{self.mixture}-mixture", f"{self.mixture} mixture"),
             (self.gate != d["gate"].default, f"{self.gate}-gate", f"{self.gate} gate"),
             (self.gate_top_k > 0, f"top{self.gate_top_k}", f"top-{self.gate_top_k} gate"),
-            (self.gate_balance != d["gate_balance"].default, f"balance{balance}", f"gate balance {balance}"),
-            (self.gate_balance > 0 and self.gate_balance_gates != d["gate_balance_gates"].default, "both", "on both gates"),
-            (self.gate_balance > 0 and self.gate_balance_within != "task", "batchwide", "batch-wide balance"),
+            (objective, f"{self.gate_objective}{coef}", f"{self.gate_objective} objective x{coef}"),
+            (objective and self.gate_objective == "routing" and self.gate_within != "task", "batchwide", "over the batch"),
+            (self.expert_compete > 0, f"compete{self.expert_compete:g}", f"competing experts x{self.expert_compete:g}"),
             (self.tau_schedule != "linear", f"{self.tau_schedule}-tau", f"{self.tau_schedule} tau"),
         ]
         return [(name, text) for differs, name, text in options if differs]
@@ -211,6 +219,10 @@ class RunningScale(nn.Module):
 def agent_config(saved: dict) -> AgentConfig:
     """The AgentConfig of a saved run (config.json's "agent"): missing fields take their default, unknown keys are dropped."""
     fields = {f.name for f in dataclasses.fields(AgentConfig)}
+    if saved.get("gate_balance", 0) > 0:  # configs before --gate-objective: the routing objective was --gate-balance
+        saved = saved | {"gate_objective": "routing", "gate_coef": saved["gate_balance"],
+                         "gate_warmup": saved.get("gate_balance_warmup", 10_000),
+                         "gate_within": saved.get("gate_balance_within", "task")}  # fmt: skip
     return AgentConfig(**{k: v for k, v in saved.items() if k in fields})
 
 
@@ -234,10 +246,10 @@ class WorldModel(nn.Module):
         enc_hidden = [enc_dim] * ENCODER_LAYERS[cfg.model_size]
         self.encoder = prism.mlp(obs_dim + task_dim, enc_hidden, latent_dim, act=prism.SimNorm(cfg.simnorm_dim))
         xa_dim = latent_dim + action_dim + task_dim
-        block = dict(eps=cfg.gs_eps, mixture=cfg.mixture, gate=cfg.gate, top_k=cfg.gate_top_k, routing=cfg.gate_balance > 0)
-        head = prism.make_head(cfg.dynamics, xa_dim, latent_dim, mlp_dim, cfg.num_experts, expert_dim, **block)
+        block = dict(eps=cfg.gs_eps, mixture=cfg.mixture, gate=cfg.gate, top_k=cfg.gate_top_k)
+        head = prism.make_head(cfg.dynamics, xa_dim, latent_dim, mlp_dim, cfg.num_experts, expert_dim,
+                               gate_objective=cfg.gate_objective, **block)  # fmt: skip
         self.dynamics = prism.Dynamics(head, cfg.simnorm_dim, cfg.residual)
-        block["routing"] = cfg.gate_balance > 0 and cfg.gate_balance_gates == "both"
         self.reward = prism.make_head(cfg.dynamics, xa_dim, cfg.num_bins, mlp_dim, cfg.num_experts, expert_dim, **block)
         self.pi = prism.mlp(latent_dim + task_dim, [mlp_dim, mlp_dim], 2 * action_dim)
         q1 = prism.StackedLinear(num_q, xa_dim, mlp_dim, dropout=cfg.dropout)  # Q ensemble: num_q members stacked per layer
@@ -356,8 +368,9 @@ class TDMPC2:
         self.discounts = ((lengths / 5 - 1) / (lengths / 5)).clamp(0.95, 0.995).to(self.device)  # (num_tasks,)
         self.num_updates = 0
         self.prev_mean = torch.zeros(cfg.horizon, action_dim, device=self.device)
-        self.balance_coef = torch.zeros((), device=self.device)  # --gate-balance x its warm-up ramp, set by set_tau
+        self.gate_ramp = torch.zeros((), device=self.device)  # the gate objective's warm-up, 0 to 1 (a tensor: no recompiles)
         self.set_tau()
+        self.ramp_gate()
 
     def compile(self) -> None:
         """torch.compile the MPPI planner and the world-model and policy losses (with backward), one graph each; optimiser
@@ -376,13 +389,16 @@ class TDMPC2:
         return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16")
 
     def set_tau(self) -> None:
-        """Schedules that follow num_updates: the linear gate temperature (feedback's is in tau buffers), balance warm-up."""
+        """The gate temperature after num_updates on the linear schedule (feedback: its start, then tau_feedback's steps)."""
         cfg = self.cfg
-        if cfg.tau_schedule == "linear" or self.num_updates == 0:  # feedback: its start, then tau_feedback's steps
+        if cfg.tau_schedule == "linear" or self.num_updates == 0:
             tau = prism.tau_schedule(self.num_updates, cfg.tau_start, cfg.tau_end, cfg.tau_decay_updates)
             for block in self.model.moe_blocks():
                 block.tau.fill_(tau if cfg.tau_schedule == "linear" else prism.FEEDBACK_TAU_START)
-        self.balance_coef.fill_(cfg.gate_balance * min(self.num_updates / max(cfg.gate_balance_warmup, 1), 1.0))
+
+    def ramp_gate(self) -> None:
+        """The gate objective's warm-up after num_updates: linear from 0 to 1 over cfg.gate_warmup updates."""
+        self.gate_ramp.fill_(min(self.num_updates / max(self.cfg.gate_warmup, 1), 1.0))
 
     def tau_feedback(self, entropies: list[torch.Tensor]) -> None:
         """The feedback schedule's step after an update, each gate from its own entropy; frozen for 5% of tau_decay_updates."""
@@ -484,6 +500,7 @@ class TDMPC2:
         if "gate_entropy" in out:
             self.tau_feedback([out["gate_entropy"], out["reward_gate_entropy"]])
         self.set_tau()  # planning between updates, and a resumed run, see the same temperature
+        self.ramp_gate()
         return out | {"pi_loss": pi_loss, "pi_entropy": pi_entropy, "grad_norm": grad_norm.detach(),
                       "q_scale": self.scale.value.clone(), "tau": tau}  # fmt: skip
 
@@ -514,13 +531,10 @@ class TDMPC2:
         out.update(latent_health(zs[0].detach(), next_z, consistency.detach(), rho))
         if infos[0]:
             mean = lambda key: torch.stack([i[key] for i in infos]).mean(0)  # noqa: E731  the dynamics', over the H steps
-            if cfg.gate_balance > 0:  # maximise each gate's routing information (the reward block has one under "both")
-                groups = task if cfg.gate_balance_within == "task" else None  # None: single-task, or over the batch
-                route = lambda w, g: prism.routing_information(w, g, len(m.action_masks))  # noqa: E731
-                objective = torch.stack([route(i["routing_w"], groups) for i in infos]).mean()
-                if "routing_w" in reward_info:  # its samples are (H, B) flattened
-                    objective = objective + route(reward_info["routing_w"], None if groups is None else groups.repeat(H))
-                loss = loss - self.balance_coef * objective
+            if cfg.gate_objective != "none":
+                objective, compete, gate_out = self.gate_loss(infos, next_z, rho, task)
+                loss = loss + self.gate_ramp * (cfg.gate_coef * objective + cfg.consistency_coef * cfg.expert_compete * compete)
+                out |= gate_out
             out |= {"gate_entropy": mean("entropy"), "gate_routing": mean("routing"), "ortho_error": mean("ortho_error"),
                     "expert_load_max": mean("load").max(), "reward_gate_entropy": reward_info["entropy"],
                     "reward_gate_routing": reward_info["routing"], "reward_expert_load_max": reward_info["load"].max()}  # fmt: skip
@@ -531,6 +545,26 @@ class TDMPC2:
                 out["task_gate_entropy_sum"] = zeros.index_add(0, task, entropy)
                 out["task_samples"] = zeros.index_add(0, task, torch.ones_like(entropy))
         return loss, out, zs.detach()
+
+    def gate_loss(self, infos: list[dict], next_z: torch.Tensor, rho: torch.Tensor, task) -> tuple:
+        """The dynamics gate's objective over the H steps (infos: the block's, with `gate_w` (B, K) and, for responsibility,
+        `expert_z` (B, K, L)): minus the routing information, or the cross-entropy toward the responsibilities of the
+        experts' own predictions of next_z (H, B, L), rho-weighted as the consistency loss. Returns (objective, the
+        experts' responsibility-weighted error sum_k r_k e_k (0 for routing), metrics)."""
+        cfg, H = self.cfg, self.cfg.horizon
+        if cfg.gate_objective == "routing":
+            groups = task if cfg.gate_within == "task" else None  # None: single-task, or over the batch
+            route = lambda w: prism.routing_information(w, groups, len(self.model.action_masks))  # noqa: E731
+            objective = torch.stack([route(i["gate_w"]) for i in infos]).mean()
+            return -objective, 0.0, {"gate_loss": -objective.detach()}
+        gate_loss, compete, best = 0.0, 0.0, 0.0
+        for t, info in enumerate(infos):
+            errors = (info["expert_z"] - next_z[t].unsqueeze(-2)).pow(2).mean(-1)  # (B, K), each expert's own MSE
+            r = prism.responsibilities(info["w"], errors.detach(), cfg.gate_temperature)
+            gate_loss = gate_loss + rho[t] * prism.responsibility_loss(info["gate_w"], r)
+            compete = compete + rho[t] * (r * errors).sum(-1).mean()
+            best = best + errors.detach().min(-1).values.mean() / H
+        return gate_loss / H, compete / H, {"gate_loss": gate_loss.detach() / H, "expert_best_error": best}
 
     def update_pi(self, zs, task):
         """One policy-prior step on the world-model update's detached latents zs (H+1, B, L); returns (loss, mean entropy).
@@ -609,6 +643,7 @@ class TDMPC2:
         self.scale.load_state_dict(state["scale"])
         self.num_updates = int(state["num_updates"])
         self.set_tau()
+        self.ramp_gate()
 
 
 class ReplayBuffer:

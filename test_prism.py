@@ -252,7 +252,7 @@ def test_gates_against_their_formulas():
 
 
 def test_routing_information_against_a_hand_count():
-    """routing_information against hand counts; its objective reaches the gate alone; --gate-balance adds minus it."""
+    """routing_information against hand counts; its objective reaches the gate alone; the routing objective adds minus it."""
     K = 4
     sharp_constant = torch.eye(K)[[1] * 8]  # one expert for every sample: sharp, not state-dependent
     assert float(prism.routing_information(sharp_constant)) == pytest.approx(0.0, abs=1e-6)
@@ -268,29 +268,72 @@ def test_routing_information_against_a_hand_count():
     w, tasks = torch.softmax(torch.randn(9, K), -1), torch.tensor([2, 0, 2, 2, 0, 3, 3, 0, 2])  # task 1 absent
     hand = sum((tasks == t).sum() / 9 * prism.routing_information(w[tasks == t]) for t in (0, 2, 3))  # share x I within
     assert float(prism.routing_information(w, tasks, 4)) == pytest.approx(float(hand), rel=1e-5)
-    torch.manual_seed(0)  # --gate-balance's objective trains the gate alone
-    block = prism.PrismBlock(6, 3, num_experts=4, expert_dim=8, gate="layernorm", routing=True)
+    torch.manual_seed(0)  # the gate objective trains the gate alone
+    block = prism.PrismBlock(6, 3, num_experts=4, expert_dim=8, gate="layernorm", gate_objective="routing")
     x = torch.randn(10, 6, requires_grad=True)
     _, info = block(x, diagnostics=True)
-    prism.routing_information(info["routing_w"]).backward()
+    prism.routing_information(info["gate_w"]).backward()
     grads = {n: p.grad for n, p in block.named_parameters()}
     assert grads["gate.weight"].abs().sum() > 0 and all(g is None for n, g in grads.items() if not n.startswith("gate."))
     assert x.grad is None  # the latent cannot be reshaped to make routing easy
-    torch.manual_seed(0)  # in the loss: minus the routing information, times the warm-up ramp
-    batch, plain = filled_buffer().sample(8, "cpu")[:3], tiny_agent(gate_balance=0.0)
+    torch.manual_seed(0)  # in the loss: minus the dynamics gate's routing information, times the warm-up ramp
+    batch, plain = filled_buffer().sample(8, "cpu")[:3], tiny_agent()
     torch.manual_seed(1)
     loss0, out0, _ = plain.world_model_loss(*batch)
-    for gates, routed in (("both", ("gate_routing", "reward_gate_routing")), ("dynamics", ("gate_routing",))):
-        balanced = tiny_agent(gate_balance=0.5, gate_balance_warmup=4, gate_balance_gates=gates)
-        balanced.model.load_state_dict(plain.model.state_dict())
-        balanced.num_updates = 2
-        balanced.set_tau()
-        assert float(balanced.balance_coef) == 0.25  # halfway through the ramp
-        torch.manual_seed(1)
-        loss1 = balanced.world_model_loss(*batch)[0]  # "dynamics": the reward gate's routing is not in the loss
-        expected = 0.25 * sum(float(out0[k]) for k in routed)
-        assert float((loss0 - loss1).detach()) == pytest.approx(expected, rel=1e-4, abs=1e-7)
-    assert balanced.cfg.family() == "prism-k4-balance0.5"  # on the dynamics gate, the default
+    routed = tiny_agent(gate_objective="routing", gate_coef=0.5, gate_warmup=4)
+    routed.model.load_state_dict(plain.model.state_dict())
+    routed.num_updates = 2
+    routed.ramp_gate()
+    torch.manual_seed(1)
+    loss1 = routed.world_model_loss(*batch)[0]  # the reward gate's routing is not in the loss
+    assert float((loss0 - loss1).detach()) == pytest.approx(0.25 * float(out0["gate_routing"]), rel=1e-4, abs=1e-7)
+    assert routed.cfg.family() == "prism-k4-routing0.5"
+
+
+def test_responsibilities_against_a_hand_computation():
+    """r_k = w_k exp(-e_k / s) / sum_j w_j exp(-e_j / s), s = T mean_k e_k, by hand; the cross-entropy's gradient in the
+    logits is w - r; in the agent, the errors are those of each expert's own one-hot prediction through the shared head."""
+    w, e, T = torch.tensor([[0.5, 0.3, 0.2], [0.2, 0.2, 0.6]]), torch.tensor([[1.0, 2.0, 3.0], [0.5, 0.5, 0.2]]), 0.5
+    hand = []
+    for w_row, e_row in zip(w.tolist(), e.tolist()):
+        s = T * sum(e_row) / 3
+        unnormalised = [wk * math.exp(-ek / s) for wk, ek in zip(w_row, e_row)]
+        hand.append([u / sum(unnormalised) for u in unnormalised])
+    np.testing.assert_allclose(prism.responsibilities(w, e, T).numpy(), hand, rtol=1e-5)
+    equal = prism.responsibilities(w, torch.ones(2, 3), T)  # experts that predict alike leave the gate's prior
+    np.testing.assert_allclose(equal.numpy(), w.numpy(), rtol=1e-5)
+    logits = torch.randn(2, 3, requires_grad=True)
+    r = torch.tensor(hand)
+    prism.responsibility_loss(torch.softmax(logits, -1), r).backward()
+    expected = (torch.softmax(logits, -1) - r).detach() / 2  # the mean over 2 samples
+    np.testing.assert_allclose(logits.grad.numpy(), expected.numpy(), atol=1e-6)
+    torch.manual_seed(0)  # the block's expert outputs: the forward with the gate replaced by each one-hot in turn
+    block = prism.PrismBlock(6, 5, num_experts=3, expert_dim=8, gate_objective="responsibility")
+    x = torch.randn(4, 6)
+    _, info = block(x, diagnostics=True)
+    for k in range(3):
+        one_hot = prism.PrismBlock(6, 5, num_experts=3, expert_dim=8)
+        one_hot.load_state_dict(block.state_dict())
+        one_hot.gate.forward = lambda c, tau, k=k: torch.eye(3)[[k] * len(c)]
+        torch.testing.assert_close(info["expert_y"][:, k], one_hot(x), rtol=1e-5, atol=1e-6)
+    block.fused = True  # the compiled form's coefficients give the same v_k
+    torch.testing.assert_close(block(x, diagnostics=True)[1]["expert_y"], info["expert_y"], rtol=1e-4, atol=1e-5)
+    torch.manual_seed(0)  # the agent's objective, step by step from the dynamics' own expert latents
+    agent, batch = tiny_agent(gate_objective="responsibility", gate_coef=1.0, gate_warmup=1), filled_buffer().sample(8, "cpu")
+    agent.num_updates = 1
+    agent.ramp_gate()
+    obs, action = batch[0], batch[1]
+    with torch.no_grad():
+        next_z, z = agent.model.encode(obs[1:]), agent.model.encode(obs[0])
+        total = 0.0
+        for t in range(agent.cfg.horizon):
+            _, info = agent.model.next(z, action[t], diagnostics=True)
+            errors = ((info["expert_z"] - next_z[t][:, None]) ** 2).mean(-1)
+            r = prism.responsibilities(info["w"], errors, agent.cfg.gate_temperature)
+            total += agent.cfg.rho**t * -(r * torch.log(info["w"])).sum(-1).mean()
+            z = agent.model.next(z, action[t])
+    _, out, _ = agent.world_model_loss(*batch[:3])
+    assert float(out["gate_loss"]) == pytest.approx(float(total) / agent.cfg.horizon, rel=1e-4)
 
 
 def test_tau_schedules_against_their_formulas():
@@ -823,10 +866,13 @@ def test_small_preset_and_run_names():
     assert train.apply_preset(train.Args()) == train.Args()
     cfg = tdmpc.AgentConfig(gate_top_k=2, tau_schedule="feedback")  # on the default linear gate, no balance
     assert cfg.family() == "prism-k4-top2-feedback-tau" and "top-2 gate, feedback tau" in cfg.describe()
-    routing = [tdmpc.AgentConfig(gate="layernorm", gate_balance=0.01, gate_balance_gates=g, gate_balance_within=w).family()
-               for g, w in (("dynamics", "task"), ("both", "batch"))]  # the routing gate, its objective's options  # fmt: skip
-    assert routing == ["prism-k4-layernorm-gate-balance0.01", "prism-k4-layernorm-gate-balance0.01-both-batchwide"]
-    assert tdmpc.AgentConfig(gate_balance_within="batch").family() == "prism-k4"  # no balance: nothing to take within
+    names = [tdmpc.AgentConfig(gate="layernorm", gate_objective=o, gate_within=w, expert_compete=c).family()
+             for o, w, c in (("routing", "task", 0), ("routing", "batch", 0), ("responsibility", "batch", 0.1))]  # fmt: skip
+    assert names == ["prism-k4-layernorm-gate-routing0.01", "prism-k4-layernorm-gate-routing0.01-batchwide",
+                     "prism-k4-layernorm-gate-responsibility0.01-compete0.1"]  # fmt: skip
+    assert tdmpc.AgentConfig(gate_within="batch").family() == "prism-k4"  # no objective: nothing to take within
+    legacy = tdmpc.agent_config({"gate": "layernorm", "gate_balance": 0.01, "gate_balance_within": "batch"})
+    assert (legacy.gate_objective, legacy.gate_coef, legacy.gate_within) == ("routing", 0.01, "batch")
 
 
 def killed_and_resumed(args, marker, delay, run_dir):

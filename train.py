@@ -121,7 +121,8 @@ def check_args(args: Args) -> None:
         raise UsageError(f"--gate-top-k {a.gate_top_k} must be between 0 (dense) and --num-experts {a.num_experts}")
     checks = [(args, "steps eval_freq eval_episodes checkpoint_freq log_freq", "positive"), (args, "seed_steps", ">= 0"),
               (a, "horizon batch_size num_samples iterations num_elites lr gs_eps tau_start tau_end temperature min_std",
-               "positive"), (a, "gate_balance gate_balance_warmup", ">= 0")]  # fmt: skip
+               "positive"), (a, "gate_coef gate_warmup expert_compete", ">= 0"),
+              (a, "gate_temperature", "positive")]  # fmt: skip
     for config, names, bound in checks:
         for name in names.split():
             value = getattr(config, name)
@@ -204,7 +205,7 @@ class CSVLog:
 
 TRAIN_FIELDS = ("step agent_step episode episode_reward sps skipped_updates consistency_loss reward_loss value_loss pi_loss "
                 "pi_entropy grad_norm q_scale tau latent_var latent_rank identity_ratio gate_entropy gate_routing ortho_error "
-                "expert_load_max reward_gate_entropy reward_gate_routing reward_expert_load_max").split()  # fmt: skip
+                "expert_load_max reward_gate_entropy reward_gate_routing reward_expert_load_max gate_loss expert_best_error").split()  # fmt: skip
 
 
 def prepare(args: Args) -> tuple[Args, Path, str]:

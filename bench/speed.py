@@ -69,15 +69,15 @@ class BenchSpeed(ev.Speed):
     """the prism/moe gate network (train.py --gate)"""
     gate_top_k: int = tdmpc.AgentConfig.gate_top_k
     """train.py --gate-top-k"""
-    gate_balance: float = tdmpc.AgentConfig.gate_balance
-    """train.py --gate-balance (its term is on from the first update here: no warm-up)"""
+    gate_objective: prism.GateObjective = tdmpc.AgentConfig.gate_objective
+    """train.py --gate-objective (on from the first update here: no warm-up)"""
 
 
 def gate_options(cmd: "BenchSpeed", family: str) -> dict:
-    """The AgentConfig settings of --gate, --gate-top-k, --gate-balance (none for the mlp, which has no gate)."""
+    """The AgentConfig settings of --gate, --gate-top-k, --gate-objective (none for the mlp, which has no gate)."""
     if family == "mlp":
         return {}
-    return {"gate": cmd.gate, "gate_top_k": cmd.gate_top_k, "gate_balance": cmd.gate_balance, "gate_balance_warmup": 0}
+    return {"gate": cmd.gate, "gate_top_k": cmd.gate_top_k, "gate_objective": cmd.gate_objective, "gate_warmup": 0}
 
 
 def fresh_processes():
