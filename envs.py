@@ -15,16 +15,21 @@ Run: python -c "import envs; e = envs.make_env('walker-run', 0); print(e.reset()
 
 import os
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # headless rendering (Mesa's software EGL works without a GPU); user's value wins
+# The OpenGL backend is loaded when something first renders (load_renderer), not at import: a machine without EGL (a GPU
+# server, a container) still trains and tests. MUJOCO_GL names it (default egl: Mesa's software EGL works without a GPU).
+MUJOCO_GL = os.environ.get("MUJOCO_GL", "egl")
+os.environ["MUJOCO_GL"] = "disable"  # dm_control reads it once, at import
 
 import difflib
 
 import mujoco
 import numpy as np
-from dm_control import mjcf, suite
+from dm_control import _render, mjcf, suite
 from dm_control.rl import control
 from dm_control.suite import ball_in_cup, cheetah, hopper, pendulum, reacher, walker
 from dm_control.utils import rewards
+
+os.environ["MUJOCO_GL"] = MUJOCO_GL  # the user's setting again, for child processes
 
 EPISODE_ENV_STEPS = 1000  # every DMC task here: time limit / control timestep
 _INF = float("inf")
@@ -392,7 +397,15 @@ class DMCEnv:
 
     def render(self, width: int = 320, height: int = 240, camera_id: int = 0) -> np.ndarray:
         """(height, width, 3) uint8 frame."""
+        load_renderer()
         return self.physics.render(height=height, width=width, camera_id=camera_id)
+
+
+def load_renderer() -> None:
+    """Load the OpenGL backend that MUJOCO_GL names into dm_control, once (dm_control's own importers)."""
+    importers = {"egl": _render._import_egl, "glfw": _render._import_glfw, "osmesa": _render._import_osmesa}
+    if _render.BACKEND in _render.constants.NO_RENDERER and MUJOCO_GL in importers:
+        _render.Renderer, _render.BACKEND = importers[MUJOCO_GL](), MUJOCO_GL
 
 
 def make_env(

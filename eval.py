@@ -32,8 +32,7 @@ from scipy import stats  # comes with dm-control
 import envs
 import prism
 import tdmpc
-from tdmpc import UsageError, resolve_device
-from train import evaluate, parse_cli
+from train import UsageError, bf16_warning, describe_block, evaluate, parse_cli, resolve_device
 
 PUBLISHED = Path(__file__).resolve().parent / "published"  # shipped with the repository (published/README.md)
 
@@ -64,7 +63,7 @@ def label(config: dict, seed: bool = True) -> str:
     update = f", {a['policy_update']} policy" if a.get("policy_update", "tdmpc2") != "tdmpc2" else ""
     update += ", no mpc" if not a.get("mpc", True) else ""
     run = f", s{config['seed']}" if seed else ""
-    return f"{tdmpc.agent_config(a).describe()} (size {a['model_size']}{width}{update}{run})"
+    return f"{describe_block(tdmpc.agent_config(a))} (size {a['model_size']}{width}{update}{run})"
 
 
 @dataclass
@@ -146,6 +145,41 @@ def mi_test(x: np.ndarray, y: np.ndarray, permutations: int, seed: int) -> dict:
     mi, shuffled = mutual_information(x, y), np.array([mutual_information(x, rng.permutation(y)) for _ in range(permutations)])
     return {"mi_bits": mi, "shuffled_mean": float(shuffled.mean()), "shuffled_p95": float(np.percentile(shuffled, 95)),
             "p_value": float((1 + (shuffled >= mi).sum()) / (1 + permutations))}  # fmt: skip
+
+
+def conditional_mi_test(x: np.ndarray, y: np.ndarray, strata: np.ndarray, permutations: int, seed: int) -> dict:
+    """I(x; y | stratum) = sum_s p(s) I(x; y | s) in bits, against y shuffled within each stratum (which keeps what the
+    strata explain and removes the rest): its 95th percentile and the permutation p-value."""
+    rng, groups = np.random.default_rng(seed), [np.flatnonzero(strata == s) for s in np.unique(strata)]
+
+    def cmi(labels):
+        return sum(len(g) / len(x) * mutual_information(x[g], labels[g]) for g in groups)
+
+    def shuffled():
+        out = y.copy()
+        for g in groups:
+            out[g] = y[rng.permutation(g)]
+        return out
+
+    mi, null = cmi(y), np.array([cmi(shuffled()) for _ in range(permutations)])
+    return {"cmi_bits": mi, "cmi_shuffled_p95": float(np.percentile(null, 95)),
+            "cmi_p_value": float((1 + (null >= mi).sum()) / (1 + permutations))}  # fmt: skip
+
+
+def posture_strata(obs: np.ndarray, k: int = 4, seed: int = 0, iterations: int = 50) -> np.ndarray:
+    """k-means clusters (L,) of standardised observations (L, O): coarse states, posture first (a fallen walker, an upright
+    one), for any domain and from observations alone, so that the evaluation episodes and a replay buffer (which holds no
+    physics state) are stratified alike. Lloyd's algorithm from k distinct observations drawn at random."""
+    x = (obs - obs.mean(0)) / (obs.std(0) + 1e-6)
+    rng = np.random.default_rng(seed)
+    centres = x[rng.choice(len(x), size=min(k, len(x)), replace=False)]
+    for _ in range(iterations):
+        label = ((x[:, None] - centres[None]) ** 2).sum(-1).argmin(1)
+        new = np.stack([x[label == j].mean(0) if (label == j).any() else centres[j] for j in range(len(centres))])
+        if np.allclose(new, centres):
+            break
+        centres = new
+    return label
 
 
 def recovery_steps(x: np.ndarray, push_at: int, push_end: int, window: int, tolerance: float, settle: int) -> int | None:
@@ -477,7 +511,8 @@ def run_gradients(cmd: Gradients) -> None:
 
 @dataclass
 class Gating(OneTask):
-    """Paper Fig. 9 and §III-C: gate weights and entropy under a push, recovery times, gate-contact mutual information."""
+    """Paper Fig. 9 and §III-C: gate weights and entropy under a push, recovery times, gate-contact mutual information, also
+    within posture strata (k-means clusters of the observations), and the gate's MI with those strata."""
 
     push_at: int = 200
     """agent step at which the push starts"""
@@ -493,6 +528,8 @@ class Gating(OneTask):
     """consecutive agent steps inside the band that count as recovered"""
     permutations: int = 200
     """shuffled-contact permutations of the MI baseline"""
+    strata: int = 4
+    """posture strata of the MI within posture: k-means clusters of the episode's observations (posture_strata)"""
 
 
 def gating_result(cmd: Gating, meta: dict, agent: tdmpc.TDMPC2, config: dict, task_envs: list, chosen: tuple) -> dict:
@@ -523,6 +560,9 @@ def gating_result(cmd: Gating, meta: dict, agent: tdmpc.TDMPC2, config: dict, ta
     if contacts.shape[1]:
         pattern = (contacts * (1 << np.arange(contacts.shape[1]))).sum(1)  # (L,) contact vector as one integer
         r["mi_argmax"] = mi_test(u["w"].argmax(1), pattern, cmd.permutations, cmd.seed)
+        strata = posture_strata(u["obs"][:-1], cmd.strata, cmd.seed)  # MI within posture clusters, and what they carry
+        r["mi_within_posture"] = conditional_mi_test(u["w"].argmax(1), pattern, strata, cmd.permutations, cmd.seed)
+        r["posture_mi_bits"] = mutual_information(u["w"].argmax(1), strata)
     return r | {"per_step": {kind: {k: run[k] for k in ("reward", "entropy", "w", "contacts")} for kind, run in runs.items()}}
 
 
@@ -556,8 +596,9 @@ def run_gating(cmd: Gating) -> None:
     save_figure(fig, out / "gating.png", f"shaded: push of {tuple(cmd.force)} N on the root body", y=0.005)
     (out / "gating.json").write_text(json.dumps(results, indent=1, default=lambda x: x.tolist()) + "\n")
     columns = ["model", "entropy_episode", "load_max", "routing", "entropy_before", "entropy_during", "entropy_after",
-               "return_lost", "entropy_recovery_s", "reward_recovery_s", "mi_bits", "shuffled_p95"]  # fmt: skip
-    print_table([r | r.get("mi_argmax", {}) for r in results], columns)  # mi_argmax's columns flat
+               "return_lost", "entropy_recovery_s", "reward_recovery_s", "mi_bits", "shuffled_p95", "cmi_bits",
+               "cmi_shuffled_p95", "posture_mi_bits"]  # fmt: skip
+    print_table([r | r.get("mi_argmax", {}) | r.get("mi_within_posture", {}) for r in results], columns)
     print(f"wrote {out / 'gating.png'}, {out / 'gating.json'} (entropy in nats, MI in bits, recovery from the push end)")
 
 
@@ -742,7 +783,7 @@ def with_rel_speed(rows: list[dict]) -> list[dict]:
 def run_speed(cmd: Speed) -> None:
     require_positive(repeats=cmd.repeats, num_samples=cmd.num_samples, iterations=cmd.iterations,
                      num_experts=min(cmd.num_experts, default=1))  # fmt: skip
-    if warning := tdmpc.bf16_warning(resolve_device(cmd.device), cmd.precision):
+    if warning := bf16_warning(resolve_device(cmd.device), cmd.precision):
         print(warning, file=sys.stderr)
     torch.set_num_threads(cmd.threads or torch.get_num_threads())
     env, rows = envs.make_env(cmd.task, 0), []
@@ -765,6 +806,7 @@ PROBE_VARIANTS = {  # name -> AgentConfig overrides of PROBE_SETTINGS; "prism": 
     "prism-layernorm-gate-top2": LN | {"gate_top_k": 2}, "prism-routing-gate": ROUTING,
     "prism-feedback-tau": FEEDBACK, "prism-layernorm-gate-feedback-tau": LN | FEEDBACK,
     "prism-responsibility": RESP, "prism-responsibility0.1": RESP | {"gate_coef": 0.1},
+    "prism-responsibility1": RESP | {"gate_coef": 1.0}, "prism-responsibility0.1-T0.3": RESP | {"gate_coef": 0.1, "gate_temperature": 0.3},
     "prism-layernorm-responsibility": LN | RESP, "prism-layernorm-responsibility0.1": LN | RESP | {"gate_coef": 0.1},
     "prism-responsibility-compete": RESP | {"expert_compete": 0.1},
     "prism-layernorm-responsibility-compete": LN | RESP | {"expert_compete": 0.1},
@@ -808,24 +850,31 @@ def synthetic_episodes(episodes: int, seed: int, length: int = 200, obs_dim: int
                        offset: float = 0.0):  # fmt: skip
     """A switched linear system with known modes: mode(x) = 2 [h1.x > 0] + [h2.x > 0], x' = 0.9 Q_m x + B_m a + c_m + noise
     with Q_m orthogonal, r = tanh(w_m.x + v_m.a). Returns episodes (obs (L+1, O), action (L, A), reward (L,)) of uniform
-    random actions, and each transition's mode (L,). offset: every other episode is observed at x + offset d, d a unit
-    vector orthogonal to h1 and h2, so the shift changes neither the mode nor the dynamics of x."""
+    random actions, and each transition's mode (L,). offset > 0 adds a nuisance: a unit direction d orthogonal to h1 and h2
+    that nothing sees (Q_m, B_m, c_m, w_m and the noise act on the rest, and x's coordinate along d is carried over
+    unchanged), with every other episode started offset along d: the shift changes no mode, transition or reward."""
     rng = np.random.default_rng(1000 + seed)
     hyperplanes = rng.normal(size=(2, obs_dim))
-    direction = np.linalg.qr(np.concatenate([hyperplanes.T, rng.normal(size=(obs_dim, 1))], 1))[0][:, 2]  # _|_ h1, h2
     rotations = np.linalg.qr(rng.normal(size=(4, obs_dim, obs_dim)))[0]  # (4, O, O)
     inputs, offsets = rng.normal(size=(4, obs_dim, action_dim)) * 0.3, rng.normal(size=(4, obs_dim)) * 0.3
     reward_w, reward_v = rng.normal(size=(4, obs_dim)) * 0.5, rng.normal(size=(4, action_dim)) * 0.5
+    keep, carry = np.eye(obs_dim), np.zeros((obs_dim, obs_dim))  # the projection off d, and d d^T
+    if offset > 0:  # its own generator: the system without the nuisance stays as it was
+        d = np.linalg.qr(np.concatenate([hyperplanes.T, np.random.default_rng(2000 + seed).normal(size=(obs_dim, 1))], 1))[0]
+        carry = np.outer(d[:, 2], d[:, 2])
+        keep = np.eye(obs_dim) - carry
+        rotations, inputs, offsets, reward_w = keep @ rotations @ keep, keep @ inputs, offsets @ keep, reward_w @ keep
     out, modes = [], []
     for _ in range(episodes):
         x, xs, actions, rewards, mode = rng.normal(size=obs_dim), [], [], [], []
+        if offset > 0 and len(out) % 2:
+            x = x + offset * d[:, 2]
         for _ in range(length):
             a, m = rng.uniform(-1, 1, action_dim), int(2 * (hyperplanes[0] @ x > 0) + (hyperplanes[1] @ x > 0))
             xs.append(x), actions.append(a), mode.append(m), rewards.append(np.tanh(reward_w[m] @ x + reward_v[m] @ a))
-            x = 0.9 * rotations[m] @ x + inputs[m] @ a + offsets[m] + 0.01 * rng.normal(size=obs_dim)
-        shift = offset * (len(out) % 2) * direction
-        out.append((np.array(xs + [x], np.float32) + shift.astype(np.float32), np.array(actions, np.float32),
-                    np.array(rewards, np.float32)))  # fmt: skip
+            noise = keep @ rng.normal(size=obs_dim)
+            x = 0.9 * rotations[m] @ x + carry @ x + inputs[m] @ a + offsets[m] + 0.01 * noise
+        out.append((np.array(xs + [x], np.float32), np.array(actions, np.float32), np.array(rewards, np.float32)))
         modes.append(np.array(mode))
     return out, modes
 

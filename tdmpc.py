@@ -52,7 +52,8 @@ class AgentConfig:
     gate_objective: prism.GateObjective = "none"
     """what trains the dynamics gate besides the world-model loss: none; routing (maximise I(sample; expert) =
     H(mean_B w) - mean_B H(w)); responsibility (a cross-entropy toward each expert's posterior responsibility for the
-    transition, r_k ~ w_k exp(-e_k / s), e_k the error of that expert's own prediction of the next latent)"""
+    transition, r_k ~ w_k exp(-e_k / s), e_k the error of that expert's own prediction of the next latent, and the load
+    balance H(mean_B w))"""
     gate_coef: float = 0.01
     """weight of the gate objective in the world-model loss"""
     gate_warmup: int = 10_000
@@ -141,35 +142,6 @@ class AgentConfig:
         mlp = self.mlp_dim or mlp
         return dict(enc=self.enc_dim or enc, mlp=mlp, latent=self.latent_dim or latent, expert=self.expert_dim or mlp // 2,
                     num_q=num_q, task=self.task_dim or 96)  # fmt: skip
-
-    def block_options(self) -> list[tuple[str, str]]:
-        """The block's non-default settings as (run-name part, description): [("linear-gate", "linear gate"), ...]."""
-        d, coef = AgentConfig.__dataclass_fields__, f"{self.gate_coef:g}"
-        objective = self.gate_objective != "none"
-        options = [
-            (self.residual != d["residual"].default, f"{self.residual}-residual", f"{self.residual} residual"),
-            (self.mixture != d["mixture"].default, f"{self.mixture}-mixture", f"{self.mixture} mixture"),
-            (self.gate != d["gate"].default, f"{self.gate}-gate", f"{self.gate} gate"),
-            (self.gate_top_k > 0, f"top{self.gate_top_k}", f"top-{self.gate_top_k} gate"),
-            (objective, f"{self.gate_objective}{coef}", f"{self.gate_objective} objective x{coef}"),
-            (objective and self.gate_objective == "routing" and self.gate_within != "task", "batchwide", "over the batch"),
-            (self.expert_compete > 0, f"compete{self.expert_compete:g}", f"competing experts x{self.expert_compete:g}"),
-            (self.tau_schedule != "linear", f"{self.tau_schedule}-tau", f"{self.tau_schedule} tau"),
-        ]
-        return [(name, text) for differs, name, text in options if differs]
-
-    def family(self) -> str:
-        """Run-name part: 'mlp', 'prism-k4', 'moe-k2', plus the non-default block options ('prism-k4-layernorm-gate-top2')."""
-        if self.dynamics == "mlp":
-            return "mlp"
-        return f"{self.dynamics}-k{self.num_experts}" + "".join(f"-{name}" for name, _ in self.block_options())
-
-    def describe(self) -> str:
-        """Human-readable block: 'mlp' or 'prism K=4, h=64' with the block's options when not the default."""
-        if self.dynamics == "mlp":
-            return "mlp"
-        text = f"{self.dynamics} K={self.num_experts}, h={self.widths()['expert']}"
-        return text + "".join(f", {text}" for _, text in self.block_options())
 
 
 def symlog(x):
@@ -336,12 +308,13 @@ def effective_rank(z: torch.Tensor) -> torch.Tensor:
 @torch.no_grad()
 def latent_health(z: torch.Tensor, next_z: torch.Tensor, consistency: torch.Tensor, rho: torch.Tensor) -> dict:
     """Latent statistics of one batch, z (B, L) the encoded first observations, next_z (H, B, L) the consistency targets:
-    latent_var (variance over the batch, mean over features), latent_rank (effective_rank) and identity_ratio, the
-    consistency loss over that of predicting z_t+1 = z_t (rho-weighted alike): near 1 when the latent barely moves."""
+    latent_var (variance over the batch, mean over features) and identity_ratio, the consistency loss over that of
+    predicting z_t+1 = z_t (rho-weighted alike): near 1 when the latent barely moves. (The latent's effective_rank, an
+    eigensolve with a host sync, is taken at log time from TDMPC2.latents.)"""
     prev = torch.cat([z.unsqueeze(0), next_z[:-1]])  # (H, B, L): z_t for each target z_t+1
     identity = (rho * (next_z - prev).pow(2).mean(dim=(1, 2))).sum() / len(rho)
     identity_ratio = consistency / (identity + 1e-12)
-    return {"latent_var": z.var(0).mean(), "latent_rank": effective_rank(z), "identity_ratio": identity_ratio}
+    return {"latent_var": z.var(0).mean(), "identity_ratio": identity_ratio}
 
 
 class NonFiniteError(RuntimeError):
@@ -361,12 +334,13 @@ class TDMPC2:
         m = self.model
         rest = [p for n, p in m.named_parameters() if not n.startswith(("encoder.", "pi.", "target_qs."))]
         groups = [{"params": m.encoder.parameters(), "lr": cfg.lr * 0.3}, {"params": rest}]
-        self.optim = torch.optim.Adam(groups, lr=cfg.lr, fused=True)  # fused: one kernel for all parameters
-        self.pi_optim = torch.optim.Adam(m.pi.parameters(), lr=cfg.lr, eps=1e-5, fused=True)
+        capturable = self.device.type == "cuda"  # its step count on the device: no host sync, and CUDA-graph safe
+        self.optim = torch.optim.Adam(groups, lr=cfg.lr, fused=True, capturable=capturable)  # fused: one kernel for all
+        self.pi_optim = torch.optim.Adam(m.pi.parameters(), lr=cfg.lr, eps=1e-5, fused=True, capturable=capturable)
         self.scale = RunningScale().to(self.device)
         lengths = torch.as_tensor(episode_lengths, dtype=torch.float32)  # episode length L in agent steps, one per task
         self.discounts = ((lengths / 5 - 1) / (lengths / 5)).clamp(0.95, 0.995).to(self.device)  # (num_tasks,)
-        self.num_updates = 0
+        self.num_updates, self.latents, self.cuda_graphs = 0, None, False
         self.prev_mean = torch.zeros(cfg.horizon, action_dim, device=self.device)
         self.gate_ramp = torch.zeros((), device=self.device)  # the gate objective's warm-up, 0 to 1 (a tensor: no recompiles)
         self.set_tau()
@@ -383,6 +357,12 @@ class TDMPC2:
             block.fused = True
         for name in ("plan", "world_model_loss", "policy_loss"):  # fullgraph: a graph break is an error, not a slowdown
             setattr(self, name, torch.compile(getattr(self, name), fullgraph=True, **options))
+        self.cuda_graphs = self.device.type == "cuda"
+
+    def mark_step(self) -> None:
+        """Before a compiled call on CUDA: a new step of the CUDA graphs, whose earlier outputs the caller has consumed."""
+        if self.cuda_graphs:
+            torch.compiler.cudagraph_mark_step_begin()
 
     def autocast(self):
         """The planner's and the losses' context: bf16 autocast under precision bf16 (see Precision), else a no-op."""
@@ -420,7 +400,10 @@ class TDMPC2:
             mean = torch.zeros_like(self.prev_mean)
             if not t0:
                 mean[:-1] = self.prev_mean[1:]  # warm start: last step's plan, shifted by one step
-            return self.plan(obs, task_t, mean, eval_mode).cpu().numpy()
+            self.mark_step()
+            action, mean = self.plan(obs, task_t, mean, eval_mode)
+            self.prev_mean.copy_(mean)  # outside the compiled plan: a graph that mutates no input can be a CUDA graph
+            return action.cpu().numpy()
 
     def value(self, z, actions, task):
         """Estimated return of action sequences (H, N, A) from latents z (N, L): sum gamma^t r_t + gamma^H Q(z_H, pi(z_H))."""
@@ -435,7 +418,8 @@ class TDMPC2:
 
     @torch.no_grad()
     def plan(self, obs, task, mean, eval_mode: bool):
-        """MPPI (TD-MPC2's) from the initial mean (H, A): policy-prior trajectories plus Gaussian samples, refit to elites."""
+        """MPPI (TD-MPC2's) from the initial mean (H, A): policy-prior trajectories plus Gaussian samples, refit to elites.
+        Returns the action (A,) and the final mean (H, A), the next step's warm start."""
         cfg, H, A = self.cfg, self.cfg.horizon, self.action_dim
         mask = torch.ones(A, device=self.device) if task is None else self.model.action_masks[task[0]]
         z0 = self.model.encode(obs, task)  # (1, L)
@@ -465,8 +449,7 @@ class TDMPC2:
         action = elite_actions[0].index_select(0, choice)[0]  # (A,); an index tensor, not .item(): no graph break
         if not eval_mode:
             action = action + std[0] * torch.randn(A, device=self.device)
-        self.prev_mean.copy_(mean)
-        return action.clamp(-1, 1) * mask
+        return action.clamp(-1, 1) * mask, mean
 
     # ---------------------------------------------------------------- learning
     def td_target(self, next_z, reward, task):
@@ -482,8 +465,11 @@ class TDMPC2:
         cfg, m = self.cfg, self.model
         tau = m.moe_blocks()[0].tau.clone() if m.moe_blocks() else torch.ones(())  # the dynamics gate's, used below
         m.train()
+        self.mark_step()
         with self.autocast():  # the forward pass only; backward runs each op in its forward's dtype
             loss, out, zs = self.world_model_loss(obs, action, reward, task)
+        if self.cuda_graphs:  # the policy loss's graph replays into these outputs' memory: keep copies
+            out, zs = {k: v.clone() for k, v in out.items()}, zs.clone()
         self.optim.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = nn.utils.clip_grad_norm_([p for g in self.optim.param_groups for p in g["params"]], cfg.grad_clip)
@@ -491,6 +477,7 @@ class TDMPC2:
                  "gate_entropy": "gate weights"}  # fmt: skip
         self.check_finite({text: out[k] for k, text in names.items() if k in out} | {"world-model gradient": grad_norm})
         self.optim.step()
+        self.latents = zs[0].clone()  # the batch's encoded first observations, for effective_rank at log time
         pi_loss, pi_entropy = self.update_pi(zs, task)
         with torch.no_grad():
             for p_target, p in zip(m.target_qs.parameters(), m.qs.parameters()):
@@ -548,8 +535,9 @@ class TDMPC2:
 
     def gate_loss(self, infos: list[dict], next_z: torch.Tensor, rho: torch.Tensor, task) -> tuple:
         """The dynamics gate's objective over the H steps (infos: the block's, with `gate_w` (B, K) and, for responsibility,
-        `expert_z` (B, K, L)): minus the routing information, or the cross-entropy toward the responsibilities of the
-        experts' own predictions of next_z (H, B, L), rho-weighted as the consistency loss. Returns (objective, the
+        `expert_z` (B, K, L)): minus the routing information; or the cross-entropy toward the responsibilities of the
+        experts' own predictions of next_z (H, B, L) minus the batch's load entropy H(mean_B w) (without it, the gate
+        collapses onto the expert that is best on average), rho-weighted as the consistency loss. Returns (objective, the
         experts' responsibility-weighted error sum_k r_k e_k (0 for routing), metrics)."""
         cfg, H = self.cfg, self.cfg.horizon
         if cfg.gate_objective == "routing":
@@ -557,18 +545,21 @@ class TDMPC2:
             route = lambda w: prism.routing_information(w, groups, len(self.model.action_masks))  # noqa: E731
             objective = torch.stack([route(i["gate_w"]) for i in infos]).mean()
             return -objective, 0.0, {"gate_loss": -objective.detach()}
-        gate_loss, compete, best = 0.0, 0.0, 0.0
+        gate_loss, balance, compete, best = 0.0, 0.0, 0.0, 0.0
         for t, info in enumerate(infos):
             errors = (info["expert_z"] - next_z[t].unsqueeze(-2)).pow(2).mean(-1)  # (B, K), each expert's own MSE
             r = prism.responsibilities(info["w"], errors.detach(), cfg.gate_temperature)
             gate_loss = gate_loss + rho[t] * prism.responsibility_loss(info["gate_w"], r)
+            balance = balance + rho[t] * prism.gate_entropy(info["gate_w"].mean(0))  # H(mean_B w): against a collapse
             compete = compete + rho[t] * (r * errors).sum(-1).mean()
             best = best + errors.detach().min(-1).values.mean() / H
-        return gate_loss / H, compete / H, {"gate_loss": gate_loss.detach() / H, "expert_best_error": best}
+        metrics = {"gate_loss": gate_loss.detach() / H, "expert_best_error": best}
+        return (gate_loss - balance) / H, compete / H, metrics
 
     def update_pi(self, zs, task):
         """One policy-prior step on the world-model update's detached latents zs (H+1, B, L); returns (loss, mean entropy).
         Only the policy's parameters get gradients (an imagined rollout's cross the dynamics without reaching them)."""
+        self.mark_step()
         with self.autocast():
             loss, entropy = self.policy_loss(zs, task)
         params = list(self.model.pi.parameters())
@@ -704,35 +695,6 @@ OPTIMISER_KEYS = ("optim", "pi_optim")  # the parts of TDMPC2.state_dict() that 
 
 class CheckpointError(Exception):
     """A checkpoint that cannot be used: missing, corrupted, from another version or another configuration."""
-
-
-class UsageError(Exception):
-    """A mistake on the command line of train.py or eval.py: printed as one line, exit code 2."""
-
-
-def resolve_device(device: str) -> str:
-    """--device: auto is CUDA when present, else the CPU; asking for CUDA without it is a UsageError."""
-    if device == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise UsageError(f"--device {device} asked for CUDA, which this torch build or machine lacks: use --device cpu")
-    return device
-
-
-def cpu_has_bf16_units() -> bool:
-    """Whether oneDNN finds bf16 arithmetic on this CPU (x86: AVX512-BF16 or AMX; Arm: the BF16 extension)."""
-    try:
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    except (AttributeError, RuntimeError):  # a torch build without oneDNN
-        return torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
-
-
-def bf16_warning(device: str, precision: str) -> str | None:
-    """A one-line warning for --precision bf16 on a CPU without bf16 units (torch falls back to a slow matmul), else None."""
-    if precision != "bf16" or torch.device(device).type != "cpu" or cpu_has_bf16_units():
-        return None
-    return ("warning: --precision bf16 on a CPU without bf16 units (AVX512-BF16 / AMX): its matmuls fall back to a "
-            "reference kernel, an agent step ~15x slower than float32; use --precision fp32 on this machine")  # fmt: skip
 
 
 def save_checkpoint(state: dict, path: Path) -> None:

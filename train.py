@@ -39,10 +39,71 @@ from tqdm import tqdm
 import envs
 import prism
 import tdmpc
-from tdmpc import UsageError
 
 ACTION_REPEAT = 2
-STRUCTURAL = ("task", "tasks", "seed", "buffer_size", "seed_steps", "episode_length", *tdmpc.AgentConfig.__dataclass_fields__)
+STRUCTURAL = ("task", "tasks", "seed", "buffer_size", "seed_steps", "episode_length", "preset",
+              *tdmpc.AgentConfig.__dataclass_fields__)
+
+
+class UsageError(Exception):
+    """A mistake on the command line of train.py or eval.py: printed as one line, exit code 2."""
+
+
+def resolve_device(device: str) -> str:
+    """--device: auto is CUDA when present, else the CPU; asking for CUDA without it is a UsageError."""
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise UsageError(f"--device {device} asked for CUDA, which this torch build or machine lacks: use --device cpu")
+    return device
+
+
+def cpu_has_bf16_units() -> bool:
+    """Whether oneDNN finds bf16 arithmetic on this CPU (x86: AVX512-BF16 or AMX; Arm: the BF16 extension)."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):  # a torch build without oneDNN
+        return torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+
+
+def bf16_warning(device: str, precision: str) -> str | None:
+    """A one-line warning for --precision bf16 on a CPU without bf16 units (torch falls back to a slow matmul), else None."""
+    if precision != "bf16" or torch.device(device).type != "cpu" or cpu_has_bf16_units():
+        return None
+    return ("warning: --precision bf16 on a CPU without bf16 units (AVX512-BF16 / AMX): its matmuls fall back to a "
+            "reference kernel, an agent step ~15x slower than float32; use --precision fp32 on this machine")  # fmt: skip
+
+
+def block_options(cfg: tdmpc.AgentConfig) -> list[tuple[str, str]]:
+    """The block's non-default settings as (run-name part, description): [("layernorm-gate", "layernorm gate"), ...]."""
+    d, coef = tdmpc.AgentConfig.__dataclass_fields__, f"{cfg.gate_coef:g}"
+    objective = cfg.gate_objective != "none"
+    options = [
+        (cfg.residual != d["residual"].default, f"{cfg.residual}-residual", f"{cfg.residual} residual"),
+        (cfg.mixture != d["mixture"].default, f"{cfg.mixture}-mixture", f"{cfg.mixture} mixture"),
+        (cfg.gate != d["gate"].default, f"{cfg.gate}-gate", f"{cfg.gate} gate"),
+        (cfg.gate_top_k > 0, f"top{cfg.gate_top_k}", f"top-{cfg.gate_top_k} gate"),
+        (objective, f"{cfg.gate_objective}{coef}", f"{cfg.gate_objective} objective x{coef}"),
+        (objective and cfg.gate_objective == "routing" and cfg.gate_within != "task", "batchwide", "over the batch"),
+        (cfg.expert_compete > 0, f"compete{cfg.expert_compete:g}", f"competing experts x{cfg.expert_compete:g}"),
+        (cfg.tau_schedule != "linear", f"{cfg.tau_schedule}-tau", f"{cfg.tau_schedule} tau"),
+    ]
+    return [(name, text) for differs, name, text in options if differs]
+
+
+def block_name(cfg: tdmpc.AgentConfig) -> str:
+    """The run name's block part: 'mlp', 'prism-k4', 'moe-k2', plus the non-default options ('prism-k4-layernorm-gate')."""
+    if cfg.dynamics == "mlp":
+        return "mlp"
+    return f"{cfg.dynamics}-k{cfg.num_experts}" + "".join(f"-{name}" for name, _ in block_options(cfg))
+
+
+def describe_block(cfg: tdmpc.AgentConfig) -> str:
+    """Human-readable block: 'mlp' or 'prism K=4, h=64' with the block's options when not the default."""
+    if cfg.dynamics == "mlp":
+        return "mlp"
+    text = f"{cfg.dynamics} K={cfg.num_experts}, h={cfg.widths()['expert']}"
+    return text + "".join(f", {text}" for _, text in block_options(cfg))
 
 
 @dataclass
@@ -89,23 +150,35 @@ class Args:
     """skip an update whose loss, gradient or gate weights are NaN/inf (and count it) instead of stopping the run"""
     buffer_size: int | None = None
     """replay capacity in environment steps (default: --steps, so nothing is overwritten)"""
-    preset: Literal["small"] | None = None
-    """small: the committed runs' CPU settings (width 128, latent 64, MPPI 64 x 2, batch 64, 100k env steps, 3 episodes)"""
+    preset: Literal["auto", "small", "paper"] = "auto"
+    """small: the committed runs' CPU settings (width 128, latent 64, MPPI 64 x 2, batch 64, 100k env steps, 3 episodes);
+    paper: TD-MPC2's defaults (model size 5, 1M env steps); auto: paper on CUDA, else small. Typed flags always win"""
     agent: Annotated[tdmpc.AgentConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=tdmpc.AgentConfig)
 
 
 PRESETS = {  # name -> (Args settings, AgentConfig settings)
     "small": (dict(steps=100_000, eval_episodes=3), dict(model_size=1, mlp_dim=128, enc_dim=128, latent_dim=64,
               num_samples=64, iterations=2, num_elites=16, num_pi_trajs=8, batch_size=64)),
+    "paper": ({}, {}),
 }  # fmt: skip
 
 
-def apply_preset(args: "Args") -> "Args":
-    """Set the preset's settings wherever the command line (or a resumed run's config) left the default."""
-    (run, agent), default = PRESETS.get(args.preset, ({}, {})), Args()  # no preset: no settings
-    run = {k: v for k, v in run.items() if getattr(args, k) == getattr(default, k)}
-    agent = {k: v for k, v in agent.items() if getattr(args.agent, k) == getattr(default.agent, k)}
-    return dataclasses.replace(args, **run, agent=dataclasses.replace(args.agent, **agent))
+def typed_flags(argv: list[str]) -> set[str]:
+    """The field names of Args and AgentConfig that a command line sets (--num-experts 4, --lr=1e-3, --no-mpc)."""
+    fields = set(Args.__dataclass_fields__) | set(tdmpc.AgentConfig.__dataclass_fields__)
+    names = {arg[2:].split("=")[0].replace("-", "_") for arg in argv if arg.startswith("--")}
+    return {name[3:] if name not in fields and name.startswith("no_") else name for name in names} & fields
+
+
+def apply_preset(args: "Args", typed: set[str]) -> "Args":
+    """The preset resolved (auto: paper with CUDA, else small) and its settings, except on the flags in `typed`."""
+    preset = args.preset
+    if preset == "auto":
+        preset = "paper" if resolve_device(args.device).startswith("cuda") else "small"
+    run, agent = PRESETS[preset]
+    run = {k: v for k, v in run.items() if k not in typed}
+    agent = {k: v for k, v in agent.items() if k not in typed}
+    return dataclasses.replace(args, preset=preset, **run, agent=dataclasses.replace(args.agent, **agent))
 
 
 def check_args(args: Args) -> None:
@@ -156,9 +229,9 @@ def lock_run_dir(run_dir: Path):
     return f
 
 
-def resolve_resume(args: Args) -> Args:
-    """Effective config of a resumed run: its config.json, with the flags given on this command line that are not
-    STRUCTURAL (those define the experiment: a resumed run keeps them)."""
+def resolve_resume(args: Args, typed: set[str]) -> Args:
+    """Effective config of a resumed run: its config.json, with the flags typed on this command line (`typed`) that are
+    not STRUCTURAL (those define the experiment: a resumed run keeps them)."""
     run_dir = Path(args.resume)
     if not (run_dir / "config.json").is_file() or not (run_dir / "checkpoint.pt").is_file():
         raise UsageError(f"--resume {run_dir}: no config.json and checkpoint.pt there; give a run directory of train.py")
@@ -170,8 +243,8 @@ def resolve_resume(args: Args) -> Args:
         raise UsageError(f"--resume {run_dir} holds a single-task run ({merged['task']}), not a multi-task one: drop --tasks")
     if given["task"] is not None and merged.get("tasks") is not None:
         raise UsageError(f"--resume {run_dir} holds a multi-task run on {envs.set_name(merged['tasks'])}, not one --task")
-    for name, value in given.items():
-        if name in ("resume", "run_dir") or value == default[name] or value == merged.get(name):
+    for name in sorted(typed - {"resume", "run_dir"}):
+        if (value := given[name]) == merged.get(name):
             continue
         if name in STRUCTURAL:
             raise UsageError(f"--resume {run_dir} holds a run with --{name.replace('_', '-')} {merged.get(name)}, not "
@@ -208,22 +281,22 @@ TRAIN_FIELDS = ("step agent_step episode episode_reward sps skipped_updates cons
                 "expert_load_max reward_gate_entropy reward_gate_routing reward_expert_load_max gate_loss expert_best_error").split()  # fmt: skip
 
 
-def prepare(args: Args) -> tuple[Args, Path, str]:
-    """The effective config (resume, default task, preset, task embedding size), checked; the run name and directory."""
+def prepare(args: Args, typed: set[str]) -> tuple[Args, Path, str]:
+    """The effective config (resume, default task, preset, task embedding size), checked; the run name and directory.
+    typed: the flags of the command line (typed_flags), which win over a preset and over a resumed run's config."""
     try:
         args = dataclasses.replace(args, tasks=None if args.tasks is None else envs.expand_tasks(args.tasks))
-        args = resolve_resume(args) if args.resume else args
+        args = resolve_resume(args, typed) if args.resume else apply_preset(args, typed)  # a saved config is resolved
         if args.tasks is None:
             args = dataclasses.replace(args, task=args.task or "walker-run")  # the default task
             envs.check_task(args.task)
     except ValueError as e:  # an unknown or repeated task, too few tasks, an unreadable config.json
         raise UsageError(str(e)) from None
-    args = apply_preset(args)
     check_args(args)
     if args.tasks and args.agent.task_dim is None:  # TD-MPC2: 96, and 64 for mt30 at model sizes 5-48
         mt30 = sorted(args.tasks) == sorted(envs.MT30) and args.agent.model_size >= 5
         args = dataclasses.replace(args, agent=dataclasses.replace(args.agent, task_dim=64 if mt30 else 96))
-    run_name = f"{envs.set_name(args.tasks) if args.tasks else args.task}__{args.agent.family()}__s{args.seed}"
+    run_name = f"{envs.set_name(args.tasks) if args.tasks else args.task}__{block_name(args.agent)}__s{args.seed}"
     run_dir = Path(args.run_dir or f"runs/{run_name}")
     if not args.resume and (run_dir / "checkpoint.pt").exists():
         raise UsageError(f"{run_dir} already holds a run: pass --resume {run_dir} to continue it, or choose another --run-dir")
@@ -242,12 +315,14 @@ class Run:
         self.args, self.run_dir, self.np_rng = args, run_dir, np.random.default_rng(args.seed)
         torch.manual_seed(args.seed)
         torch.set_num_threads(args.threads or torch.get_num_threads())
-        device = tdmpc.resolve_device(args.device)
-        if warning := tdmpc.bf16_warning(device, args.precision):
+        device = resolve_device(args.device)
+        if device.startswith("cuda"):  # TF32 matmuls, as official TD-MPC2 (the CPU is unaffected)
+            torch.set_float32_matmul_precision("high")
+        if warning := bf16_warning(device, args.precision):
             print(warning, file=sys.stderr)
-        if device == "cpu" and args.preset is None:
-            print("note: no GPU here: the default model plans ~2 agent steps/s on a 2-core CPU (its first evaluation takes "
-                  "~40 min); --preset small trains the committed runs' CPU settings, walker-run in about an hour")  # fmt: skip
+        if device == "cpu" and args.preset == "paper":
+            print("note: --preset paper on a CPU plans ~2 agent steps/s on 2 cores (its first evaluation takes ~40 min); "
+                  "--preset small trains the committed runs' CPU settings, walker-run in about an hour")  # fmt: skip
         cfg, self.task_names, self.multitask = args.agent, args.tasks or [args.task], args.tasks is not None
         self.train_envs = envs.make_envs(self.task_names, args.seed, args.episode_length)
         self.eval_envs = envs.make_envs(self.task_names, args.seed + 10_000, args.episode_length)
@@ -267,7 +342,7 @@ class Run:
         m, count, names = self.agent.model, prism.count_parameters, self.task_names
         shown = ", ".join(names) if len(names) <= 4 else ", ".join(names[:3]) + ", ..."
         tasks = f"{envs.set_name(names)} ({shown}), obs {obs_dim}, action {action_dim}, task dim {cfg.task_dim}"
-        print(f"{tasks if args.tasks else args.task} | {cfg.describe()} | size {cfg.model_size} | {device} | {run_dir}")
+        print(f"{tasks if args.tasks else args.task} | {describe_block(cfg)} | size {cfg.model_size} | {device} | {run_dir}")
         parts = {"encoder": m.encoder, "dynamics": m.dynamics, "reward": m.reward, "policy": m.pi, "Q ensemble": m.qs}
         print(f"parameters: {', '.join(f'{k} {count(v) / 1e6:.3f}M' for k, v in parts.items())}, total "
               f"{count(m) - count(m.target_qs):,}; replay buffer: {self.buffer.nbytes / 1e6:.1f} MB for {capacity:,} "
@@ -277,6 +352,8 @@ class Run:
         """checkpoint.pt at an episode end: agent, buffer, counters and every RNG state, so a resumed run is bit-identical."""
         rng = {"numpy": self.np_rng.bit_generator.state, "torch": torch.get_rng_state(),
                "env": [e.get_rng_state() for e in self.train_envs + self.eval_envs]}  # fmt: skip
+        if self.agent.device.type == "cuda":  # the planner's and the updates' draws on the GPU
+            rng["cuda"] = torch.cuda.get_rng_state(self.agent.device)
         state = {"config": dataclasses.asdict(self.args), "agent": self.agent.state_dict(), "rng": rng, "step": step,
                  "buffer": self.buffer.state_dict(), "episode": episode, "skipped_updates": skipped}  # fmt: skip
         tdmpc.save_checkpoint(state, self.run_dir / "checkpoint.pt")
@@ -289,6 +366,8 @@ class Run:
         self.buffer.load_state_dict(ckpt["buffer"])
         self.np_rng.bit_generator.state = ckpt["rng"]["numpy"]
         torch.set_rng_state(ckpt["rng"]["torch"])
+        if "cuda" in ckpt["rng"] and self.agent.device.type == "cuda":
+            torch.cuda.set_rng_state(ckpt["rng"]["cuda"], self.agent.device)
         for env, state in zip(self.train_envs + self.eval_envs, ckpt["rng"]["env"], strict=True):
             env.set_rng_state(state)
         print(f"resumed at env step {ckpt['step'] * ACTION_REPEAT} (episode {ckpt['episode']}, {self.buffer.num_steps} "
@@ -460,8 +539,19 @@ def learn(run: Run, owed: int, skipped: int, stop: Stop, logs: Logs, env_step: i
     return skipped
 
 
-def main(args: Args) -> None:
-    args, run_dir, run_name = prepare(args)
+PRESET_NOTES = {  # the first line of a run whose preset was left to auto
+    "small": "no GPU here: training --preset small, the committed runs' CPU settings (walker-run: a return of about 500 at "
+    "100k env steps, about an hour on one core); --preset paper trains the paper's (TD-MPC2 model size 5, 1M env steps)",
+    "paper": "CUDA: training --preset paper, TD-MPC2's settings (model size 5, 1M env steps); --preset small is the quick one",
+}
+
+
+def main(args: Args, typed: set[str]) -> None:
+    """Train: args as parsed, typed the flags the command line gave (typed_flags)."""
+    auto = args.preset == "auto" and not args.resume
+    args, run_dir, run_name = prepare(args, typed)
+    if auto:
+        say(PRESET_NOTES[args.preset])
     lock = lock_run_dir(run_dir)  # held until this process ends, however it ends  # noqa: F841
     run = Run(args, run_dir)
     agent, buffer, AR = run.agent, run.buffer, ACTION_REPEAT
@@ -500,6 +590,8 @@ def main(args: Args) -> None:
             eta = f"{(args.steps - step * AR) / sps / 3600:5.2f} h" if sps and step > run.seed_steps else "after pretraining"
             if (step - last_log_step) * AR >= args.log_freq or step >= run.total_steps:
                 row = {"step": step * AR, "agent_step": step, "episode": episode, "episode_reward": f"{sum(ep_reward):.2f}"}
+                if agent.latents is not None:  # the latest update's batch: an eigensolve per row, not per update
+                    row["latent_rank"] = f"{float(tdmpc.effective_rank(agent.latents)):.6g}"
                 logs.write_train(row | {"sps": f"{sps:.2f}", "skipped_updates": skipped})
                 last_log_step, last_time = step, now
             if step * AR % args.checkpoint_freq < run.episode_length * AR or step >= run.total_steps:
@@ -533,7 +625,7 @@ def main(args: Args) -> None:
 def cli(argv: list[str]) -> int:
     """The command line: train, and turn the errors a user can fix into one line and an exit code."""
     try:
-        main(parse_cli(lambda: tyro.cli(Args, args=argv, prog="train.py")))
+        main(parse_cli(lambda: tyro.cli(Args, args=argv, prog="train.py")), typed_flags(argv))
         return 0
     except (UsageError, tdmpc.CheckpointError, tdmpc.NonFiniteError) as e:  # a NaN/inf: exit 3, the last checkpoint kept
         print(f"error: {e}", file=sys.stderr)

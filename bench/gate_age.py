@@ -1,7 +1,8 @@
 """What a trained gate routes by: the dynamics gate's weights over a finished run's whole replay buffer, grouped by the age
 of the data (equal bins of episode index, oldest first): each bin's mean weight per expert (its load) and mean per-sample
 entropy, and the information the age carries about the expert, I(age bin; expert) = H(mean load) - mean_bin H(load),
-nats: 0 when every bin has the same load, however sharp the gate. Needs the run's checkpoint.pt (the buffer), which
+nats: 0 when every bin has the same load, however sharp the gate; and, on the argmax expert, the age's information within
+posture strata (k-means clusters of the observations), with the strata's own: age that is only posture falls to ~0. Needs the run's checkpoint.pt (the buffer), which
 stays on the machine that trained it.
 
     python bench/gate_age.py --runs runs/walker-run__prism-k4-layernorm-gate-balance0.01-dyn__small-v3__s1 \
@@ -28,39 +29,58 @@ class GateAge:
     """run directories, each with checkpoint.pt"""
     bins: int = 5
     """age bins of equal episode counts"""
+    strata: int = 4
+    """posture strata: k-means clusters of the stored observations (eval.posture_strata)"""
+    permutations: int = 20
+    """within-stratum shuffles of the conditional MI's baseline (the buffer is large: few are needed)"""
     out: Path = Path("results/analysis/gate-age.csv")
 
 
-def buffer_gates(run: Path) -> tuple[torch.Tensor, np.ndarray]:
-    """Dynamics-gate weights (N, K) at every stored (obs, action) of the run's buffer, and each row's episode."""
+def buffer_episodes(buf: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The rows of a saved replay buffer that hold an action, and each one's episode. Episodes are found from the slice
+    starts, which run consecutively within an episode and jump at its end, so truncated (resumed, interrupted) episodes of
+    any length count too; a row is acted unless it is an episode's last, the one observation without an action."""
+    starts, rows = buf["starts"].numpy(), np.arange(buf["counts"][0])
+    firsts = starts[np.r_[True, np.diff(starts) != 1]]  # each episode's first row
+    last_rows = np.r_[firsts[1:] - 1, len(rows) - 1]
+    episode = np.searchsorted(firsts, rows, side="right") - 1
+    acted = ~np.isin(rows, last_rows)
+    return rows[acted], episode[acted]
+
+
+def buffer_gates(run: Path) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
+    """Dynamics-gate weights (N, K) at every stored (obs, action) of the run's buffer, each row's episode and observation."""
     agent, config, _ = ev.load_agent(run / "checkpoint.pt")
     buf = torch.load(run / "checkpoint.pt", map_location="cpu", weights_only=True)["buffer"]
-    rows, per = np.arange(buf["counts"][0]), config["episode_length"] + 1  # an episode: L + 1 rows, the last without action
-    acted = rows % per != per - 1
-    obs, action, task = buf["obs"][acted], buf["action"][acted], buf["task"][acted]
+    rows, episode = buffer_episodes(buf)
+    obs, action, task = buf["obs"][rows], buf["action"][rows], buf["task"][rows]
     head, m = agent.model.dynamics.head, agent.model
     if not isinstance(head, prism.PrismBlock):
         raise SystemExit(f"{run}: the dynamics of this run has no gate (family {config['agent']['dynamics']})")
     with torch.no_grad():
         w = head.gate(m.with_task(torch.cat([m.encode(obs, task), action], -1), task), head.tau)
-    return w, rows[acted] // per
+    return w, episode, obs.numpy()
 
 
 def main(cmd: GateAge) -> None:
     out = []
     for run in cmd.runs:
-        w, episode = buffer_gates(run)
+        w, episode, obs = buffer_gates(run)
         age = np.minimum(episode * cmd.bins // (episode.max() + 1), cmd.bins - 1)
         bins = [age == b for b in range(cmd.bins)]
         loads = torch.stack([w[torch.from_numpy(m)].mean(0) for m in bins])  # (bins, K), equal-sized bins
         age_info = float(prism.gate_entropy(loads.mean(0)) - prism.gate_entropy(loads).mean())
-        print(f"{run.name}: I(age bin; expert) {age_info:.3f} nats")
+        strata, argmax = ev.posture_strata(obs, cmd.strata), w.argmax(1).numpy()  # age within posture clusters
+        within = ev.conditional_mi_test(argmax, age, strata, cmd.permutations, 0)["cmi_bits"] * np.log(2)
+        posture = ev.mutual_information(argmax, strata) * np.log(2)
+        print(f"{run.name}: I(age bin; expert) {age_info:.3f} nats; argmax: I(age; argmax | posture) {within:.3f}, "
+              f"I(posture; argmax) {posture:.3f} nats")
         for b, (m, load) in enumerate(zip(bins, loads)):
             entropy, first, last = prism.gate_entropy(w[torch.from_numpy(m)]).mean(), episode[m].min(), episode[m].max()
             print(f"  episodes {first:3d}-{last:3d}: load {' '.join(f'{x:.2f}' for x in load)}, entropy {entropy:.2f} nats")
             out.append({"run": run.name, "age_bin": b, "first_episode": int(first), "last_episode": int(last),
-                        "entropy": round(float(entropy), 4),
-                        "age_information": round(age_info, 4),
+                        "entropy": round(float(entropy), 4), "age_information": round(age_info, 4),
+                        "age_argmax_within_posture_nats": round(within, 4), "posture_argmax_nats": round(posture, 4),
                         **{f"load{k}": round(float(x), 4) for k, x in enumerate(load)}})  # fmt: skip
     cmd.out.parent.mkdir(parents=True, exist_ok=True)
     with open(cmd.out, "w", newline="") as f:

@@ -126,5 +126,5 @@ def run_memory(cmd: Memory) -> None:
 if __name__ == "__main__":
     try:
         run_memory(train.parse_cli(lambda: tyro.cli(Memory)))
-    except tdmpc.UsageError as e:
+    except train.UsageError as e:
         sys.exit(f"error: {e}")

@@ -20,7 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import envs  # noqa: E402
 import eval as ev  # noqa: E402
 import train  # noqa: E402
-from tdmpc import UsageError  # noqa: E402
+from train import UsageError  # noqa: E402
 
 VARIANTS = ev.PROBE_VARIANTS | {  # name -> AgentConfig overrides of eval.PROBE_SETTINGS
     "prism-tau0.25": {"tau_start": 0.25, "tau_end": 0.25},  # a sharp gate from the start

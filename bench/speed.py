@@ -36,7 +36,7 @@ import eval as ev  # noqa: E402
 import prism  # noqa: E402
 import tdmpc  # noqa: E402
 import train  # noqa: E402
-from tdmpc import UsageError, resolve_device  # noqa: E402
+from train import UsageError, resolve_device  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 
@@ -102,7 +102,7 @@ def machine(device: str) -> str:
         return torch.cuda.get_device_name(device)
     cpuinfo = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").is_file() else ""
     model = next((line.split(":", 1)[1].strip() for line in cpuinfo.splitlines() if line.startswith("model name")), "")
-    bf16 = "bf16 units" if tdmpc.cpu_has_bf16_units() else "no bf16 units"
+    bf16 = "bf16 units" if train.cpu_has_bf16_units() else "no bf16 units"
     return f"{model or 'unknown CPU'} ({os.cpu_count()} cores, {torch.backends.cpu.get_cpu_capability()}, {bf16})"
 
 

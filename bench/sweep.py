@@ -31,7 +31,7 @@ import eval as ev  # noqa: E402
 import prism  # noqa: E402
 import tdmpc  # noqa: E402
 import train  # noqa: E402
-from tdmpc import UsageError  # noqa: E402
+from train import UsageError  # noqa: E402
 
 # set by the sweep for each cell, so not accepted among the train.py flags after --
 SWEEP_SET = ("--task", "--tasks", "--dynamics", "--num-experts", "--horizon", "--seed", "--run-dir", "--resume")
