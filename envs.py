@@ -21,6 +21,7 @@ MUJOCO_GL = os.environ.get("MUJOCO_GL", "egl")
 os.environ["MUJOCO_GL"] = "disable"  # dm_control reads it once, at import
 
 import difflib
+import re
 
 import mujoco
 import numpy as np
@@ -112,8 +113,11 @@ _CONTACTS: dict[str, dict[str, tuple[tuple[str, ...], tuple[str, ...]]]] = {
 
 
 def check_task(task: str) -> None:
-    """Raise a one-line ValueError for a task name that is not in TASKS, with the closest names."""
+    """Raise a one-line ValueError for a task that is neither in TASKS nor a Gymnasium id that makes, with the closest."""
     if task in _STOCK or task in _CUSTOM:
+        return
+    if is_gym(task):
+        _gym_make(task).close()
         return
     close = difflib.get_close_matches(task, TASKS, n=3)
     hint = f"; did you mean: {', '.join(close)}?" if close else ""
@@ -328,13 +332,12 @@ class DMCEnv:
         self.action_dim = int(spec.shape[0])
         self.obs_dim = int(sum(np.prod(s.shape, dtype=int) for s in env.observation_spec().values()))
         model = env.physics.model
-        geom_ids = {model.id2name(i, "geom"): i for i in range(model.ngeom)}
         pairs = _CONTACTS.get(domain, {})
-        self.contact_names: list[str] = list(pairs)
-        self._contact_geoms = [([geom_ids[g] for g in a], [geom_ids[g] for g in b]) for a, b in pairs.values()]
+        self.contact_names, self._contact_geoms = list(pairs), _geom_pairs(model.ptr, pairs)
         names = [model.id2name(i, "body") for i in range(model.nbody)]
         self._root_body = "torso" if "torso" in names else names[1]  # the domain's root body (first child of world)
-        self._t = 0
+        self.seconds_per_step = env.control_timestep() * action_repeat
+        self.can_terminate, self._t = False, 0
 
     @property
     def physics(self):
@@ -366,7 +369,7 @@ class DMCEnv:
         done = self._t >= self.episode_length or time_step.last()
         if done:
             self._t = self.episode_length
-        return self._flat(time_step), float(reward), bool(done), {}
+        return self._flat(time_step), float(reward), bool(done), {"terminated": False}  # DMC: time limits only
 
     def get_rng_state(self) -> dict:
         """The task's random state (it draws each episode's initial state): plain data, for checkpoints."""
@@ -379,15 +382,7 @@ class DMCEnv:
 
     def contacts(self) -> np.ndarray:
         """(len(contact_names),) bool: which of the domain's geom-group pairs touch now."""
-        data = self.physics.data
-        geom = data.contact.geom[: data.ncon]  # (ncon, 2) geom ids of each active contact
-        return np.array(
-            [
-                np.any(np.isin(geom[:, 0], a) & np.isin(geom[:, 1], b) | np.isin(geom[:, 0], b) & np.isin(geom[:, 1], a))
-                for a, b in self._contact_geoms
-            ],
-            dtype=bool,
-        )
+        return _touching(self.physics.data, self._contact_geoms)
 
     def push(self, force: np.ndarray, body: str | None = None) -> None:
         """Apply a world-frame force (N) to a body (default: the root body) until push(zeros) or reset()."""
@@ -401,6 +396,20 @@ class DMCEnv:
         return self.physics.render(height=height, width=width, camera_id=camera_id)
 
 
+def _geom_pairs(model: mujoco.MjModel, pairs: dict) -> list[tuple[list[int], list[int]]]:
+    """Contact table entries {name: (geom names, geom names)} as geom ids of a MuJoCo model."""
+    ids = lambda names: [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, g) for g in names]  # noqa: E731
+    return [(ids(a), ids(b)) for a, b in pairs.values()]
+
+
+def _touching(data: mujoco.MjData, geom_pairs: list) -> np.ndarray:
+    """(len(geom_pairs),) bool: whether any geom of each pair's first group touches one of its second now."""
+    geom = data.contact.geom[: data.ncon]  # (ncon, 2) geom ids of each active contact
+    a_b = [np.isin(geom[:, 0], a) & np.isin(geom[:, 1], b) | np.isin(geom[:, 0], b) & np.isin(geom[:, 1], a)
+           for a, b in geom_pairs]  # fmt: skip
+    return np.array([np.any(x) for x in a_b], dtype=bool)
+
+
 def load_renderer() -> None:
     """Load the OpenGL backend that MUJOCO_GL names into dm_control, once (dm_control's own importers)."""
     importers = {"egl": _render._import_egl, "glfw": _render._import_glfw, "osmesa": _render._import_osmesa}
@@ -411,7 +420,7 @@ def load_renderer() -> None:
 def make_env(
     task: str,
     seed: int,
-    action_repeat: int = 2,
+    action_repeat: int | None = None,
     friction_scale: float = 1.0,
     mass_scale: float = 1.0,
     solref: tuple[float, float] | None = None,
@@ -421,6 +430,11 @@ def make_env(
     """Build a task by name (see TASKS), seeded through dm_control's task random state, optionally with shifted physics.
     episode_length (agent steps) cuts episodes short of DMC's 1000 env steps, for smoke tests."""
     check_task(task)
+    if is_gym(task):
+        if friction_scale != 1.0 or mass_scale != 1.0 or solref is not None or solimp is not None:
+            raise ValueError(f"physics shifts are for DMC tasks; {task} is a Gymnasium one")
+        return GymEnv(task, seed, action_repeat or 1, episode_length)
+    action_repeat = action_repeat or 2
     if action_repeat < 1:
         raise ValueError(f"action_repeat must be >= 1, got {action_repeat}")
     if episode_length is not None and not 1 <= episode_length <= EPISODE_ENV_STEPS // action_repeat:
@@ -435,6 +449,155 @@ def make_env(
         env = suite.load(domain, name, task_kwargs={"random": seed})
     _shift_physics(env.physics, friction_scale, mass_scale, solref, solimp)
     return DMCEnv(task, env, domain, action_repeat, episode_length)
+
+
+# ------------------------------------------------------------ Gymnasium and MyoSuite tasks
+
+# TD-MPC2's MyoSuite names -> MyoSuite's ids: 100-step episodes, no action repeat, success = info["solved"] at the end
+MYOSUITE: dict[str, str] = {f"myo-{name}{hard}": f"myoHand{cls}{'Random' if hard else 'Fixed'}-v0"
+                            for name, cls in (("reach", "Reach"), ("pose", "Pose"), ("obj-hold", "ObjHold"),
+                                              ("key-turn", "KeyTurn"), ("pen-twirl", "PenTwirl")) for hard in ("", "-hard")}  # fmt: skip
+MYOSUITE_EPISODE = 100
+MYOSUITE_INSTALL = "pip install -r requirements-myosuite.txt"
+
+# Gymnasium MuJoCo env class -> {entry name: (foot geoms, floor geoms)}
+_GYM_CONTACTS: dict[str, dict[str, tuple[tuple[str, ...], tuple[str, ...]]]] = {
+    "HopperEnv": {"foot": (("foot_geom",), ("floor",))},
+    "Walker2dEnv": {"right_foot": (("foot_geom",), ("floor",)), "left_foot": (("foot_left_geom",), ("floor",))},
+    "AntEnv": {leg: ((geom,), ("floor",)) for leg, geom in (("front_left", "left_ankle_geom"), ("front_right",
+               "right_ankle_geom"), ("back_left", "third_ankle_geom"), ("back_right", "fourth_ankle_geom"))},  # fmt: skip
+    "HumanoidEnv": {"right_foot": (("right_foot",), ("floor",)), "left_foot": (("left_foot",), ("floor",))},
+    "HalfCheetahEnv": {"bfoot": (("bfoot",), ("floor",)), "ffoot": (("ffoot",), ("floor",))},
+}
+
+
+def is_gym(task: str) -> bool:
+    """A Gymnasium id ('Hopper-v5', 'my_module:MyEnv-v0': versioned, which no DMC name is) or a MyoSuite name."""
+    return task in MYOSUITE or re.fullmatch(r"[\w.:/-]+-v\d+", task) is not None
+
+
+def _gym_make(task: str, **kwargs):
+    """gymnasium.make of a Gymnasium id or a MyoSuite name, with one-line errors for a missing package or id."""
+    try:
+        import gymnasium as gym
+    except ImportError:
+        raise ValueError(f"--task {task} needs Gymnasium: pip install -r requirements.txt") from None
+    if task in MYOSUITE:
+        try:
+            import myosuite  # noqa: F401  registers its envs with Gymnasium
+        except ImportError:
+            raise ValueError(f"--task {task} needs MyoSuite: {MYOSUITE_INSTALL}") from None
+    try:
+        return gym.make(MYOSUITE.get(task, task), **kwargs)
+    except (gym.error.Error, ModuleNotFoundError) as e:
+        close = difflib.get_close_matches(task, list(gym.registry), n=3)
+        hint = f"did you mean: {', '.join(close)}? " if close else ""
+        raise ValueError(f'"{task}" is not a registered Gymnasium id ({type(e).__name__}); {hint}register your own with '
+                         'gymnasium.register(id="MyEnv-v0", entry_point=...) in a module and pass --task '
+                         "my_module:MyEnv-v0") from None  # fmt: skip
+
+
+def can_terminate(task: str) -> bool:
+    """Whether episodes of a task may end before their time limit: Gymnasium's (MuJoCo's unhealthy states), not DMC's or
+    MyoSuite's (TD-MPC2 runs those to the time limit)."""
+    return is_gym(task) and task not in MYOSUITE
+
+
+def default_action_repeat(task: str) -> int:
+    """TD-MPC2's: 2 on DMC, 1 on Gymnasium and MyoSuite."""
+    return 1 if is_gym(task) else 2
+
+
+def default_episode_length(task: str, action_repeat: int) -> int:
+    """Agent steps per episode: DMC's 1000 env steps, a Gymnasium env's time limit, MyoSuite's 100, over action_repeat."""
+    if task in MYOSUITE:
+        return MYOSUITE_EPISODE // action_repeat
+    if not is_gym(task):
+        return EPISODE_ENV_STEPS // action_repeat
+    env = _gym_make(task)
+    limit = env.spec.max_episode_steps if env.spec is not None else None
+    env.close()
+    if not limit:
+        raise ValueError(f"{task} has no time limit in its spec: give --episode-length")
+    return limit // action_repeat
+
+
+class GymEnv:
+    """A Gymnasium task with Box spaces, the interface of DMCEnv: the agent's [-1, 1] mapped onto the action bounds,
+    float32 observations, action repeat, done at a termination, the time limit or episode_length (info["terminated"]
+    tells a termination from a truncation), reset(seed=) on the first episode, contacts and pushes on MuJoCo bodies."""
+
+    def __init__(self, task: str, seed: int, action_repeat: int = 1, episode_length: int | None = None):
+        import gymnasium as gym
+
+        env = _gym_make(task, render_mode="rgb_array")
+        for kind, space in (("observation", env.observation_space), ("action", env.action_space)):
+            if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
+                raise ValueError(f"{task}: its {kind} space is {space}; only flat Box spaces are supported")
+        low, high = env.action_space.low, env.action_space.high
+        if not (np.isfinite(low).all() and np.isfinite(high).all()):
+            raise ValueError(f"{task}: its action space {env.action_space} has infinite bounds; wrap it in one that is bounded")
+        self.task, self._env, self.action_repeat, self._seed = task, env, action_repeat, seed
+        self.episode_length = episode_length or default_episode_length(task, action_repeat)
+        self._action_low, self._action_high = low.astype(np.float32), high.astype(np.float32)
+        self.obs_dim, self.action_dim = int(env.observation_space.shape[0]), int(env.action_space.shape[0])
+        self.myosuite = task in MYOSUITE  # TD-MPC2: no terminations, success = info["solved"]
+        u = env.unwrapped
+        self.can_terminate = not self.myosuite
+        self.seconds_per_step = getattr(u, "dt", float("nan")) * action_repeat
+        self._model, self._data = getattr(u, "model", None), getattr(u, "data", None)  # MuJoCo envs only
+        pairs = _GYM_CONTACTS.get(type(u).__name__, {}) if self._model is not None else {}
+        self.contact_names, self._contact_geoms = list(pairs), _geom_pairs(self._model, pairs) if pairs else []
+        self._t = 0
+
+    def reset(self) -> np.ndarray:
+        """Start an episode; the first one seeds the env's generator, later ones continue it. Returns (obs_dim,) float32."""
+        obs, _ = self._env.reset(seed=self._seed)
+        self._seed, self._t = None, 0
+        return np.asarray(obs, dtype=np.float32)
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, dict]:
+        """Repeat a clipped action in [-1, 1], mapped onto the env's bounds; reward is the sum. info: terminated, success."""
+        action = np.asarray(action, dtype=np.float32)
+        assert action.shape == (self.action_dim,), f"{self.task}: action shape {action.shape}, expected ({self.action_dim},)"
+        assert self._t < self.episode_length, f"{self.task}: episode is over, call reset()"
+        action = self._action_low + (np.clip(action, -1.0, 1.0) + 1) / 2 * (self._action_high - self._action_low)
+        reward, terminated, truncated = 0.0, False, False
+        for _ in range(self.action_repeat):
+            obs, r, terminated, truncated, info = self._env.step(action)
+            reward += float(r)
+            if terminated or truncated:
+                break
+        terminated = bool(terminated) and self.can_terminate
+        self._t += 1
+        done = terminated or bool(truncated) or self._t >= self.episode_length
+        if done:
+            self._t = self.episode_length
+        success = float(info.get("solved", info.get("success", 0.0)))
+        return np.asarray(obs, dtype=np.float32), reward, done, {"terminated": terminated, "success": success}
+
+    def get_rng_state(self) -> dict:
+        """The env's generator (it draws each episode's initial state) and whether the first reset's seed is pending."""
+        return {"np_random": self._env.unwrapped.np_random.bit_generator.state, "seed": self._seed}
+
+    def set_rng_state(self, state: dict) -> None:
+        self._env.unwrapped.np_random.bit_generator.state = state["np_random"]
+        self._seed = state["seed"]
+
+    def contacts(self) -> np.ndarray:
+        """(len(contact_names),) bool: which feet touch the floor now (Hopper, Walker2d, Ant, Humanoid, HalfCheetah)."""
+        return _touching(self._data, self._contact_geoms) if self._contact_geoms else np.zeros(0, bool)
+
+    def push(self, force: np.ndarray, body: str | None = None) -> None:
+        """Apply a world-frame force (N) to a body (default: the root body, the world's first child) until push(zeros)."""
+        if self._data is None:
+            raise ValueError(f"{self.task} is not a MuJoCo env: it cannot be pushed")
+        body_id = 1 if body is None else mujoco.mj_name2id(self._model, mujoco.mjtObj.mjOBJ_BODY, body)
+        self._data.xfrc_applied[body_id, :3] = np.asarray(force, dtype=np.float64)
+
+    def render(self, width: int = 320, height: int = 240, camera_id: int = 0) -> np.ndarray:
+        """(height, width, 3) uint8 frame from the env's rgb_array renderer (its own size)."""
+        return self._env.render()
 
 
 class PaddedEnv:
@@ -454,9 +617,10 @@ class PaddedEnv:
         return pad(obs, self.obs_dim), reward, done, info
 
 
-def make_envs(tasks: list[str], seed: int, episode_length: int | None = None, **physics) -> list:
-    """One env per task; with several, padded to the largest observation and action sizes (PaddedEnv, TD-MPC2's)."""
-    made = [make_env(task, seed, episode_length=episode_length, **physics) for task in tasks]
+def make_envs(tasks: list[str], seed: int, episode_length: int | None = None, action_repeat: int | None = None,
+              **physics) -> list:  # fmt: skip
+    """One env per task; with several (DMC), padded to the largest observation and action sizes (PaddedEnv, TD-MPC2's)."""
+    made = [make_env(task, seed, action_repeat, episode_length=episode_length, **physics) for task in tasks]
     if len(made) == 1:
         return made
     return [PaddedEnv(e, max(e.obs_dim for e in made), max(e.action_dim for e in made)) for e in made]

@@ -43,7 +43,8 @@ def config_tasks(config: dict) -> list[str]:
 
 def make_eval_envs(config: dict, seed: int = 0, **physics) -> list:
     """Every task of a config at an evaluation seed (config seed + 20000 + seed; training's are + 0 and + 10000)."""
-    return envs.make_envs(config_tasks(config), config["seed"] + 20_000 + seed, config.get("episode_length"), **physics)
+    return envs.make_envs(config_tasks(config), config["seed"] + 20_000 + seed, config.get("episode_length"),
+                          config.get("action_repeat"), **physics)
 
 
 def load_agent(checkpoint: Path, device: str = "cpu", seed: int = 0) -> tuple[tdmpc.TDMPC2, dict, list]:
@@ -544,7 +545,7 @@ def gating_result(cmd: Gating, meta: dict, agent: tdmpc.TDMPC2, config: dict, ta
         w = gate_weights(agent, record["obs"], record["action"], task)  # (L, K)
         runs[kind] = {"return": returns[0], "w": w, "entropy": prism.gate_entropy(torch.from_numpy(w)).numpy(), **record}
     p, u = runs["pushed"], runs["unpushed"]
-    dt = env._env.control_timestep() * env.action_repeat  # seconds per agent step (DMCEnv has no public accessor)
+    dt = env.seconds_per_step
     r = meta | {"force_N": list(cmd.force), "push_at": cmd.push_at, "push_steps": cmd.push_steps, "seconds_per_step": dt}
     r |= {"return_unpushed": u["return"], "return_pushed": p["return"], "return_lost": u["return"] - p["return"]}
     windows = {"before": slice(max(0, cmd.push_at - cmd.window), cmd.push_at), "during": slice(cmd.push_at, end),

@@ -135,6 +135,11 @@ class AgentConfig:
     entropy along an H-step model rollout of pi) or imagined-return (PWM-style: model rewards plus a terminal Q)"""
     mpc: bool = True
     """plan with MPPI (--no-mpc: act from the policy prior alone, the PWM setting)"""
+    episodic: bool = False
+    """TD-MPC2's episodic mode, for tasks that terminate (train.py switches it on for them): a termination head (binary
+    cross-entropy on terminal transitions), TD targets masked by 1 - terminal, MPPI returns cut at predicted terminations"""
+    termination_coef: float = 1.0
+    """weight of the termination loss (episodic)"""
 
     def widths(self) -> dict[str, int]:
         """The sizes this config builds (the preset's, overridden by the flags): enc, mlp, latent, expert, num_q, task."""
@@ -224,6 +229,8 @@ class WorldModel(nn.Module):
         self.dynamics = prism.Dynamics(head, cfg.simnorm_dim, cfg.residual)
         self.reward = prism.make_head(cfg.dynamics, xa_dim, cfg.num_bins, mlp_dim, cfg.num_experts, expert_dim, **block)
         self.pi = prism.mlp(latent_dim + task_dim, [mlp_dim, mlp_dim], 2 * action_dim)
+        if cfg.episodic:  # the logit of "z is a terminal state" (TD-MPC2's termination head)
+            self.termination = prism.mlp(latent_dim + task_dim, [mlp_dim, mlp_dim], 1)
         q1 = prism.StackedLinear(num_q, xa_dim, mlp_dim, dropout=cfg.dropout)  # Q ensemble: num_q members stacked per layer
         q2 = prism.StackedLinear(num_q, mlp_dim, mlp_dim)
         self.qs = nn.ModuleList([q1, q2, prism.StackedLinear(num_q, mlp_dim, cfg.num_bins, normed=False)])
@@ -406,15 +413,18 @@ class TDMPC2:
             return action.cpu().numpy()
 
     def value(self, z, actions, task):
-        """Estimated return of action sequences (H, N, A) from latents z (N, L): sum gamma^t r_t + gamma^H Q(z_H, pi(z_H))."""
+        """Estimated return of action sequences (H, N, A) from latents z (N, L): sum gamma^t r_t + gamma^H Q(z_H, pi(z_H)),
+        episodic: each term times the continuation, 0 from the first predicted terminal state on (TD-MPC2's)."""
         discount = self.discounts[0 if task is None else task]
-        ret, gamma = 0.0, 1.0
+        ret, gamma, alive = 0.0, 1.0, 1.0
         for t in range(self.cfg.horizon):
             r = two_hot_inv(self.model.reward_logits(z, actions[t], task), *self.model.bins)
             z = self.model.next(z, actions[t], task)
-            ret, gamma = ret + gamma * r, gamma * discount
+            ret, gamma = ret + gamma * alive * r, gamma * discount
+            if self.cfg.episodic:
+                alive = alive * (self.model.termination(self.model.with_task(z, task)) <= 0).float()  # p(terminal) < 0.5
         action, _, _ = self.model.policy(z, task)
-        return ret + gamma * self.model.q(z, action, task, kind="avg")  # (N, 1)
+        return ret + gamma * alive * self.model.q(z, action, task, kind="avg")  # (N, 1)
 
     @torch.no_grad()
     def plan(self, obs, task, mean, eval_mode: bool):
@@ -452,14 +462,17 @@ class TDMPC2:
         return action.clamp(-1, 1) * mask, mean
 
     # ---------------------------------------------------------------- learning
-    def td_target(self, next_z, reward, task):
-        """r + gamma * min of 2 random target Qs at (z', a' ~ pi(z')), shapes (H, B, 1)."""
+    def td_target(self, next_z, reward, task, terminal=None):
+        """r + gamma (1 - terminal) min of 2 random target Qs at (z', a' ~ pi(z')), shapes (H, B, 1)."""
         action, _, _ = self.model.policy(next_z, task)
         discount = self.discounts[0] if task is None else self.discounts[task].unsqueeze(-1)
+        if terminal is not None:
+            discount = discount * (1 - terminal)
         return reward + discount * self.model.q(next_z, action, task, kind="min", target=True)
 
-    def update(self, obs, action, reward, task=None) -> dict[str, torch.Tensor]:
-        """One gradient step on (obs (H+1, B, O), action (H, B, A), reward (H, B, 1), task (B,) or None).
+    def update(self, obs, action, reward, task=None, terminal=None) -> dict[str, torch.Tensor]:
+        """One gradient step on (obs (H+1, B, O), action (H, B, A), reward (H, B, 1), task (B,) or None, terminal (H, B, 1)
+        or None: 1 where the transition ended its episode in a terminal state, episodic only).
         Returns detached tensors, without a host sync: the losses, each MoE block's gate statistics, latent_health (which
         shows a collapse as it happens) and, with a task and a gated dynamics, (num_tasks,) per-task gate-entropy sums."""
         cfg, m = self.cfg, self.model
@@ -467,7 +480,7 @@ class TDMPC2:
         m.train()
         self.mark_step()
         with self.autocast():  # the forward pass only; backward runs each op in its forward's dtype
-            loss, out, zs = self.world_model_loss(obs, action, reward, task)
+            loss, out, zs = self.world_model_loss(obs, action, reward, task, terminal)
         if self.cuda_graphs:  # the policy loss's graph replays into these outputs' memory: keep copies
             out, zs = {k: v.clone() for k, v in out.items()}, zs.clone()
         self.optim.zero_grad(set_to_none=True)
@@ -491,13 +504,13 @@ class TDMPC2:
         return out | {"pi_loss": pi_loss, "pi_entropy": pi_entropy, "grad_norm": grad_norm.detach(),
                       "q_scale": self.scale.value.clone(), "tau": tau}  # fmt: skip
 
-    def world_model_loss(self, obs, action, reward, task=None):
+    def world_model_loss(self, obs, action, reward, task=None, terminal=None):
         """TD-MPC2's world-model objective: the latent rolled along the data's actions, consistency with the encoded next
         observations, two-hot reward and value losses, rho-weighted over H. Returns (loss, metrics, latents (H+1, B, L))."""
         cfg, m, H = self.cfg, self.model, self.cfg.horizon
         with torch.no_grad():
             next_z = m.encode(obs[1:], task)  # (H, B, L), consistency targets from the online encoder
-            td_target = self.td_target(next_z, reward, task)
+            td_target = self.td_target(next_z, reward, task, terminal)
         rho = cfg.rho ** torch.arange(H, device=self.device, dtype=torch.float32)  # (H,)
         z = m.encode(obs[0], task)
         zs, consistency, infos = [z], 0.0, []
@@ -515,6 +528,11 @@ class TDMPC2:
         reward_loss, value_loss = (rho * reward_loss).mean(), (rho * value_loss).mean()
         loss = cfg.consistency_coef * consistency + cfg.reward_coef * reward_loss + cfg.value_coef * value_loss
         out = dict(consistency_loss=consistency.detach(), reward_loss=reward_loss.detach(), value_loss=value_loss.detach())
+        if cfg.episodic:  # the termination head on the rolled-out latents (TD-MPC2's)
+            logits = m.termination(m.with_task(zs[1:], task)).float()
+            termination_loss = F.binary_cross_entropy_with_logits(logits, terminal)
+            loss = loss + cfg.termination_coef * termination_loss
+            out["termination_loss"] = termination_loss.detach()
         out.update(latent_health(zs[0].detach(), next_z, consistency.detach(), rho))
         if infos[0]:
             mean = lambda key: torch.stack([i[key] for i in infos]).mean(0)  # noqa: E731  the dynamics', over the H steps
@@ -645,35 +663,40 @@ class ReplayBuffer:
         rows = capacity + capacity // max(max_episode_length, 1) + 1  # one extra obs row per episode
         self.obs, self.action = np.zeros((rows, obs_dim), np.float32), np.zeros((rows, action_dim), np.float32)
         self.reward, self.task = np.zeros(rows, np.float32), np.zeros(rows, np.int64)
+        self.terminal = np.zeros(rows, np.float32)  # 1 at the action that ended an episode in a terminal state
         self.starts = np.zeros(rows, np.int64)  # valid slice starts
         self.horizon, self.num_rows, self.num_starts, self.num_steps, self.num_episodes = horizon, 0, 0, 0, 0
         self.rng = np.random.default_rng(seed)
 
     @property
     def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self.obs, self.action, self.reward, self.task, self.starts))
+        return sum(a.nbytes for a in (self.obs, self.action, self.reward, self.task, self.terminal, self.starts))
 
-    def add(self, obs: np.ndarray, action: np.ndarray, reward: np.ndarray, task: int = 0) -> None:
+    def add(self, obs: np.ndarray, action: np.ndarray, reward: np.ndarray, task: int = 0, terminated: bool = False) -> None:
+        """One episode; terminated: it ended in a terminal state (not at a time limit or an interruption)."""
         length = len(action)
         if self.num_rows + length + 1 > len(self.obs):
             raise RuntimeError(f"replay buffer full ({self.num_steps} steps): raise --buffer-size")
         r = slice(self.num_rows, self.num_rows + length + 1)  # the episode's L+1 rows; the last has no action or reward
         self.obs[r], self.task[r], self.action[r][:length], self.reward[r][:length] = obs, task, action, reward
+        self.terminal[r] = 0.0
+        self.terminal[r.start + length - 1] = float(terminated)
         new_starts = np.arange(self.num_rows, self.num_rows + length + 1 - self.horizon)
         self.starts[self.num_starts : self.num_starts + len(new_starts)] = new_starts
         self.num_rows, self.num_starts = self.num_rows + length + 1, self.num_starts + len(new_starts)
         self.num_steps, self.num_episodes = self.num_steps + length, self.num_episodes + 1
 
     def sample(self, batch_size: int, device) -> tuple[torch.Tensor, ...]:
-        """Returns obs (H+1, B, O), action (H, B, A), reward (H, B, 1), task (B,) as tensors on device."""
+        """Returns obs (H+1, B, O), action (H, B, A), reward (H, B, 1), task (B,), terminal (H, B, 1) on device."""
         start = self.starts[self.rng.integers(0, self.num_starts, batch_size)]
         rows = start[None, :] + np.arange(self.horizon + 1)[:, None]  # (H+1, B)
-        obs, action, reward = self.obs[rows], self.action[rows[:-1]], self.reward[rows[:-1], None]
-        return tuple(torch.from_numpy(x).to(device, non_blocking=True) for x in (obs, action, reward, self.task[start]))
+        acted = rows[:-1]  # (H, B): the rows whose action, reward and terminal flag the sub-trajectory uses
+        batch = (self.obs[rows], self.action[acted], self.reward[acted, None], self.task[start], self.terminal[acted, None])
+        return tuple(torch.from_numpy(x).to(device, non_blocking=True) for x in batch)
 
     def state_dict(self) -> dict:
         n = self.num_rows
-        state = {k: torch.from_numpy(getattr(self, k)[:n].copy()) for k in ("obs", "action", "reward", "task")}
+        state = {k: torch.from_numpy(getattr(self, k)[:n].copy()) for k in ("obs", "action", "reward", "task", "terminal")}
         state["starts"] = torch.from_numpy(self.starts[: self.num_starts].copy())
         counts = [self.num_rows, self.num_starts, self.num_steps, self.num_episodes]
         return state | {"counts": counts, "rng": self.rng.bit_generator.state}
@@ -684,6 +707,7 @@ class ReplayBuffer:
             raise ValueError(f"checkpoint buffer holds {n} rows, this run's has room for {len(self.obs)}: raise --buffer-size")
         self.obs[:n], self.action[:n], self.reward[:n] = state["obs"].numpy(), state["action"].numpy(), state["reward"].numpy()
         self.task[:n], self.starts[:s] = state["task"].numpy(), state["starts"].numpy()
+        self.terminal[:n] = state["terminal"].numpy() if "terminal" in state else 0.0  # before terminations: none
         self.num_rows, self.num_starts, self.num_steps, self.num_episodes = state["counts"]
         self.rng.bit_generator.state = state["rng"]
 

@@ -341,7 +341,7 @@ def test_responsibilities_against_a_hand_computation():
     torch.manual_seed(1)
     assert float(out["gate_loss"]) == pytest.approx(float(cross_entropy), rel=1e-4)
     expected = 0.5 * (cross_entropy - balance)  # the cross-entropy minus the load entropy, times --gate-coef
-    assert float(loss - plain.world_model_loss(*batch[:3])[0]) == pytest.approx(float(expected), rel=1e-4, abs=1e-6)
+    assert float((loss - plain.world_model_loss(*batch[:3])[0]).detach()) == pytest.approx(float(expected), rel=1e-4, abs=1e-6)
 
 
 def test_tau_schedules_against_their_formulas():
@@ -578,7 +578,7 @@ def test_update_holds_no_graph_and_applies_no_nonfinite_step():
     torch.manual_seed(0)
     cfg = tdmpc.AgentConfig(model_size=1, mlp_dim=32, expert_dim=16, enc_dim=32, latent_dim=16, batch_size=8, task_dim=4)
     agent = tdmpc.TDMPC2(cfg, 5, 2, num_tasks=2, episode_lengths=(20, 20))
-    obs, action, reward, _ = filled_buffer().sample(8, "cpu")
+    obs, action, reward, *_ = filled_buffer().sample(8, "cpu")
     with torch.no_grad():  # the latents kept for the rank at log time: the batch's encoded first observations
         first = agent.model.encode(obs[0], torch.tensor([0, 1] * 4))
     out = agent.update(obs, action, reward, torch.tensor([0, 1] * 4))
@@ -716,7 +716,7 @@ def test_planner_and_policy_prior_actions():
 def test_replay_buffer_and_checkpoint_round_trips(tmp_path):
     """Buffer slices stay in one episode and survive a state_dict; an agent survives a checkpoint; bad files are named."""
     buffer = filled_buffer(horizon=3, episodes=4, length=10)
-    obs, action, reward, task = buffer.sample(500, "cpu")
+    obs, action, reward, task, _ = buffer.sample(500, "cpu")
     assert obs.shape == (4, 500, 5) and action.shape == (3, 500, 2) and reward.shape == (3, 500, 1)
     assert (obs[:, :, 0] == obs[:1, :, 0]).all()  # same episode id along each slice
     assert (obs[1:, :, 1] - obs[:-1, :, 1] == 1).all()  # consecutive steps
@@ -1433,7 +1433,7 @@ def test_every_task_builds_and_steps(task):
         obs, reward, done, info = env.step(rng.uniform(-1, 1, env.action_dim).astype(np.float32))
         assert obs.shape == (env.obs_dim,) and obs.dtype == np.float32 and np.isfinite(obs).all()
         assert isinstance(reward, float) and 0.0 <= reward <= env.action_repeat  # the custom tasks' rewards too
-        assert done is False and info == {}
+        assert done is False and info == {"terminated": False}  # DMC tasks end at their time limit only
     contacts = env.contacts()
     assert contacts.dtype == bool and contacts.shape == (len(env.contact_names),)
 
@@ -1672,7 +1672,7 @@ def test_multitask_agent_on_mt30():
         assert action.shape == (6,) and (action[own[i] :] == 0).all() and (action[: own[i]] != 0).all()
     per_million = tdmpc.ReplayBuffer(10_000, obs_dim, action_dim, 3, 500).nbytes / 10_000  # bytes per transition = MB per 1M
     assert per_million == pytest.approx((24 + 6 + 1) * 4 + 8 + 8, rel=0.01)  # obs, action, reward, task id, slice start
-    obs, action, reward, task = buffer.sample(64, "cpu")
+    obs, action, reward, task, _ = buffer.sample(64, "cpu")
     with torch.no_grad():  # reference: per-sample gate entropy of the dynamics over the horizon, averaged per task
         z, entropy = agent.model.encode(obs[0], task), 0
         for t in range(cfg.horizon):

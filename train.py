@@ -40,8 +40,7 @@ import envs
 import prism
 import tdmpc
 
-ACTION_REPEAT = 2
-STRUCTURAL = ("task", "tasks", "seed", "buffer_size", "seed_steps", "episode_length", "preset",
+STRUCTURAL = ("task", "tasks", "seed", "buffer_size", "seed_steps", "episode_length", "action_repeat", "preset",
               *tdmpc.AgentConfig.__dataclass_fields__)
 
 
@@ -144,8 +143,11 @@ class Args:
     """write a train.csv row every this many environment steps"""
     seed_steps: int | None = None
     """env steps of random actions before learning (default 2 x max(1000, 5 x episode length); multi-task: whole rounds)"""
-    episode_length: int = 500
-    """agent steps per episode: 500 is DMC's 1000 env steps at action repeat 2, as in every published curve"""
+    episode_length: int | None = None
+    """agent steps per episode (default: the task's: DMC's 1000 env steps, a Gymnasium env's time limit, MyoSuite's 100,
+    over the action repeat; DMC's 500 at action repeat 2 is every published curve's)"""
+    action_repeat: int | None = None
+    """env steps per agent step (default TD-MPC2's: 2 on DMC, 1 on Gymnasium and MyoSuite)"""
     skip_nonfinite: bool = False
     """skip an update whose loss, gradient or gate weights are NaN/inf (and count it) instead of stopping the run"""
     buffer_size: int | None = None
@@ -204,9 +206,10 @@ def check_args(args: Args) -> None:
     if not 0 <= a.num_pi_trajs <= a.num_samples - a.num_elites:
         raise UsageError(f"need 0 <= --num-pi-trajs <= --num-samples - --num-elites (got {a.num_pi_trajs}, {a.num_samples}, "
                          f"{a.num_elites})")  # fmt: skip
-    if not a.horizon < args.episode_length <= envs.EPISODE_ENV_STEPS // ACTION_REPEAT:
+    limit = envs.default_episode_length((args.tasks or [args.task])[0], args.action_repeat)
+    if not a.horizon < args.episode_length <= limit:
         raise UsageError(f"--episode-length {args.episode_length} must be between --horizon + 1 ({a.horizon + 1}) and "
-                         f"{envs.EPISODE_ENV_STEPS // ACTION_REPEAT}")  # fmt: skip
+                         f"{limit}")  # fmt: skip
     if args.buffer_size is not None and args.buffer_size < args.steps:
         raise UsageError(f"--buffer-size {args.buffer_size} is smaller than --steps {args.steps} (it never overwrites)")
 
@@ -281,6 +284,18 @@ TRAIN_FIELDS = ("step agent_step episode episode_reward sps skipped_updates cons
                 "expert_load_max reward_gate_entropy reward_gate_routing reward_expert_load_max gate_loss expert_best_error").split()  # fmt: skip
 
 
+def with_task_defaults(args: Args, typed: set[str]) -> Args:
+    """The task's action repeat and episode length where not given, and TD-MPC2's episodic mode for a task that can
+    terminate (a new run, unless --episodic or --no-episodic is typed)."""
+    task = (args.tasks or [args.task])[0]
+    repeat = args.action_repeat or envs.default_action_repeat(task)
+    length = args.episode_length or envs.default_episode_length(task, repeat)
+    agent = args.agent
+    if not args.resume and "episodic" not in typed:
+        agent = dataclasses.replace(agent, episodic=args.tasks is None and envs.can_terminate(task))
+    return dataclasses.replace(args, action_repeat=repeat, episode_length=length, agent=agent)
+
+
 def prepare(args: Args, typed: set[str]) -> tuple[Args, Path, str]:
     """The effective config (resume, default task, preset, task embedding size), checked; the run name and directory.
     typed: the flags of the command line (typed_flags), which win over a preset and over a resumed run's config."""
@@ -290,6 +305,9 @@ def prepare(args: Args, typed: set[str]) -> tuple[Args, Path, str]:
         if args.tasks is None:
             args = dataclasses.replace(args, task=args.task or "walker-run")  # the default task
             envs.check_task(args.task)
+        elif gym := [t for t in args.tasks if envs.is_gym(t)]:
+            raise UsageError(f"multi-task runs are DMC-only: {', '.join(gym)} is a Gymnasium task; train it with --task")
+        args = with_task_defaults(args, typed)
     except ValueError as e:  # an unknown or repeated task, too few tasks, an unreadable config.json
         raise UsageError(str(e)) from None
     check_args(args)
@@ -313,6 +331,7 @@ class Run:
 
     def __init__(self, args: Args, run_dir: Path):
         self.args, self.run_dir, self.np_rng = args, run_dir, np.random.default_rng(args.seed)
+        self.next_eval = 0  # env step of the next evaluation (saved in checkpoints)
         torch.manual_seed(args.seed)
         torch.set_num_threads(args.threads or torch.get_num_threads())
         device = resolve_device(args.device)
@@ -324,17 +343,18 @@ class Run:
             print("note: --preset paper on a CPU plans ~2 agent steps/s on 2 cores (its first evaluation takes ~40 min); "
                   "--preset small trains the committed runs' CPU settings, walker-run in about an hour")  # fmt: skip
         cfg, self.task_names, self.multitask = args.agent, args.tasks or [args.task], args.tasks is not None
-        self.train_envs = envs.make_envs(self.task_names, args.seed, args.episode_length)
-        self.eval_envs = envs.make_envs(self.task_names, args.seed + 10_000, args.episode_length)
+        self.train_envs = envs.make_envs(self.task_names, args.seed, args.episode_length, args.action_repeat)
+        self.eval_envs = envs.make_envs(self.task_names, args.seed + 10_000, args.episode_length, args.action_repeat)
         obs_dim, action_dim = self.train_envs[0].obs_dim, self.train_envs[0].action_dim
         self.task_action_dims = [getattr(e, "env", e).action_dim for e in self.train_envs]  # the rest is padding
+        self.myosuite = getattr(self.eval_envs[0], "myosuite", False)  # eval.csv gains a success column
         masks = [[1.0] * d + [0.0] * (action_dim - d) for d in self.task_action_dims]  # (num_tasks, action_dim)
         lengths = [e.episode_length for e in self.train_envs]  # per-task discounts
-        self.episode_length, self.total_steps = max(lengths), args.steps // ACTION_REPEAT
-        self.seed_steps = max(1000, 5 * max(lengths)) if args.seed_steps is None else args.seed_steps // ACTION_REPEAT
+        self.episode_length, self.total_steps = max(lengths), args.steps // args.action_repeat
+        self.seed_steps = max(1000, 5 * max(lengths)) if args.seed_steps is None else args.seed_steps // args.action_repeat
         if args.seed_steps is None and args.tasks:  # whole rounds of the task cycle: as many random episodes of each task
             self.seed_steps = -(-self.seed_steps // sum(lengths)) * sum(lengths)
-        capacity = (args.buffer_size or args.steps) // ACTION_REPEAT + max(lengths)
+        capacity = (args.buffer_size or args.steps) // args.action_repeat + max(lengths)
         self.agent = tdmpc.TDMPC2(cfg, obs_dim, action_dim, len(self.task_names), masks, lengths, device, args.precision)
         self.buffer = tdmpc.ReplayBuffer(capacity, obs_dim, action_dim, cfg.horizon, max(lengths), seed=args.seed)
         if args.compile:
@@ -346,7 +366,7 @@ class Run:
         parts = {"encoder": m.encoder, "dynamics": m.dynamics, "reward": m.reward, "policy": m.pi, "Q ensemble": m.qs}
         print(f"parameters: {', '.join(f'{k} {count(v) / 1e6:.3f}M' for k, v in parts.items())}, total "
               f"{count(m) - count(m.target_qs):,}; replay buffer: {self.buffer.nbytes / 1e6:.1f} MB for {capacity:,} "
-              f"transitions; {self.seed_steps * ACTION_REPEAT} seed env steps")  # fmt: skip
+              f"transitions; {self.seed_steps * args.action_repeat} seed env steps")  # fmt: skip
 
     def save(self, step: int, episode: int, skipped: int) -> None:
         """checkpoint.pt at an episode end: agent, buffer, counters and every RNG state, so a resumed run is bit-identical."""
@@ -355,6 +375,7 @@ class Run:
         if self.agent.device.type == "cuda":  # the planner's and the updates' draws on the GPU
             rng["cuda"] = torch.cuda.get_rng_state(self.agent.device)
         state = {"config": dataclasses.asdict(self.args), "agent": self.agent.state_dict(), "rng": rng, "step": step,
+                 "next_eval": self.next_eval,
                  "buffer": self.buffer.state_dict(), "episode": episode, "skipped_updates": skipped}  # fmt: skip
         tdmpc.save_checkpoint(state, self.run_dir / "checkpoint.pt")
 
@@ -370,8 +391,11 @@ class Run:
             torch.cuda.set_rng_state(ckpt["rng"]["cuda"], self.agent.device)
         for env, state in zip(self.train_envs + self.eval_envs, ckpt["rng"]["env"], strict=True):
             env.set_rng_state(state)
-        print(f"resumed at env step {ckpt['step'] * ACTION_REPEAT} (episode {ckpt['episode']}, {self.buffer.num_steps} "
+        print(f"resumed at env step {ckpt['step'] * self.args.action_repeat} (episode {ckpt['episode']}, {self.buffer.num_steps} "
               "transitions in the buffer)")  # fmt: skip
+        env_step, every = ckpt["step"] * self.args.action_repeat, self.args.eval_freq  # before next_eval: the old rule
+        legacy = env_step - env_step % every if env_step % every < self.episode_length * self.args.action_repeat else None
+        self.next_eval = ckpt.get("next_eval", legacy if legacy is not None else (env_step // every + 1) * every)
         return ckpt["step"], ckpt["episode"], ckpt["skipped_updates"]
 
 
@@ -382,7 +406,8 @@ class Logs:
     def __init__(self, run: Run, run_name: str, resumed_at: int | None):
         args, self.task_names, multitask, d = run.args, run.task_names, run.multitask, run.run_dir
         before = None if resumed_at is None else resumed_at - 1  # the evaluation at the checkpoint's step comes after it
-        self.eval = CSVLog(d / "eval.csv", ["step", "reward", "seed"] + ["task"] * multitask, before)
+        columns = ["step", "reward", "seed"] + ["task"] * multitask + ["success"] * run.myosuite
+        self.eval = CSVLog(d / "eval.csv", columns, before)
         if multitask:
             self.summary = CSVLog(d / "eval_summary.csv", ["step", "score", "seed", *self.task_names], before)
         gate_fields = [f"gate_entropy/{t}" for t in self.task_names] if multitask and args.agent.dynamics != "mlp" else []
@@ -411,11 +436,12 @@ class Logs:
 
 def evaluate(agent: tdmpc.TDMPC2, env: envs.DMCEnv, episodes: int, task: int | None = None, video_path: Path | None = None,
              record: list | None = None, push: tuple[int, int, np.ndarray] | None = None, log=None,
-             on_step=None) -> list[float]:  # fmt: skip
+             on_step=None, successes: list | None = None) -> list[float]:  # fmt: skip
     """Returns of `episodes` episodes with the planner in eval mode (no exploration noise); optionally an MP4 of the first.
     record: a list that receives one dict per episode: obs (L+1, O), action (L, A), reward (L,) and contacts (L, C) (the
     contacts at obs_t). push: (first agent step, agent steps, world-frame force (3,) in N) on the root body, every episode.
-    log: called with a line as each episode ends; on_step: called after every agent step (train.py's evaluation bar)."""
+    log: called with a line as each episode ends; on_step: called after every agent step (train.py's evaluation bar);
+    successes: a list that receives each episode's success at its last step (MyoSuite's solved; 0 elsewhere)."""
     returns, start = [], time.perf_counter()
     for i in range(episodes):
         obs, done, t, frames = env.reset(), False, 0, []
@@ -428,13 +454,15 @@ def evaluate(agent: tdmpc.TDMPC2, env: envs.DMCEnv, episodes: int, task: int | N
             if record is not None:
                 trajectory["contacts"].append(env.contacts())
             action = agent.act(obs, t0=t == 0, eval_mode=True, task=task)
-            obs, reward, done, _ = env.step(action)
+            obs, reward, done, info = env.step(action)
             t += 1
             for key, value in zip(("obs", "action", "reward"), (obs, action, reward)):
                 trajectory[key].append(value)
             if on_step is not None:
                 on_step()
         returns.append(float(sum(trajectory["reward"])))
+        if successes is not None:
+            successes.append(info.get("success", 0.0))
         if log is not None:
             log(f"  eval episode {i + 1}/{episodes}: return {returns[-1]:7.1f} ({time.perf_counter() - start:.0f} s)")
         if record is not None:
@@ -480,17 +508,19 @@ def say(line: str) -> None:
 def evaluate_tasks(run: Run, step: int, logs: Logs, stop: "Stop", final: bool = False) -> None:
     """--eval-episodes episodes of every task with the planner in eval mode, each printed as it ends, under a bar of agent
     steps on a terminal (an evaluation of the default model on a CPU takes minutes). Ctrl-C stops it at once."""
-    env_step, means, returns, stop.in_eval = step * ACTION_REPEAT, [], [], True
+    env_step, means, returns, stop.in_eval = step * run.args.action_repeat, [], [], True
     total = run.args.eval_episodes * sum(e.episode_length for e in run.eval_envs)
     with tqdm(total=total, desc=f"eval at env step {env_step}", unit="step", leave=False, disable=None, position=1) as bar:
         for i, (name, env) in enumerate(zip(run.task_names, run.eval_envs)):
             video = run.run_dir / "videos" / (f"step{env_step}_{name}.mp4" if run.multitask else f"step{env_step}.mp4")
             returns = evaluate(run.agent, env, run.args.eval_episodes, i if run.multitask else None,
-                               video if run.args.save_video and not final else None, log=say, on_step=bar.update)  # fmt: skip
+                               video if run.args.save_video and not final else None, log=say, on_step=bar.update,
+                               successes=(successes := []))  # fmt: skip
             means.append(float(np.mean(returns)))
     stop.in_eval = False
     for name, mean in zip(run.task_names, means):  # eval.csv rows (one per task), eval_summary.csv (multi-task), W&B
-        logs.eval.write({"step": env_step, "reward": f"{mean:.2f}", "seed": run.args.seed, "task": name})
+        row = {"step": env_step, "reward": f"{mean:.2f}", "seed": run.args.seed, "task": name}
+        logs.eval.write(row | {"success": f"{np.mean(successes):.3f}"})  # MyoSuite runs only have the column
     score, end = float(np.mean(means)) / envs.EPISODE_ENV_STEPS, " (final)" if final else ""  # DMC returns <= 1000
     if run.multitask:
         logs.summary.write({"step": env_step, "score": f"{score:.4f}", "seed": run.args.seed,
@@ -498,7 +528,8 @@ def evaluate_tasks(run: Run, step: int, logs: Logs, stop: "Stop", final: bool = 
         shown = ", ".join(f"{t} {r:.0f}" for t, r in zip(run.task_names, means))
         say(f"eval  step {env_step:>8} | score {score:.3f}" + (f" | {shown}" if len(means) <= 8 else "") + end)
     else:
-        say(f"eval  step {env_step:>8} | return {means[0]:7.1f} +- {np.std(returns):5.1f}{end}")
+        success = f" | success {np.mean(successes):.2f}" if run.myosuite else ""
+        say(f"eval  step {env_step:>8} | return {means[0]:7.1f} +- {np.std(returns):5.1f}{success}{end}")
     if logs.wandb:
         per_task = {f"eval/episode_reward/{t}": r for t, r in zip(run.task_names, means)} if run.multitask else {}
         logs.wandb.log({"eval/episode_reward": np.mean(means), "eval/score": score, **per_task}, step=env_step)
@@ -526,9 +557,10 @@ def learn(run: Run, owed: int, skipped: int, stop: Stop, logs: Logs, env_step: i
     for _ in range(owed):
         if stop.requested:
             break
-        batch = run.buffer.sample(run.args.agent.batch_size, run.agent.device)  # obs, action, reward, task
+        obs, action, reward, task, terminal = run.buffer.sample(run.args.agent.batch_size, run.agent.device)
         try:
-            logs.add(run.agent.update(*(batch if run.multitask else batch[:3])))
+            task, terminal = task if run.multitask else None, terminal if run.args.agent.episodic else None
+            logs.add(run.agent.update(obs, action, reward, task, terminal))
         except tdmpc.NonFiniteError as e:
             if not run.args.skip_nonfinite:
                 kept = run.run_dir / "checkpoint.pt"
@@ -554,17 +586,19 @@ def main(args: Args, typed: set[str]) -> None:
         say(PRESET_NOTES[args.preset])
     lock = lock_run_dir(run_dir)  # held until this process ends, however it ends  # noqa: F841
     run = Run(args, run_dir)
-    agent, buffer, AR = run.agent, run.buffer, ACTION_REPEAT
+    agent, buffer, AR = run.agent, run.buffer, args.action_repeat
     step, episode, skipped = run.restore() if args.resume else (0, 0, 0)  # agent steps, episodes, skipped updates
     (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
     logs, stop, saved = Logs(run, run_name, step * AR if args.resume else None), Stop(), False
     bar = tqdm(total=args.steps, initial=step * AR, unit="env step", disable=None, dynamic_ncols=True,
                bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")  # on a terminal only  # fmt: skip
     last_log_step, last_time = step, time.time()
+    next_eval, next_checkpoint = run.next_eval, (step * AR // args.checkpoint_freq + 1) * args.checkpoint_freq  # env steps
     try:
         while step < run.total_steps and not stop.requested:
-            if step * AR % args.eval_freq < run.episode_length * AR or step == 0:  # the first episode end past a multiple
+            if step * AR >= next_eval:  # at the first episode start at or past each multiple of --eval-freq
                 evaluate_tasks(run, step, logs, stop)
+                next_eval = run.next_eval = (step * AR // args.eval_freq + 1) * args.eval_freq
             i = episode % len(run.task_names)  # round-robin over the tasks, episode by episode
             env, task = run.train_envs[i], (i if run.multitask else None)
             obs, done, t0 = env.reset(), False, True
@@ -574,12 +608,12 @@ def main(args: Args, typed: set[str]) -> None:
                     action = envs.pad(run.np_rng.uniform(-1, 1, run.task_action_dims[i]).astype(np.float32), env.action_dim)
                 else:
                     action = agent.act(obs, t0=t0, task=task)  # masked by the planner
-                obs, reward, done, _ = env.step(action)
+                obs, reward, done, info = env.step(action)
                 ep_obs.append(obs), ep_action.append(action), ep_reward.append(reward)
                 step, t0 = step + 1, False
                 bar.update(AR)
                 if done:  # store the episode before this step's updates (pretraining then sees every seed episode)
-                    buffer.add(np.stack(ep_obs), np.stack(ep_action), np.array(ep_reward, np.float32), task=i)
+                    buffer.add(np.stack(ep_obs), np.stack(ep_action), np.array(ep_reward, np.float32), i, info["terminated"])
                 if step >= run.seed_steps and buffer.num_starts > 0:
                     skipped = learn(run, step - agent.num_updates - skipped, skipped, stop, logs, step * AR)
             if not done and ep_action:  # interrupted or cut at --steps: kept as a truncated episode (like a time limit)
@@ -594,8 +628,9 @@ def main(args: Args, typed: set[str]) -> None:
                     row["latent_rank"] = f"{float(tdmpc.effective_rank(agent.latents)):.6g}"
                 logs.write_train(row | {"sps": f"{sps:.2f}", "skipped_updates": skipped})
                 last_log_step, last_time = step, now
-            if step * AR % args.checkpoint_freq < run.episode_length * AR or step >= run.total_steps:
+            if step * AR >= next_checkpoint or step >= run.total_steps:
                 run.save(step, episode, skipped)
+                next_checkpoint = (step * AR // args.checkpoint_freq + 1) * args.checkpoint_freq
             bar.set_postfix_str(f"SPS {sps:.1f}, ETA {eta}", refresh=False)
             task_name = f" ({run.task_names[i]})" if run.multitask else ""
             say(f"train step {step * AR:>8}/{args.steps} (agent {step}) | episode {episode}{task_name} | return "
