@@ -530,7 +530,10 @@ class GymEnv:
     def __init__(self, task: str, seed: int, action_repeat: int = 1, episode_length: int | None = None):
         import gymnasium as gym
 
-        env = _gym_make(task, render_mode="rgb_array")
+        env = _gym_make(task)
+        if "rgb_array" in env.metadata.get("render_modes", []):  # videos, where the env can draw them
+            env.close()
+            env = _gym_make(task, render_mode="rgb_array")
         for kind, space in (("observation", env.observation_space), ("action", env.action_space)):
             if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
                 raise ValueError(f"{task}: its {kind} space is {space}; only flat Box spaces are supported")
@@ -597,6 +600,8 @@ class GymEnv:
 
     def render(self, width: int = 320, height: int = 240, camera_id: int = 0) -> np.ndarray:
         """(height, width, 3) uint8 frame from the env's rgb_array renderer (its own size)."""
+        if self._env.render_mode != "rgb_array":
+            raise ValueError(f"{self.task} does not render rgb_array frames: no video")
         return self._env.render()
 
 

@@ -309,7 +309,8 @@ def run_curve(run: Path, run_tasks: list[str], panel: str) -> dict[int, float]:
         return {s: v[0] for s, v in read_curve(summary, column="score").items()} if scored else {}
     if panel not in run_tasks:
         return {}
-    curve = read_curve(run / "eval.csv", panel if len(run_tasks) > 1 else None, len(run_tasks))
+    column = "success" if panel in envs.MYOSUITE else "reward"  # MyoSuite: TD-MPC2's success rate
+    curve = read_curve(run / "eval.csv", panel if len(run_tasks) > 1 else None, len(run_tasks), column)
     return {s: float(np.mean(v)) for s, v in curve.items()}
 
 
@@ -334,15 +335,18 @@ def plot_panel(ax, panel: str, runs: list, cmd: Curves, multitask: bool) -> list
         ax.set(xlabel="environment steps (all tasks)", ylabel="mean of return / 1000", title=panel, ylim=(0, 1))
         return table
     max_step = max((row["step"] for row in table), default=0) or 100_000
+    myo = panel in envs.MYOSUITE  # published as myo-hand-{task}.csv, success rates
+    published, column = (f"myo-hand-{panel[4:]}", "success") if myo else (panel, "reward")
     for algo in ("tdmpc2", "tdmpc", "sac", "dreamerv3"):
-        if (path := PUBLISHED / algo / f"{panel}.csv").is_file():
-            curve = {s: v for s, v in read_curve(path).items() if s <= max(max_step, 100_000)}
+        if (path := PUBLISHED / algo / f"{published}.csv").is_file():
+            curve = {s: v for s, v in read_curve(path, column=column).items() if s <= max(max_step, 100_000)}
             mean, std = np.array([np.mean(v) for v in curve.values()]), np.array([np.std(v) for v in curve.values()])
             seeds = max(len(v) for v in curve.values())  # a point may lack some seeds (dreamerv3 at step 0)
             legend = f"{algo} (published, {seeds} seed{'s' if seeds > 1 else ''})"
             band(ax, list(curve), mean, mean - std, mean + std, 0.1, ls="--", lw=1, label=legend)
     xlabel = "environment steps on this task" if multitask else "environment steps"
-    ax.set(xlabel=xlabel, ylabel="episode return", title=panel, xlim=(0, max_step * 1.02), ylim=(0, envs.EPISODE_ENV_STEPS))
+    ylim = (0, 1) if myo else None if envs.is_gym(panel) else (0, envs.EPISODE_ENV_STEPS)  # DMC returns are <= 1000
+    ax.set(xlabel=xlabel, ylabel="success rate" if myo else "episode return", title=panel, xlim=(0, max_step * 1.02), ylim=ylim)
     return table
 
 

@@ -1,6 +1,8 @@
-"""PRISM: the gated orthogonal mixture of experts of the Prismatic World Model (paper §III-B, Algorithm 1).
+"""PRISM: the gated orthogonal mixture of experts of the Prismatic World Model.
 
-For a batch of inputs x = [z, a] (or [z, a, e_task]) and gate context c = x:
+After "Prismatic World Model: Learning Compositional Dynamics for Planning in Hybrid Systems" by Mingwei Li, Xiaoyuan
+Zhang, Chengwei Yang, Zilong Zheng and Yaodong Yang (its §III-B and Algorithm 1). MIT licence: copy this file into your
+own agent; it needs only torch. For a batch of inputs x = [z, a] (or [z, a, e_task]) and gate context c = x:
 
     u_k = E_k(x)                                   K expert MLPs, run as one batched matmul per layer
     v~_k = u_k - sum_{i<k} <v_i, u_k> v_i          Eq. 5: stabilised classical Gram-Schmidt over the K axis
@@ -12,9 +14,10 @@ For a batch of inputs x = [z, a] (or [z, a, e_task]) and gate context c = x:
 The LayerNorm gives the head an input of a TD-MPC2 hidden layer's scale (||m|| <= 1 against ~sqrt(h)); without it
 (`mixture="unit"`) the head learns ~sqrt(h) times slower under Adam and the gate goes one-hot to make its output larger.
 `Dynamics` wraps a head into TD-MPC2's latent transition, by default z' = SimNorm(LayerNorm(y)) as TD-MPC2 ends; the
-residual forms of eq:prism_dynamics (z_{t+1} = z_t + sum_k w_k v_k) are options, because one that is an identity at
-initialisation lets the consistency loss be met by an encoder that stops moving. Three families share one interface:
-`prism` (orthogonal MoE), `moe` (the same without Gram-Schmidt) and `mlp` (TD-MPC2's monolithic net). Only torch is needed.
+paper's residual form z_{t+1} = z_t + sum_k w_k v_k is an option, because one that is an identity at initialisation
+lets the consistency loss be met by an encoder that stops moving. Three families share one interface: `prism`
+(orthogonal MoE), `moe` (the same without Gram-Schmidt) and `mlp` (TD-MPC2's monolithic net). The gate can also be
+trained toward each expert's responsibility for a transition (`responsibilities`, `responsibility_loss`).
 
     python -c "import torch, prism; print(prism.PrismBlock(10, 3, num_experts=4, expert_dim=16)(torch.randn(5, 10)).shape)"
 """
@@ -25,6 +28,9 @@ from typing import Literal, get_args
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+
+__all__ = ["PrismBlock", "Dynamics", "gram_schmidt", "routing_information", "responsibilities", "responsibility_loss",
+           "gate_entropy", "make_head", "mlp", "SimNorm"]  # what an agent that copies this file uses
 
 Family = Literal["prism", "moe", "mlp"]  # orthogonal MoE, the same without Gram-Schmidt, TD-MPC2's monolithic net
 FAMILIES = get_args(Family)
@@ -293,7 +299,7 @@ def make_head(family: str, in_dim: int, out_dim: int, mlp_dim: int, num_experts:
 class Dynamics(nn.Module):
     """Latent transition z' = f(z, x). MoE families, by `residual`: 'none' SimNorm(LayerNorm(head(x))), the default:
     TD-MPC2's ending, and the authors' structure; 'log' SimNorm(log z + head(x)) (a zero update returns z exactly, so
-    an encoder that stops moving meets the consistency loss); 'linear' SimNorm(z + head(x)), eq:prism_dynamics as
+    an encoder that stops moving meets the consistency loss); 'linear' SimNorm(z + head(x)), the paper's residual as
     printed (z_{t+1} = z_t + y). mlp: SimNorm(LayerNorm(head(x))), TD-MPC2's own."""
 
     def __init__(self, head: nn.Module, simplex_dim: int = 8, residual: str = "none"):

@@ -281,7 +281,8 @@ class CSVLog:
 
 TRAIN_FIELDS = ("step agent_step episode episode_reward sps skipped_updates consistency_loss reward_loss value_loss pi_loss "
                 "pi_entropy grad_norm q_scale tau latent_var latent_rank identity_ratio gate_entropy gate_routing ortho_error "
-                "expert_load_max reward_gate_entropy reward_gate_routing reward_expert_load_max gate_loss expert_best_error").split()  # fmt: skip
+                "expert_load_max reward_gate_entropy reward_gate_routing reward_expert_load_max gate_loss expert_best_error "
+                "termination_loss").split()  # fmt: skip
 
 
 def with_task_defaults(args: Args, typed: set[str]) -> Args:
