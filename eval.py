@@ -876,7 +876,8 @@ def synthetic_episodes(episodes: int, seed: int, length: int = 200, obs_dim: int
             x = x + offset * d[:, 2]
         for _ in range(length):
             a, m = rng.uniform(-1, 1, action_dim), int(2 * (hyperplanes[0] @ x > 0) + (hyperplanes[1] @ x > 0))
-            xs.append(x), actions.append(a), mode.append(m), rewards.append(np.tanh(reward_w[m] @ x + reward_v[m] @ a))
+            for seen, value in ((xs, x), (actions, a), (mode, m), (rewards, np.tanh(reward_w[m] @ x + reward_v[m] @ a))):
+                seen.append(value)
             noise = keep @ rng.normal(size=obs_dim)
             x = 0.9 * rotations[m] @ x + carry @ x + inputs[m] @ a + offsets[m] + 0.01 * noise
         out.append((np.array(xs + [x], np.float32), np.array(actions, np.float32), np.array(rewards, np.float32)))

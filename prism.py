@@ -43,7 +43,10 @@ RESIDUALS, MIXTURES, GATE_NETS, GATE_OBJECTIVES = get_args(Residual), get_args(M
 
 def mish(x: torch.Tensor) -> torch.Tensor:
     """Mish, x * tanh(softplus(x)), in the closed form x * n / (n + 2) with n = e^x (e^x + 2): the same function to float32
-    rounding, and faster than torch's kernel on the CPU, where Mish is a large share of a plan."""
+    rounding, and faster than torch's kernel on the CPU, where Mish is a large share of a plan. On a GPU, torch's own
+    kernel (one launch instead of five)."""
+    if x.is_cuda:
+        return F.mish(x)
     e = torch.exp(x.clamp(max=20.0))  # beyond 20, n / (n + 2) == 1 in float32
     n = e * (e + 2)
     return x * n / (n + 2)

@@ -180,17 +180,17 @@ def soft_ce(logits, target, vmin, vmax, num_bins):
 
 
 class RunningScale(nn.Module):
-    """Running 5-95 percentile range of Q (floor 1, Polyak tau 0.01), which normalises the policy loss."""
+    """Running 5-95 percentile range of Q (floor 1, Polyak rate 0.01), which normalises the policy loss."""
 
-    def __init__(self, tau: float = 0.01):
+    def __init__(self, rate: float = 0.01):
         super().__init__()
-        self.tau = tau
+        self.rate = rate
         self.register_buffer("value", torch.ones(()))
 
     @torch.no_grad()
     def update(self, q):
         lo, hi = torch.quantile(q.detach().float().flatten(), torch.tensor([0.05, 0.95], device=q.device))
-        self.value.lerp_((hi - lo).clamp(min=1.0), self.tau)  # the floor applies to the new range, before the Polyak step
+        self.value.lerp_((hi - lo).clamp(min=1.0), self.rate)  # the floor applies to the new range, before the Polyak step
 
 
 def agent_config(saved: dict) -> AgentConfig:
@@ -208,11 +208,11 @@ class WorldModel(nn.Module):
 
     def __init__(self, cfg: AgentConfig, obs_dim: int, action_dim: int, num_tasks: int = 1, action_masks=None):
         super().__init__()
-        w = cfg.widths()
-        enc_dim, mlp_dim, latent_dim, expert_dim, num_q = w["enc"], w["mlp"], w["latent"], w["expert"], w["num_q"]
+        sizes = cfg.widths()
+        enc_dim, mlp_dim, latent_dim, expert_dim, num_q = (sizes[k] for k in ("enc", "mlp", "latent", "expert", "num_q"))
         self.latent_dim, self.action_dim, self.num_q = latent_dim, action_dim, num_q
         self.multitask = num_tasks > 1
-        task_dim = w["task"] if self.multitask else 0
+        task_dim = sizes["task"] if self.multitask else 0
         if self.multitask:
             self.task_emb = nn.Embedding(num_tasks, task_dim, max_norm=1.0)
         if action_masks is None:
@@ -492,9 +492,8 @@ class TDMPC2:
         self.optim.step()
         self.latents = zs[0].clone()  # the batch's encoded first observations, for effective_rank at log time
         pi_loss, pi_entropy = self.update_pi(zs, task)
-        with torch.no_grad():
-            for p_target, p in zip(m.target_qs.parameters(), m.qs.parameters()):
-                p_target.lerp_(p, cfg.polyak)
+        with torch.no_grad():  # the target Qs' Polyak step, one fused call
+            torch._foreach_lerp_(list(m.target_qs.parameters()), list(m.qs.parameters()), cfg.polyak)
         m.eval()
         self.num_updates += 1
         if "gate_entropy" in out:
@@ -623,17 +622,22 @@ class TDMPC2:
         return torch.stack(qs), torch.stack(entropies), ret
 
     def check_finite(self, values: dict[str, torch.Tensor]) -> None:
-        """Raise NonFiniteError, naming the quantities and modules, before the optimiser step if any value is NaN/inf."""
+        """Raise NonFiniteError, naming the quantities and modules, before the optimiser step if any value is NaN/inf; the
+        gradients are dropped, so that nothing of the failed update is applied."""
         ok = torch.stack([torch.isfinite(v).all() for v in values.values()])
         if bool(ok.all()):
             return
         bad = [name for name, flag in zip(values, ok.tolist()) if not flag]
-        ts = {n: [t for p in c.parameters() for t in (p, p.grad) if t is not None] for n, c in self.model.named_children()}
-        modules = [n for n, tensors in ts.items() if not all(torch.isfinite(t).all() for t in tensors)]  # weights or grads
+        modules = self.nonfinite_modules()
         self.optim.zero_grad(set_to_none=True)
         self.pi_optim.zero_grad(set_to_none=True)
         where = f" (non-finite weights or gradients in: {', '.join(modules)})" if modules else ""
         raise NonFiniteError(f"non-finite {', '.join(bad)} at update {self.num_updates + 1}{where}")
+
+    def nonfinite_modules(self) -> list[str]:
+        """The world model's parts (encoder, dynamics, ...) with a NaN/inf weight or gradient."""
+        parts = {n: [t for p in c.parameters() for t in (p, p.grad) if t is not None] for n, c in self.model.named_children()}
+        return [n for n, tensors in parts.items() if not all(torch.isfinite(t).all() for t in tensors)]
 
     def state_dict(self) -> dict:
         state = {"model": self.model.state_dict(), "optim": self.optim.state_dict(), "pi_optim": self.pi_optim.state_dict()}

@@ -228,7 +228,10 @@ def lock_run_dir(run_dir: Path):
         f.seek(0)
         owner = f.read().strip() or "another process"
         raise UsageError(f"{run_dir} is in use by a running train.py ({owner}): wait for it to end or stop it") from None
-    f.seek(0), f.truncate(), f.write(f"pid {os.getpid()} on {socket.gethostname()}"), f.flush()
+    f.seek(0)
+    f.truncate()
+    f.write(f"pid {os.getpid()} on {socket.gethostname()}")
+    f.flush()
     return f
 
 
@@ -543,7 +546,8 @@ class Stop:
 
     def __init__(self):
         self.requested, self.in_eval = False, False
-        signal.signal(signal.SIGINT, self.handle), signal.signal(signal.SIGTERM, self.handle)
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, self.handle)
 
     def handle(self, signum, frame):
         if self.requested or self.in_eval:
@@ -610,7 +614,8 @@ def main(args: Args, typed: set[str]) -> None:
                 else:
                     action = agent.act(obs, t0=t0, task=task)  # masked by the planner
                 obs, reward, done, info = env.step(action)
-                ep_obs.append(obs), ep_action.append(action), ep_reward.append(reward)
+                for seen, value in ((ep_obs, obs), (ep_action, action), (ep_reward, reward)):
+                    seen.append(value)
                 step, t0 = step + 1, False
                 bar.update(AR)
                 if done:  # store the episode before this step's updates (pretraining then sees every seed episode)
