@@ -1827,7 +1827,7 @@ def test_multitask_agent_on_mt30():
         action = agent.act(obs[-1], t0=True, task=i)
         assert action.shape == (6,) and (action[own[i] :] == 0).all() and (action[: own[i]] != 0).all()
     per_million = tdmpc.ReplayBuffer(10_000, obs_dim, action_dim, 3, 500).nbytes / 10_000  # bytes per transition = MB per 1M
-    assert per_million == pytest.approx((24 + 6 + 1) * 4 + 8 + 8, rel=0.01)  # obs, action, reward, task id, slice start
+    assert per_million == pytest.approx((24 + 6 + 1 + 1) * 4 + 8 + 8, rel=0.01)  # obs, action, reward, terminal, task, start
     obs, action, reward, task, _ = buffer.sample(64, "cpu")
     with torch.no_grad():  # reference: per-sample gate entropy of the dynamics over the horizon, averaged per task
         z, entropy = agent.model.encode(obs[0], task), 0

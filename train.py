@@ -510,15 +510,16 @@ def say(line: str) -> None:
 
 
 def evaluate_tasks(run: Run, step: int, logs: Logs, stop: "Stop", final: bool = False) -> None:
-    """--eval-episodes episodes of every task with the planner in eval mode, each printed as it ends, under a bar of agent
-    steps on a terminal (an evaluation of the default model on a CPU takes minutes). Ctrl-C stops it at once."""
+    """--eval-episodes episodes of every task with the planner in eval mode, each printed as it ends, under a bar of env
+    steps on a terminal (an evaluation of the paper's model on a CPU takes minutes). Ctrl-C stops it at once."""
     env_step, means, returns, stop.in_eval = step * run.args.action_repeat, [], [], True
-    total = run.args.eval_episodes * sum(e.episode_length for e in run.eval_envs)
-    with tqdm(total=total, desc=f"eval at env step {env_step}", unit="step", leave=False, disable=None, position=1) as bar:
+    total = run.args.eval_episodes * sum(e.episode_length for e in run.eval_envs) * run.args.action_repeat
+    with tqdm(total=total, desc=f"eval at env step {env_step}", unit="env step", leave=False, disable=None, position=1) as bar:
         for i, (name, env) in enumerate(zip(run.task_names, run.eval_envs)):
             video = run.run_dir / "videos" / (f"step{env_step}_{name}.mp4" if run.multitask else f"step{env_step}.mp4")
             returns = evaluate(run.agent, env, run.args.eval_episodes, i if run.multitask else None,
-                               video if run.args.save_video and not final else None, log=say, on_step=bar.update,
+                               video if run.args.save_video and not final else None, log=say,
+                               on_step=lambda: bar.update(run.args.action_repeat),
                                successes=(successes := []))  # fmt: skip
             means.append(float(np.mean(returns)))
     stop.in_eval = False
