@@ -62,6 +62,9 @@ class AgentConfig:
     """multi-task routing objective: I(sample; expert | task) within each task, or over the batch"""
     gate_temperature: float = 0.1
     """responsibility: s = this x the sample's mean expert error (smaller: sharper responsibilities)"""
+    gate_recent: int = 0
+    """balance the gate on recent data: the load entropy (responsibility) or the routing information (routing) of a second
+    batch of single states from the newest N episodes, the current policy's (0: of the training batch)"""
     expert_compete: float = 0.0
     """responsibility: weight, relative to the consistency loss, of sum_k r_k e_k: each expert trained on the transitions it
     is responsible for (the mixture likelihood's gradient), so that the experts compete rather than only blend"""
@@ -470,9 +473,10 @@ class TDMPC2:
             discount = discount * (1 - terminal)
         return reward + discount * self.model.q(next_z, action, task, kind="min", target=True)
 
-    def update(self, obs, action, reward, task=None, terminal=None) -> dict[str, torch.Tensor]:
+    def update(self, obs, action, reward, task=None, terminal=None, recent=None) -> dict[str, torch.Tensor]:
         """One gradient step on (obs (H+1, B, O), action (H, B, A), reward (H, B, 1), task (B,) or None, terminal (H, B, 1)
-        or None: 1 where the transition ended its episode in a terminal state, episodic only).
+        or None: 1 where the transition ended its episode in a terminal state, episodic only), recent: ReplayBuffer.recent's
+        states for cfg.gate_recent, or None.
         Returns detached tensors, without a host sync: the losses, each MoE block's gate statistics, latent_health (which
         shows a collapse as it happens) and, with a task and a gated dynamics, (num_tasks,) per-task gate-entropy sums."""
         cfg, m = self.cfg, self.model
@@ -480,7 +484,7 @@ class TDMPC2:
         m.train()
         self.mark_step()
         with self.autocast():  # the forward pass only; backward runs each op in its forward's dtype
-            loss, out, zs = self.world_model_loss(obs, action, reward, task, terminal)
+            loss, out, zs = self.world_model_loss(obs, action, reward, task, terminal, recent)
         if self.cuda_graphs:  # the policy loss's graph replays into these outputs' memory: keep copies
             out, zs = {k: v.clone() for k, v in out.items()}, zs.clone()
         self.optim.zero_grad(set_to_none=True)
@@ -503,7 +507,7 @@ class TDMPC2:
         return out | {"pi_loss": pi_loss, "pi_entropy": pi_entropy, "grad_norm": grad_norm.detach(),
                       "q_scale": self.scale.value.clone(), "tau": tau}  # fmt: skip
 
-    def world_model_loss(self, obs, action, reward, task=None, terminal=None):
+    def world_model_loss(self, obs, action, reward, task=None, terminal=None, recent=None):
         """TD-MPC2's world-model objective: the latent rolled along the data's actions, consistency with the encoded next
         observations, two-hot reward and value losses, rho-weighted over H. Returns (loss, metrics, latents (H+1, B, L))."""
         cfg, m, H = self.cfg, self.model, self.cfg.horizon
@@ -536,7 +540,7 @@ class TDMPC2:
         if infos[0]:
             mean = lambda key: torch.stack([i[key] for i in infos]).mean(0)  # noqa: E731  the dynamics', over the H steps
             if cfg.gate_objective != "none":
-                objective, compete, gate_out = self.gate_loss(infos, next_z, rho, task)
+                objective, compete, gate_out = self.gate_loss(infos, next_z, rho, task, self.recent_gate(recent))
                 loss = loss + self.gate_ramp * (cfg.gate_coef * objective + cfg.consistency_coef * cfg.expert_compete * compete)
                 out |= gate_out
             out |= {"gate_entropy": mean("entropy"), "gate_routing": mean("routing"), "ortho_error": mean("ortho_error"),
@@ -550,13 +554,17 @@ class TDMPC2:
                 out["task_samples"] = zeros.index_add(0, task, torch.ones_like(entropy))
         return loss, out, zs.detach()
 
-    def gate_loss(self, infos: list[dict], next_z: torch.Tensor, rho: torch.Tensor, task) -> tuple:
+    def gate_loss(self, infos: list[dict], next_z: torch.Tensor, rho: torch.Tensor, task, recent_w=None) -> tuple:
         """The dynamics gate's objective over the H steps (infos: the block's, with `gate_w` (B, K) and, for responsibility,
         `expert_z` (B, K, L)): minus the routing information; or the cross-entropy toward the responsibilities of the
         experts' own predictions of next_z (H, B, L) minus the batch's load entropy H(mean_B w) (without it, the gate
-        collapses onto the expert that is best on average), rho-weighted as the consistency loss. Returns (objective, the
-        experts' responsibility-weighted error sum_k r_k e_k (0 for routing), metrics)."""
+        collapses onto the expert that is best on average), rho-weighted as the consistency loss. recent_w (B', K): the gate
+        on recent states (cfg.gate_recent), whose load entropy, or routing information, replaces the batch's. Returns
+        (objective, the experts' responsibility-weighted error sum_k r_k e_k (0 for routing), metrics)."""
         cfg, H = self.cfg, self.cfg.horizon
+        if cfg.gate_objective == "routing" and recent_w is not None:  # recent states carry no task grouping here
+            objective = prism.routing_information(recent_w)
+            return -objective, 0.0, {"gate_loss": -objective.detach()}
         if cfg.gate_objective == "routing":
             groups = task if cfg.gate_within == "task" else None  # None: single-task, or over the batch
             route = lambda w: prism.routing_information(w, groups, len(self.model.action_masks))  # noqa: E731
@@ -571,7 +579,21 @@ class TDMPC2:
             compete = compete + rho[t] * (r * errors).sum(-1).mean()
             best = best + errors.detach().min(-1).values.mean() / H
         metrics = {"gate_loss": gate_loss.detach() / H, "expert_best_error": best}
+        if recent_w is not None:
+            balance = rho.sum() * prism.gate_entropy(recent_w.mean(0))  # the same weight, on the current policy's states
+            metrics["recent_load_max"] = recent_w.detach().mean(0).max()
         return (gate_loss - balance) / H, compete / H, metrics
+
+    def recent_gate(self, recent):
+        """The dynamics gate's weights (B', K) at recent (obs (B', O), action (B', A), task (B',) or None), a graph to the
+        gate only; None without recent states."""
+        if recent is None:
+            return None
+        obs, action, task = recent
+        m, block = self.model, self.model.dynamics.head
+        with torch.no_grad():
+            z = m.encode(obs, task)
+        return block.gate(m.with_task(torch.cat([z, action], -1), task), block.tau)
 
     def update_pi(self, zs, task):
         """One policy-prior step on the world-model update's detached latents zs (H+1, B, L); returns (loss, mean entropy).
@@ -670,6 +692,7 @@ class ReplayBuffer:
         self.terminal = np.zeros(rows, np.float32)  # 1 at the action that ended an episode in a terminal state
         self.starts = np.zeros(rows, np.int64)  # valid slice starts
         self.horizon, self.num_rows, self.num_starts, self.num_steps, self.num_episodes = horizon, 0, 0, 0, 0
+        self.episode_starts: list[int] = []  # each episode's first index into starts (its slices start there)
         self.rng = np.random.default_rng(seed)
 
     @property
@@ -687,6 +710,7 @@ class ReplayBuffer:
         self.terminal[r.start + length - 1] = float(terminated)
         new_starts = np.arange(self.num_rows, self.num_rows + length + 1 - self.horizon)
         self.starts[self.num_starts : self.num_starts + len(new_starts)] = new_starts
+        self.episode_starts.append(self.num_starts)
         self.num_rows, self.num_starts = self.num_rows + length + 1, self.num_starts + len(new_starts)
         self.num_steps, self.num_episodes = self.num_steps + length, self.num_episodes + 1
 
@@ -697,6 +721,12 @@ class ReplayBuffer:
         acted = rows[:-1]  # (H, B): the rows whose action, reward and terminal flag the sub-trajectory uses
         batch = (self.obs[rows], self.action[acted], self.reward[acted, None], self.task[start], self.terminal[acted, None])
         return tuple(torch.from_numpy(x).to(device, non_blocking=True) for x in batch)
+
+    def recent(self, batch_size: int, device, episodes: int) -> tuple[torch.Tensor, ...]:
+        """Single states of the newest `episodes` episodes: obs (B, O), action (B, A), task (B,) on device."""
+        first = self.episode_starts[-min(episodes, len(self.episode_starts))]
+        rows = self.starts[self.rng.integers(first, self.num_starts, batch_size)]
+        return tuple(torch.from_numpy(x[rows]).to(device, non_blocking=True) for x in (self.obs, self.action, self.task))
 
     def state_dict(self) -> dict:
         n = self.num_rows
@@ -714,6 +744,8 @@ class ReplayBuffer:
         self.terminal[:n] = state["terminal"].numpy() if "terminal" in state else 0.0  # before terminations: none
         self.num_rows, self.num_starts, self.num_steps, self.num_episodes = state["counts"]
         self.rng.bit_generator.state = state["rng"]
+        starts = self.starts[: self.num_starts]  # consecutive within an episode, a jump at each episode's end
+        self.episode_starts = np.flatnonzero(np.r_[True, np.diff(starts) != 1]).tolist() if len(starts) else []
 
 
 # -------------------------------------------------------------------- checkpoints

@@ -347,6 +347,46 @@ def test_responsibilities_against_a_hand_computation():
     assert float((loss - plain.world_model_loss(*batch[:3])[0]).detach()) == pytest.approx(float(expected), rel=1e-4, abs=1e-6)
 
 
+def test_gate_balance_on_recent_episodes():
+    """ReplayBuffer.recent draws only the newest episodes' states (a resumed buffer too); with --gate-recent the load entropy
+    in the objective is that of the gate on those states, by hand, and the rest of the objective is unchanged."""
+    buffer = tdmpc.ReplayBuffer(200, 2, 1, horizon=3, max_episode_length=20, seed=0)
+    for e in range(5):  # episode e's observations are all e; the fourth is truncated at 7 steps
+        length = 7 if e == 3 else 20
+        buffer.add(np.full((length + 1, 2), float(e)), np.full((length, 1), float(e)), np.zeros(length))
+    copy = tdmpc.ReplayBuffer(200, 2, 1, horizon=3, max_episode_length=20)
+    copy.load_state_dict(buffer.state_dict())
+    for buf in (buffer, copy):
+        obs, action, task = buf.recent(500, "cpu", episodes=2)
+        assert set(obs[:, 0].tolist()) == {3.0, 4.0} and torch.equal(obs[:, 0:1], action) and task.shape == (500,)
+        assert set(buf.recent(500, "cpu", episodes=9)[0][:, 0].tolist()) == {0.0, 1.0, 2.0, 3.0, 4.0}  # all there are
+    torch.manual_seed(0)
+    agent = tiny_agent(gate_objective="responsibility", gate_coef=1.0, gate_warmup=1, gate_recent=2)
+    agent.num_updates = 1
+    agent.ramp_gate()
+    batch, recent = filled_buffer().sample(8, "cpu")[:3], tuple(filled_buffer().recent(16, "cpu", 2)[:2]) + (None,)
+    w = agent.recent_gate(recent).detach()
+    load = w.mean(0)
+    recent_balance = float(-(load * torch.log(load)).sum()) * sum(0.5**t for t in range(3)) / 3
+    torch.manual_seed(1)
+    with_recent, out, _ = agent.world_model_loss(*batch, recent=recent)
+    torch.manual_seed(1)
+    _, plain, _ = agent.world_model_loss(*batch)
+    assert float(out["gate_loss"]) == pytest.approx(float(plain["gate_loss"]), rel=1e-6)  # the cross-entropy as before
+    torch.manual_seed(1)
+    without = agent.world_model_loss(*batch)[0]
+    infos_balance = float(without - with_recent)  # = recent balance - batch balance
+    batch_balance = 0.0
+    with torch.no_grad():
+        z = agent.model.encode(batch[0][0])
+        for t in range(3):
+            z, info = agent.model.next(z, batch[1][t], diagnostics=True)
+            load_t = info["w"].mean(0)
+            batch_balance += 0.5**t * float(-(load_t * torch.log(load_t)).sum()) / 3
+    assert infos_balance == pytest.approx(recent_balance - batch_balance, rel=1e-4, abs=1e-6)
+    assert float(out["recent_load_max"]) == pytest.approx(float(load.max()))
+
+
 def test_tau_schedules_against_their_formulas():
     """Linear and feedback temperature against their formulas, also in an agent's updates and after a checkpoint."""
     assert [prism.tau_schedule(n, 1.0, 0.5, 100) for n in (0, 50, 10**6)] == [1.0, 0.75, 0.5]  # linear, then flat

@@ -84,6 +84,7 @@ def block_options(cfg: tdmpc.AgentConfig) -> list[tuple[str, str]]:
         (cfg.gate_top_k > 0, f"top{cfg.gate_top_k}", f"top-{cfg.gate_top_k} gate"),
         (objective, f"{cfg.gate_objective}{coef}", f"{cfg.gate_objective} objective x{coef}"),
         (objective and cfg.gate_objective == "routing" and cfg.gate_within != "task", "batchwide", "over the batch"),
+        (objective and cfg.gate_recent > 0, f"recent{cfg.gate_recent}", f"balanced on the newest {cfg.gate_recent} episodes"),
         (cfg.expert_compete > 0, f"compete{cfg.expert_compete:g}", f"competing experts x{cfg.expert_compete:g}"),
         (cfg.tau_schedule != "linear", f"{cfg.tau_schedule}-tau", f"{cfg.tau_schedule} tau"),
     ]
@@ -196,7 +197,7 @@ def check_args(args: Args) -> None:
         raise UsageError(f"--gate-top-k {a.gate_top_k} must be between 0 (dense) and --num-experts {a.num_experts}")
     checks = [(args, "steps eval_freq eval_episodes checkpoint_freq log_freq", "positive"), (args, "seed_steps", ">= 0"),
               (a, "horizon batch_size num_samples iterations num_elites lr gs_eps tau_start tau_end temperature min_std",
-               "positive"), (a, "gate_coef gate_warmup expert_compete", ">= 0"),
+               "positive"), (a, "gate_coef gate_warmup gate_recent expert_compete", ">= 0"),
               (a, "gate_temperature", "positive")]  # fmt: skip
     for config, names, bound in checks:
         for name in names.split():
@@ -285,7 +286,7 @@ class CSVLog:
 TRAIN_FIELDS = ("step agent_step episode episode_reward sps skipped_updates consistency_loss reward_loss value_loss pi_loss "
                 "pi_entropy grad_norm q_scale tau latent_var latent_rank identity_ratio gate_entropy gate_routing ortho_error "
                 "expert_load_max reward_gate_entropy reward_gate_routing reward_expert_load_max gate_loss expert_best_error "
-                "termination_loss").split()  # fmt: skip
+                "recent_load_max termination_loss").split()  # fmt: skip
 
 
 def with_task_defaults(args: Args, typed: set[str]) -> Args:
@@ -563,10 +564,15 @@ def learn(run: Run, owed: int, skipped: int, stop: Stop, logs: Logs, env_step: i
     for _ in range(owed):
         if stop.requested:
             break
-        obs, action, reward, task, terminal = run.buffer.sample(run.args.agent.batch_size, run.agent.device)
+        cfg = run.args.agent
+        obs, action, reward, task, terminal = run.buffer.sample(cfg.batch_size, run.agent.device)
+        balanced = cfg.gate_recent and cfg.gate_objective != "none"
+        recent = run.buffer.recent(cfg.batch_size, run.agent.device, cfg.gate_recent) if balanced else None
+        if recent is not None and not run.multitask:
+            recent = recent[:2] + (None,)
         try:
-            task, terminal = task if run.multitask else None, terminal if run.args.agent.episodic else None
-            logs.add(run.agent.update(obs, action, reward, task, terminal))
+            task, terminal = task if run.multitask else None, terminal if cfg.episodic else None
+            logs.add(run.agent.update(obs, action, reward, task, terminal, recent))
         except tdmpc.NonFiniteError as e:
             if not run.args.skip_nonfinite:
                 kept = run.run_dir / "checkpoint.pt"
