@@ -272,6 +272,10 @@ class WorldModel(nn.Module):
             return self.reward(x, diagnostics=True) if isinstance(self.reward, prism.PrismBlock) else (self.reward(x), {})
         return self.reward(x)
 
+    def terminal_logit(self, z, task=None):
+        """The termination head's logit (..., 1) that z is a terminal state (episodic only)."""
+        return self.termination(self.with_task(z, task)).float()
+
     def policy(self, z, task=None):
         """Tanh-Gaussian prior: returns (action, mean action, entropy), masked per task. The entropy is TD-MPC2's scaled
         one, -(action_dim x log N(pre-tanh sample; mean, std)) with the task's own action_dim, without the tanh correction."""
@@ -425,7 +429,7 @@ class TDMPC2:
             z = self.model.next(z, actions[t], task)
             ret, gamma = ret + gamma * alive * r, gamma * discount
             if self.cfg.episodic:
-                alive = alive * (self.model.termination(self.model.with_task(z, task)) <= 0).float()  # p(terminal) < 0.5
+                alive = alive * (self.model.terminal_logit(z, task) <= 0).float()  # p(terminal) < 0.5
         action, _, _ = self.model.policy(z, task)
         return ret + gamma * alive * self.model.q(z, action, task, kind="avg")  # (N, 1)
 
@@ -532,7 +536,7 @@ class TDMPC2:
         loss = cfg.consistency_coef * consistency + cfg.reward_coef * reward_loss + cfg.value_coef * value_loss
         out = dict(consistency_loss=consistency.detach(), reward_loss=reward_loss.detach(), value_loss=value_loss.detach())
         if cfg.episodic:  # the termination head on the rolled-out latents (TD-MPC2's)
-            logits = m.termination(m.with_task(zs[1:], task)).float()
+            logits = m.terminal_logit(zs[1:], task)
             termination_loss = F.binary_cross_entropy_with_logits(logits, terminal)
             loss = loss + cfg.termination_coef * termination_loss
             out["termination_loss"] = termination_loss.detach()

@@ -568,8 +568,6 @@ def learn(run: Run, owed: int, skipped: int, stop: Stop, logs: Logs, env_step: i
         obs, action, reward, task, terminal = run.buffer.sample(cfg.batch_size, run.agent.device)
         balanced = cfg.gate_recent and cfg.gate_objective != "none"
         recent = run.buffer.recent(cfg.batch_size, run.agent.device, cfg.gate_recent) if balanced else None
-        if recent is not None and not run.multitask:
-            recent = recent[:2] + (None,)
         try:
             task, terminal = task if run.multitask else None, terminal if cfg.episodic else None
             logs.add(run.agent.update(obs, action, reward, task, terminal, recent))
