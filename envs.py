@@ -1,12 +1,13 @@
-"""DeepMind Control Suite tasks for PRISM-WM: stock tasks, the 11 custom MT30 tasks, and what the experiments need.
+"""The environments of PRISM-WM: DeepMind Control Suite tasks (stock and the 11 custom MT30 ones), Gymnasium and MyoSuite.
 
 Implements:
-- `make_env(task, seed)`: a DMC task by TD-MPC2's name ("walker-run", "cup-catch") with action repeat, flat float32
-  observations and `done` at the 1000-env-step time limit (truncation).
+- `make_env(task, seed)`: a task by name with action repeat, flat float32 observations and `done` at the time limit: a DMC
+  task by TD-MPC2's name ("walker-run"; TASKS, sets in TASK_SETS), truncated at 1000 env steps, never terminated, or a Gymnasium
+  id ("Hopper-v5") or MyoSuite name ("myo-reach") through GymEnv. `make_envs`: one per task, multi-task padded (PaddedEnv).
 - The 11 custom MT30 tasks (walker/cheetah/hopper backwards, cheetah run-front/run-back/jump, a three-link reacher
   generated from the stock model with dm_control's mjcf, cup-spin, pendulum-spin), written here as dm_control Task
   subclasses with their own rewards in [0, 1] per control step.
-- Boolean foot/ground (or effector/object) contact vectors per domain, for the gate-contact mutual information.
+- Boolean foot/ground (or effector/object) contact vectors per domain or Gymnasium env, for the gate-contact mutual information.
 - An external push on the root body through `xfrc_applied`, and physics shifts (friction, mass, solref/solimp)
   for the zero-shot transfer test.
 
@@ -35,7 +36,7 @@ os.environ["MUJOCO_GL"] = MUJOCO_GL  # the user's setting again, for child proce
 EPISODE_ENV_STEPS = 1000  # every DMC task here: time limit / control timestep
 _INF = float("inf")
 
-# ----------------------------------------------------------------------------- Task tables (constants)
+# ----------------------------------------------------------------------------- Task names, task sets, contact tables
 
 
 def _task_name(domain: str, task: str) -> str:
@@ -94,8 +95,7 @@ _CONTACTS: dict[str, dict[str, tuple[tuple[str, ...], tuple[str, ...]]]] = {
         "right_foot": (("left_right_foot", "right_right_foot"), ("floor",)),
     },
     "quadruped": {
-        f"{leg}": ((f"foot_{leg}", f"toe_{leg}"), ("floor",))
-        for leg in ("front_left", "front_right", "back_left", "back_right")
+        leg: ((f"foot_{leg}", f"toe_{leg}"), ("floor",)) for leg in ("front_left", "front_right", "back_left", "back_right")
     },
     "dog": {
         "hind_left": (("foot_L_collision", "toe_L0_collision", "toe_L1_collision", "toe_L2_collision"), ("floor",)),
@@ -113,7 +113,7 @@ _CONTACTS: dict[str, dict[str, tuple[tuple[str, ...], tuple[str, ...]]]] = {
 
 
 def check_task(task: str) -> None:
-    """Raise a one-line ValueError for a task that is neither in TASKS nor a Gymnasium id that makes, with the closest."""
+    """Raise a one-line ValueError, naming the closest of TASKS, for a task not in TASKS nor a Gymnasium id that makes."""
     if task in _STOCK or task in _CUSTOM:
         return
     if is_gym(task):
@@ -125,7 +125,7 @@ def check_task(task: str) -> None:
 
 
 def expand_tasks(tasks: list[str]) -> list[str]:
-    """--tasks with named sets (TASK_SETS) replaced by their tasks; a ValueError for unknown or repeated tasks, or one."""
+    """--tasks with named sets (TASK_SETS) replaced by their tasks; a ValueError for unknown or repeated tasks or fewer than 2."""
     expanded = [t for name in tasks for t in TASK_SETS.get(name, [name])]
     for task in expanded:
         try:
@@ -163,9 +163,7 @@ class WalkerBackwards(walker.PlanarWalker):
     """Walker moving backwards: stock stand reward x (5 move + 1) / 6, move = linear tolerance of velocity <= -speed."""
 
     def get_reward(self, physics):
-        standing = rewards.tolerance(
-            physics.torso_height(), bounds=(walker._STAND_HEIGHT, _INF), margin=walker._STAND_HEIGHT / 2
-        )
+        standing = rewards.tolerance(physics.torso_height(), bounds=(walker._STAND_HEIGHT, _INF), margin=walker._STAND_HEIGHT / 2)
         upright = (1 + physics.torso_upright()) / 2
         stand_reward = (3 * standing + upright) / 4
         move = _backwards(physics.horizontal_velocity(), self._move_speed, self._move_speed / 2, value_at_margin=0.5)
@@ -180,7 +178,7 @@ class CheetahRunBackwards(cheetah.Cheetah):
 
 
 class CheetahRunOneFoot(cheetah.Cheetah):
-    """Cheetah running on one foot: linear tolerance of speed >= 5 m/s x gaussian tolerance of lifted foot >= 0.25 m above the other."""
+    """Cheetah running on one foot: linear tolerance of speed >= 5 m/s x gaussian of the lifted foot >= 0.25 m over the other."""
 
     def __init__(self, lifted: str, support: str, random=None):
         self._lifted, self._support = lifted, support  # run-front lifts "bfoot" over "ffoot"; run-back the reverse
@@ -222,7 +220,7 @@ class ReacherThree(reacher.Reacher):
 
 
 class CupSpin(ball_in_cup.BallInCup):
-    """Ball swung around the cup: linear tolerance of |ball angular speed about the string anchor| >= 8 rad/s x distance >= 0.2 m."""
+    """Ball swung round the cup: linear tolerance of |angular speed about anchor| >= 8 rad/s x gaussian of distance >= 0.2 m."""
 
     def get_reward(self, physics):
         r = physics.named.data.xpos["ball", ["x", "z"]] - physics.named.data.site_xpos["cup", ["x", "z"]]  # (2,)
@@ -265,38 +263,41 @@ def _three_link_reacher() -> reacher.Physics:
     return reacher.Physics.from_xml_string(model.to_xml_string(), model.get_assets())
 
 
-def _environment(domain, physics, task, control_timestep: float | None = None) -> control.Environment:
-    """Wrap a custom task like the stock suite does: the domain's time limit and control timestep."""
+def _custom_environment(domain, physics, task, control_timestep: float | None = None) -> control.Environment:
+    """A custom task wrapped like the stock suite's: the domain module's time limit; control_timestep None = one physics step."""
     return control.Environment(physics, task, time_limit=domain._DEFAULT_TIME_LIMIT, control_timestep=control_timestep)
 
 
 def _load_custom(task: str, seed: int) -> control.Environment:
-    def stock(domain):
+    """One of the custom tasks (_CUSTOM) on its domain's stock physics (the three-link reacher's own), seeded like suite.load."""
+
+    def stock_physics(domain):
         return domain.Physics.from_xml_string(*domain.get_model_and_assets())
 
     if task.startswith("walker-"):
         speed = walker._WALK_SPEED if task == "walker-walk-backwards" else walker._RUN_SPEED
-        return _environment(walker, stock(walker), WalkerBackwards(speed, random=seed), walker._CONTROL_TIMESTEP)
+        return _custom_environment(walker, stock_physics(walker), WalkerBackwards(speed, random=seed), walker._CONTROL_TIMESTEP)
     if task.startswith("cheetah-"):
-        tasks = {
+        make_task = {
             "cheetah-run-backwards": CheetahRunBackwards,
             "cheetah-run-front": lambda random: CheetahRunOneFoot("bfoot", "ffoot", random=random),
             "cheetah-run-back": lambda random: CheetahRunOneFoot("ffoot", "bfoot", random=random),
             "cheetah-jump": CheetahJump,
         }
-        return _environment(cheetah, stock(cheetah), tasks[task](random=seed))
+        return _custom_environment(cheetah, stock_physics(cheetah), make_task[task](random=seed))
     if task == "hopper-hop-backwards":
-        return _environment(hopper, stock(hopper), HopperHopBackwards(hopping=True, random=seed), hopper._CONTROL_TIMESTEP)
+        hop_backwards = HopperHopBackwards(hopping=True, random=seed)
+        return _custom_environment(hopper, stock_physics(hopper), hop_backwards, hopper._CONTROL_TIMESTEP)
     if task.startswith("reacher-three-"):
         size = reacher._BIG_TARGET if task == "reacher-three-easy" else reacher._SMALL_TARGET
-        return _environment(reacher, _three_link_reacher(), ReacherThree(size, random=seed))
+        return _custom_environment(reacher, _three_link_reacher(), ReacherThree(size, random=seed))
     if task == "cup-spin":
-        return _environment(ball_in_cup, stock(ball_in_cup), CupSpin(random=seed), ball_in_cup._CONTROL_TIMESTEP)
+        return _custom_environment(ball_in_cup, stock_physics(ball_in_cup), CupSpin(random=seed), ball_in_cup._CONTROL_TIMESTEP)
     assert task == "pendulum-spin", task
-    return _environment(pendulum, stock(pendulum), PendulumSpin(random=seed))
+    return _custom_environment(pendulum, stock_physics(pendulum), PendulumSpin(random=seed))
 
 
-# ----------------------------------------------------------------------------- The environment wrapper
+# ----------------------------------------------------------------------------- DMC tasks: physics shifts, the wrapper, contacts
 
 
 def _shift_physics(physics, friction_scale: float, mass_scale: float, solref, solimp) -> None:
@@ -320,9 +321,7 @@ def _shift_physics(physics, friction_scale: float, mass_scale: float, solref, so
 class DMCEnv:
     """One DMC task: action repeat, flat float32 observations, done at the time limit, contacts and pushes."""
 
-    def __init__(
-        self, task: str, env: control.Environment, domain: str, action_repeat: int, episode_length: int | None = None
-    ):
+    def __init__(self, task: str, env: control.Environment, domain: str, action_repeat: int, episode_length: int | None = None):
         self.task = task
         self.action_repeat = action_repeat
         self.episode_length = episode_length or EPISODE_ENV_STEPS // action_repeat
@@ -337,20 +336,21 @@ class DMCEnv:
         names = [model.id2name(i, "body") for i in range(model.nbody)]
         self._root_body = "torso" if "torso" in names else names[1]  # the domain's root body (first child of world)
         self.seconds_per_step = env.control_timestep() * action_repeat
-        self.can_terminate, self._t = False, 0
+        self.can_terminate = False  # DMC: time limits only
+        self._t = 0
 
     @property
     def physics(self):
         return self._env.physics
 
     @staticmethod
-    def _flat(time_step) -> np.ndarray:
+    def _flat_observation(time_step) -> np.ndarray:
         return np.concatenate([np.asarray(v, dtype=np.float32).ravel() for v in time_step.observation.values()])
 
     def reset(self) -> np.ndarray:
         """Start an episode (clears any push: MuJoCo's reset zeroes xfrc_applied). Returns (obs_dim,) float32."""
         self._t = 0
-        return self._flat(self._env.reset())
+        return self._flat_observation(self._env.reset())
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, dict]:
         """Repeat a clipped action in [-1, 1] action_repeat times; reward is the sum, done at the time limit."""
@@ -369,7 +369,7 @@ class DMCEnv:
         done = self._t >= self.episode_length or time_step.last()
         if done:
             self._t = self.episode_length
-        return self._flat(time_step), float(reward), bool(done), {"terminated": False}  # DMC: time limits only
+        return self._flat_observation(time_step), float(reward), bool(done), {"terminated": False}  # DMC: time limits only
 
     def get_rng_state(self) -> dict:
         """The task's random state (it draws each episode's initial state): plain data, for checkpoints."""
@@ -377,6 +377,7 @@ class DMCEnv:
         return {"keys": keys.tolist(), "pos": int(pos), "has_gauss": int(has_gauss), "cached": float(cached)}
 
     def set_rng_state(self, state: dict) -> None:
+        """Restore a get_rng_state()."""
         keys = np.array(state["keys"], dtype=np.uint32)
         self._env.task.random.set_state(("MT19937", keys, state["pos"], state["has_gauss"], state["cached"]))
 
@@ -396,25 +397,28 @@ class DMCEnv:
         return self.physics.render(height=height, width=width, camera_id=camera_id)
 
 
-def _geom_pairs(model: mujoco.MjModel, pairs: dict) -> list[tuple[list[int], list[int]]]:
-    """Contact table entries {name: (geom names, geom names)} as geom ids of a MuJoCo model."""
-    ids = lambda names: [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, g) for g in names]  # noqa: E731
-    return [(ids(a), ids(b)) for a, b in pairs.values()]
+def _geom_pairs(model: mujoco.MjModel, table: dict) -> list[tuple[list[int], list[int]]]:
+    """A contact table's entries {name: (geom names, geom names)}, in order, as geom ids of a MuJoCo model."""
+
+    def geom_ids(names):
+        return [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name) for name in names]
+
+    return [(geom_ids(a), geom_ids(b)) for a, b in table.values()]
 
 
 def _touching(data: mujoco.MjData, geom_pairs: list) -> np.ndarray:
     """(len(geom_pairs),) bool: whether any geom of each pair's first group touches one of its second now."""
-    geom = data.contact.geom[: data.ncon]  # (ncon, 2) geom ids of each active contact
-    a_b = [np.isin(geom[:, 0], a) & np.isin(geom[:, 1], b) | np.isin(geom[:, 0], b) & np.isin(geom[:, 1], a)
-           for a, b in geom_pairs]  # fmt: skip
-    return np.array([np.any(x) for x in a_b], dtype=bool)
+    first, second = data.contact.geom[: data.ncon].T  # (ncon,) each: the two geom ids of each active contact
+    touching = [(np.isin(first, a) & np.isin(second, b) | np.isin(first, b) & np.isin(second, a)).any() for a, b in geom_pairs]
+    return np.array(touching, dtype=bool)
 
 
 def load_renderer() -> None:
     """Load the OpenGL backend that MUJOCO_GL names into dm_control, once (dm_control's own importers)."""
     importers = {"egl": _render._import_egl, "glfw": _render._import_glfw, "osmesa": _render._import_osmesa}
     if _render.BACKEND in _render.constants.NO_RENDERER and MUJOCO_GL in importers:
-        _render.Renderer, _render.BACKEND = importers[MUJOCO_GL](), MUJOCO_GL
+        _render.Renderer = importers[MUJOCO_GL]()  # imports the backend's OpenGL bindings
+        _render.BACKEND = MUJOCO_GL
 
 
 def make_env(
@@ -426,9 +430,10 @@ def make_env(
     solref: tuple[float, float] | None = None,
     solimp: tuple[float, ...] | None = None,
     episode_length: int | None = None,
-) -> DMCEnv:
-    """Build a task by name (see TASKS), seeded through dm_control's task random state, optionally with shifted physics.
-    episode_length (agent steps) cuts episodes short of DMC's 1000 env steps, for smoke tests."""
+) -> "DMCEnv | GymEnv":
+    """Build a task by name (TASKS, a Gymnasium id or a MyoSuite name), seeded (DMC: the task's random state; Gymnasium: the
+    first reset), a DMC one optionally with shifted physics. action_repeat defaults to TD-MPC2's (default_action_repeat);
+    episode_length (agent steps) cuts episodes short of the time limit, for smoke tests."""
     check_task(task)
     if is_gym(task):
         if friction_scale != 1.0 or mass_scale != 1.0 or solref is not None or solimp is not None:
@@ -453,19 +458,24 @@ def make_env(
 
 # ------------------------------------------------------------ Gymnasium and MyoSuite tasks
 
-# TD-MPC2's MyoSuite names -> MyoSuite's ids: 100-step episodes, no action repeat, success = info["solved"] at the end
-MYOSUITE: dict[str, str] = {f"myo-{name}{hard}": f"myoHand{cls}{'Random' if hard else 'Fixed'}-v0"
-                            for name, cls in (("reach", "Reach"), ("pose", "Pose"), ("obj-hold", "ObjHold"),
-                                              ("key-turn", "KeyTurn"), ("pen-twirl", "PenTwirl")) for hard in ("", "-hard")}  # fmt: skip
+# TD-MPC2's MyoSuite names -> MyoSuite's ids: 100-step episodes, no action repeat, success = info["solved"] at the end.
+# Each hand task comes fixed ("myo-reach": myoHandReachFixed-v0) and randomized ("myo-reach-hard": myoHandReachRandom-v0).
+_MYO_TASKS = (("reach", "Reach"), ("pose", "Pose"), ("obj-hold", "ObjHold"), ("key-turn", "KeyTurn"), ("pen-twirl", "PenTwirl"))
+MYOSUITE: dict[str, str] = {
+    f"myo-{name}{hard}": f"myoHand{myo_name}{'Random' if hard else 'Fixed'}-v0"
+    for name, myo_name in _MYO_TASKS
+    for hard in ("", "-hard")
+}
 MYOSUITE_EPISODE = 100
 MYOSUITE_INSTALL = "pip install -r requirements-myosuite.txt"
 
 # Gymnasium MuJoCo env class -> {entry name: (foot geoms, floor geoms)}
+_ANT_ANKLES = {"front_left": "left_ankle_geom", "front_right": "right_ankle_geom",
+               "back_left": "third_ankle_geom", "back_right": "fourth_ankle_geom"}  # fmt: skip
 _GYM_CONTACTS: dict[str, dict[str, tuple[tuple[str, ...], tuple[str, ...]]]] = {
     "HopperEnv": {"foot": (("foot_geom",), ("floor",))},
     "Walker2dEnv": {"right_foot": (("foot_geom",), ("floor",)), "left_foot": (("foot_left_geom",), ("floor",))},
-    "AntEnv": {leg: ((geom,), ("floor",)) for leg, geom in (("front_left", "left_ankle_geom"), ("front_right",
-               "right_ankle_geom"), ("back_left", "third_ankle_geom"), ("back_right", "fourth_ankle_geom"))},  # fmt: skip
+    "AntEnv": {leg: ((geom,), ("floor",)) for leg, geom in _ANT_ANKLES.items()},
     "HumanoidEnv": {"right_foot": (("right_foot",), ("floor",)), "left_foot": (("left_foot",), ("floor",))},
     "HalfCheetahEnv": {"bfoot": (("bfoot",), ("floor",)), "ffoot": (("ffoot",), ("floor",))},
 }
@@ -492,9 +502,9 @@ def _gym_make(task: str, **kwargs):
     except (gym.error.Error, ModuleNotFoundError) as e:
         close = difflib.get_close_matches(task, list(gym.registry), n=3)
         hint = f"did you mean: {', '.join(close)}? " if close else ""
-        raise ValueError(f'"{task}" is not a registered Gymnasium id ({type(e).__name__}); {hint}register your own with '
-                         'gymnasium.register(id="MyEnv-v0", entry_point=...) in a module and pass --task '
-                         "my_module:MyEnv-v0") from None  # fmt: skip
+        how = 'gymnasium.register(id="MyEnv-v0", entry_point=...) in a module and pass --task my_module:MyEnv-v0'
+        message = f'"{task}" is not a registered Gymnasium id ({type(e).__name__}); {hint}register your own with {how}'
+        raise ValueError(message) from None
 
 
 def can_terminate(task: str) -> bool:
@@ -522,36 +532,43 @@ def default_episode_length(task: str, action_repeat: int) -> int:
     return limit // action_repeat
 
 
+def _check_box_spaces(task: str, env) -> None:
+    """A one-line ValueError unless a Gymnasium env's observation and action spaces are flat Boxes, the action one bounded."""
+    import gymnasium as gym
+
+    for kind, space in (("observation", env.observation_space), ("action", env.action_space)):
+        if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
+            raise ValueError(f"{task}: its {kind} space is {space}; only flat Box spaces are supported")
+    if not (np.isfinite(env.action_space.low).all() and np.isfinite(env.action_space.high).all()):
+        raise ValueError(f"{task}: its action space {env.action_space} has infinite bounds; wrap it in one that is bounded")
+
+
 class GymEnv:
-    """A Gymnasium task with Box spaces, the interface of DMCEnv: the agent's [-1, 1] mapped onto the action bounds,
-    float32 observations, action repeat, done at a termination, the time limit or episode_length (info["terminated"]
+    """A Gymnasium (or MyoSuite) task with Box spaces, the interface of DMCEnv: the agent's [-1, 1] mapped onto the action
+    bounds, float32 observations, action repeat, done at a termination, the time limit or episode_length (info["terminated"]
     tells a termination from a truncation), reset(seed=) on the first episode, contacts and pushes on MuJoCo bodies."""
 
     def __init__(self, task: str, seed: int, action_repeat: int = 1, episode_length: int | None = None):
-        import gymnasium as gym
-
         env = _gym_make(task)
         if "rgb_array" in env.metadata.get("render_modes", []):  # videos, where the env can draw them
             env.close()
             env = _gym_make(task, render_mode="rgb_array")
-        for kind, space in (("observation", env.observation_space), ("action", env.action_space)):
-            if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
-                raise ValueError(f"{task}: its {kind} space is {space}; only flat Box spaces are supported")
-        low, high = env.action_space.low, env.action_space.high
-        if not (np.isfinite(low).all() and np.isfinite(high).all()):
-            raise ValueError(f"{task}: its action space {env.action_space} has infinite bounds; wrap it in one that is bounded")
-        self.task, self._env, self.action_repeat, self._seed = task, env, action_repeat, seed
+        _check_box_spaces(task, env)
+        self.task, self.action_repeat = task, action_repeat
         self.episode_length = episode_length or default_episode_length(task, action_repeat)
-        self._action_low, self._action_high = low.astype(np.float32), high.astype(np.float32)
+        self._env = env
+        self._seed = seed  # for the first reset, then None
+        self._action_low, self._action_high = env.action_space.low.astype(np.float32), env.action_space.high.astype(np.float32)
         self.obs_dim, self.action_dim = int(env.observation_space.shape[0]), int(env.action_space.shape[0])
         self.myosuite = task in MYOSUITE  # TD-MPC2: no terminations, success = info["solved"]
-        u = env.unwrapped
         self.can_terminate = not self.myosuite
-        self.seconds_per_step = getattr(u, "dt", float("nan")) * action_repeat
-        self._model, self._data = getattr(u, "model", None), getattr(u, "data", None)  # MuJoCo envs only
-        pairs = _GYM_CONTACTS.get(type(u).__name__, {}) if self._model is not None else {}
-        self.contact_names, self._contact_geoms = list(pairs), _geom_pairs(self._model, pairs) if pairs else []
-        self._t = 0
+        unwrapped = env.unwrapped
+        self.seconds_per_step = getattr(unwrapped, "dt", float("nan")) * action_repeat
+        self._model, self._data = getattr(unwrapped, "model", None), getattr(unwrapped, "data", None)  # MuJoCo envs only
+        pairs = _GYM_CONTACTS.get(type(unwrapped).__name__, {}) if self._model is not None else {}
+        self.contact_names = list(pairs)
+        self._contact_geoms = _geom_pairs(self._model, pairs) if pairs else []
+        self._t = 0  # agent steps into the episode
 
     def reset(self) -> np.ndarray:
         """Start an episode; the first one seeds the env's generator, later ones continue it. Returns (obs_dim,) float32."""
@@ -584,6 +601,7 @@ class GymEnv:
         return {"np_random": self._env.unwrapped.np_random.bit_generator.state, "seed": self._seed}
 
     def set_rng_state(self, state: dict) -> None:
+        """Restore a get_rng_state()."""
         self._env.unwrapped.np_random.bit_generator.state = state["np_random"]
         self._seed = state["seed"]
 
@@ -599,7 +617,7 @@ class GymEnv:
         self._data.xfrc_applied[body_id, :3] = np.asarray(force, dtype=np.float64)
 
     def render(self, width: int = 320, height: int = 240, camera_id: int = 0) -> np.ndarray:
-        """(height, width, 3) uint8 frame from the env's rgb_array renderer (its own size)."""
+        """(H, W, 3) uint8 frame from the env's rgb_array renderer, at its own size: the arguments (DMCEnv's) are unused."""
         if self._env.render_mode != "rgb_array":
             raise ValueError(f"{self.task} does not render rgb_array frames: no video")
         return self._env.render()
@@ -608,7 +626,7 @@ class GymEnv:
 class PaddedEnv:
     """One task of a multi-task agent: observations zero-padded to the agent's size, actions cut to the task's (TD-MPC2)."""
 
-    def __init__(self, env: DMCEnv, obs_dim: int, action_dim: int):
+    def __init__(self, env: DMCEnv | GymEnv, obs_dim: int, action_dim: int):
         self.env, self.obs_dim, self.action_dim = env, obs_dim, action_dim
 
     def __getattr__(self, name):  # contacts, push, render, episode_length, ... of the task's own env
@@ -622,8 +640,9 @@ class PaddedEnv:
         return pad(obs, self.obs_dim), reward, done, info
 
 
-def make_envs(tasks: list[str], seed: int, episode_length: int | None = None, action_repeat: int | None = None,
-              **physics) -> list:  # fmt: skip
+def make_envs(
+    tasks: list[str], seed: int, episode_length: int | None = None, action_repeat: int | None = None, **physics
+) -> list:
     """One env per task; with several (DMC), padded to the largest observation and action sizes (PaddedEnv, TD-MPC2's)."""
     made = [make_env(task, seed, action_repeat, episode_length=episode_length, **physics) for task in tasks]
     if len(made) == 1:

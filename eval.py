@@ -8,11 +8,11 @@
     python eval.py tsne --checkpoints runs/mt30__prism-k4__s1/model.pt     # Fig. 3: gate weights by task
     python eval.py transfer --checkpoints runs/a/model.pt runs/b/model.pt  # Table I stand-in: shifted physics
     python eval.py speed --sizes 5 --dynamics mlp prism --num-experts 2 4 6 # Table II: plan latency, throughput, update
-    python eval.py probe --updates 1000                                   # world-model blocks on fixed offline data
 
 The analyses take model.pt (or checkpoint.pt) files of prism, moe and mlp runs and write a PNG and its numbers (CSV, JSON)
 into --out (default: analysis/ next to the first). Episodes come from train.py's evaluate(): training and offline numbers
 cannot drift apart. Order: load_agent(), shared helpers, per subcommand a dataclass (its --help) and a run_*, the CLI.
+The offline probe of the world-model blocks on fixed episodes is bench/probe.py, which uses the helpers here.
 """
 
 import csv
@@ -22,7 +22,6 @@ import sys
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 import torch
@@ -32,7 +31,7 @@ from scipy import stats  # comes with dm-control
 import envs
 import prism
 import tdmpc
-from train import UsageError, bf16_warning, describe_block, evaluate, parse_cli, resolve_device
+from train import CheckpointError, UsageError, bf16_warning, describe_block, evaluate, load_checkpoint, parse_cli, resolve_device
 
 PUBLISHED = Path(__file__).resolve().parent / "published"  # shipped with the repository (published/README.md)
 
@@ -43,16 +42,17 @@ def config_tasks(config: dict) -> list[str]:
 
 def make_eval_envs(config: dict, seed: int = 0, **physics) -> list:
     """Every task of a config at an evaluation seed (config seed + 20000 + seed; training's are + 0 and + 10000)."""
-    return envs.make_envs(config_tasks(config), config["seed"] + 20_000 + seed, config.get("episode_length"),
-                          config.get("action_repeat"), **physics)
+    eval_seed = config["seed"] + 20_000 + seed
+    return envs.make_envs(config_tasks(config), eval_seed, config.get("episode_length"), config.get("action_repeat"), **physics)
 
 
 def load_agent(checkpoint: Path, device: str = "cpu", seed: int = 0) -> tuple[tdmpc.TDMPC2, dict, list]:
     """The agent a checkpoint was trained with (built from the config inside it, its weights loaded), config, eval envs."""
-    state = tdmpc.load_checkpoint(checkpoint)
-    config, task_envs = state["config"], make_eval_envs(state["config"], seed)
-    agent = tdmpc.TDMPC2(tdmpc.agent_config(config["agent"]), task_envs[0].obs_dim, task_envs[0].action_dim, len(task_envs),
-                         episode_lengths=[e.episode_length for e in task_envs], device=device)  # fmt: skip
+    state = load_checkpoint(checkpoint)
+    config = state["config"]
+    task_envs = make_eval_envs(config, seed)
+    cfg, env, lengths = tdmpc.agent_config(config["agent"]), task_envs[0], [e.episode_length for e in task_envs]
+    agent = tdmpc.TDMPC2(cfg, env.obs_dim, env.action_dim, len(task_envs), episode_lengths=lengths, device=device)
     agent.load_state_dict(state["agent"])  # with the multi-task action masks (a buffer of the model)
     return agent, config, task_envs
 
@@ -107,7 +107,9 @@ def chosen_task(config: dict, task: str | None) -> tuple[int, int | None]:
     return i, i if len(tasks) > 1 else None
 
 
-def require_positive(**values) -> None:
+def require_positive(cmd=None, *fields: str, **values) -> None:
+    """A UsageError naming the first of cmd's `fields` (then of `values`, by keyword) that is not positive."""
+    values = {name: getattr(cmd, name) for name in fields} | values
     if bad := [(name, value) for name, value in values.items() if not value > 0]:
         raise UsageError(f"--{bad[0][0].replace('_', '-')} must be positive (got {bad[0][1]})")
 
@@ -143,9 +145,10 @@ def mutual_information(x: np.ndarray, y: np.ndarray) -> float:
 def mi_test(x: np.ndarray, y: np.ndarray, permutations: int, seed: int) -> dict:
     """MI with a shuffled-label baseline (y permuted): its mean and 95th percentile, and the permutation p-value."""
     rng = np.random.default_rng(seed)
-    mi, shuffled = mutual_information(x, y), np.array([mutual_information(x, rng.permutation(y)) for _ in range(permutations)])
-    return {"mi_bits": mi, "shuffled_mean": float(shuffled.mean()), "shuffled_p95": float(np.percentile(shuffled, 95)),
-            "p_value": float((1 + (shuffled >= mi).sum()) / (1 + permutations))}  # fmt: skip
+    mi = mutual_information(x, y)
+    shuffled = np.array([mutual_information(x, rng.permutation(y)) for _ in range(permutations)])
+    p95, p_value = float(np.percentile(shuffled, 95)), float((1 + (shuffled >= mi).sum()) / (1 + permutations))
+    return {"mi_bits": mi, "shuffled_mean": float(shuffled.mean()), "shuffled_p95": p95, "p_value": p_value}
 
 
 def conditional_mi_test(x: np.ndarray, y: np.ndarray, strata: np.ndarray, permutations: int, seed: int) -> dict:
@@ -162,9 +165,10 @@ def conditional_mi_test(x: np.ndarray, y: np.ndarray, strata: np.ndarray, permut
             out[g] = y[rng.permutation(g)]
         return out
 
-    mi, null = cmi(y), np.array([cmi(shuffled()) for _ in range(permutations)])
-    return {"cmi_bits": mi, "cmi_shuffled_p95": float(np.percentile(null, 95)),
-            "cmi_p_value": float((1 + (null >= mi).sum()) / (1 + permutations))}  # fmt: skip
+    mi = cmi(y)
+    null = np.array([cmi(shuffled()) for _ in range(permutations)])
+    p_value = float((1 + (null >= mi).sum()) / (1 + permutations))
+    return {"cmi_bits": mi, "cmi_shuffled_p95": float(np.percentile(null, 95)), "cmi_p_value": p_value}
 
 
 def posture_strata(obs: np.ndarray, k: int = 4, seed: int = 0, iterations: int = 50) -> np.ndarray:
@@ -267,13 +271,13 @@ def run_returns(cmd: Returns) -> None:
     agent, config, task_envs = load_agent(cmd.checkpoint, resolve_device(cmd.device), cmd.seed)
     i, task = chosen_task(config, cmd.task)
     returns = recorded(agent, task_envs[i], cmd.episodes, task, cmd.seed, video_path=cmd.video)[0]
-    result = {"task": config_tasks(config)[i], "dynamics": config["agent"]["dynamics"], "checkpoint": str(cmd.checkpoint),
-              "episodes": cmd.episodes, "mean": float(np.mean(returns)), "std": float(np.std(returns)),
-              "returns": returns}  # fmt: skip
+    mean, std = float(np.mean(returns)), float(np.std(returns))
+    result = {"task": config_tasks(config)[i], "dynamics": config["agent"]["dynamics"], "checkpoint": str(cmd.checkpoint)}
+    result |= {"episodes": cmd.episodes, "mean": mean, "std": std, "returns": returns}
     out = cmd.out or Path(cmd.checkpoint).with_name("returns.json")
     out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"{result['task']} ({config['agent']['dynamics']}): {result['mean']:.1f} +- {result['std']:.1f} over {cmd.episodes} "
-          f"episodes -> {out}" + (f", video {cmd.video}" if cmd.video else ""))  # fmt: skip
+    video = f", video {cmd.video}" if cmd.video else ""
+    print(f"{result['task']} ({result['dynamics']}): {mean:.1f} +- {std:.1f} over {cmd.episodes} episodes -> {out}{video}")
 
 
 @dataclass
@@ -329,8 +333,8 @@ def plot_panel(ax, panel: str, runs: list, cmd: Curves, multitask: bool) -> list
         legend = name + (f", {num_tasks} tasks" if panel == SCORE else "")
         legend += f", {len(seeds)} seed{'s' if len(seeds) > 1 else ''}" if cmd.group_seeds else ""
         band(ax, steps, mean, lo if len(seeds) > 1 else None, hi, 0.15, marker="o", ms=3, label=legend)
-        table += [{"task": panel, "run": name, "step": s, "seeds": len(seeds), "mean": m, "lo": a, "hi": b}
-                  for s, m, a, b in zip(steps, mean, lo, hi)]  # fmt: skip
+        points, n = zip(steps, mean, lo, hi), len(seeds)
+        table += [{"task": panel, "run": name, "step": s, "seeds": n, "mean": m, "lo": a, "hi": b} for s, m, a, b in points]
     if panel == SCORE:
         ax.set(xlabel="environment steps (all tasks)", ylabel="mean of return / 1000", title=panel, ylim=(0, 1))
         return table
@@ -427,8 +431,8 @@ def run_fidelity(cmd: Fidelity) -> None:
         ax.set(xlabel="open-loop horizon H (agent steps)", ylabel=ylabel)
     fig.suptitle(", ".join(sorted({r["task"] for r in rows})), fontsize=9)
     whose = "the first model's agent, shared by all" if cmd.shared_episodes else "each model's own agent"
-    save_figure(fig, out / "fidelity.png", f"mean and 95% bootstrap CI over the start points of {cmd.episodes} held-out "
-                f"episodes of {whose}")  # fmt: skip
+    note = f"mean and 95% bootstrap CI over the start points of {cmd.episodes} held-out episodes of {whose}"
+    save_figure(fig, out / "fidelity.png", note)
     write_csv(out / "fidelity.csv", rows)
     shown = [r for r in rows if r["H"] in {1, 5, 10, 20, 30, cmd.max_horizon}]
     print_table(shown, ["model", "H", "cosine", "cosine_lo", "cosine_hi", "mse", "reward_fidelity", "reward_fidelity_lo"])
@@ -479,8 +483,7 @@ def policy_gradients(agent: tdmpc.TDMPC2, z: torch.Tensor, minibatches: int, bat
 
 
 def run_gradients(cmd: Gradients) -> None:
-    require_positive(episodes=cmd.episodes, horizon=cmd.horizon, starts=cmd.starts, minibatches=cmd.minibatches,
-                     batch_size=cmd.batch_size)  # fmt: skip
+    require_positive(cmd, "episodes", "horizon", "starts", "minibatches", "batch_size")
     out, loaded = load_all(cmd)
     (fig, ax), rows, summary = pyplot().subplots(figsize=(9, 4.5)), [], []
     for meta, agent, config, task_envs, (i, task) in loaded:
@@ -493,21 +496,22 @@ def run_gradients(cmd: Gradients) -> None:
         s = torch.linalg.svdvals(jac)[..., :rank]  # (H, N, rank)
         product = functools.reduce(lambda dz, step: step @ dz, jac)  # dz_H/dz_0 at fixed actions, (N, L, L)
         log_cond = (s[:, :, 0] / s[:, :, -1].clamp_min(1e-12)).log10().median(1).values  # (H,), median over start states
-        rows += [meta | {"j": j, "sigma_max": float(s[j, :, 0].median()), "sigma_min": float(s[j, :, -1].median()),
-                         "log10_condition": float(log_cond[j])} for j in range(cmd.horizon)]  # fmt: skip
+        sigma = s[:, :, [0, -1]].median(1).values  # (H, 2): the largest and the smallest, median over start states
+        per_step = {"sigma_max": sigma[:, 0], "sigma_min": sigma[:, 1], "log10_condition": log_cond}
+        rows += [meta | {"j": j} | {k: float(v[j]) for k, v in per_step.items()} for j in range(cmd.horizon)]
         agent.cfg = replace(agent.cfg, horizon=cmd.horizon)
         g = policy_gradients(agent, z, cmd.minibatches, cmd.batch_size, task)
         mean = g.mean(0)
         variance = float((g - mean).pow(2).sum(-1).mean() / mean.pow(2).sum().clamp_min(1e-30))  # relative to |mean|^2
-        summary.append(meta | {"H": cmd.horizon, "grad_norm": float(g.norm(dim=-1).mean()), "grad_relative_variance": variance,
-                               "product_sigma_max": float(torch.linalg.matrix_norm(product, ord=2).median()),
-                               "log10_condition": float(np.median(log_cond.tolist()))})  # fmt: skip
-        r = summary[-1]  # the Jacobian's condition number along the rollout, the summaries in the legend
+        norm, sigma_product = float(g.norm(dim=-1).mean()), float(torch.linalg.matrix_norm(product, ord=2).median())
+        r = meta | {"H": cmd.horizon, "grad_norm": norm, "grad_relative_variance": variance, "product_sigma_max": sigma_product}
+        summary.append(r | {"log10_condition": float(np.median(log_cond.tolist()))})
+        # the Jacobian's condition number along the rollout, the summaries in the legend
         legend = f"{r['model']}: sigma_max(dz_H/dz_0) {r['product_sigma_max']:.3g}, grad var {r['grad_relative_variance']:.3g}"
         ax.plot(range(cmd.horizon), log_cond.tolist(), marker="o", label=legend)
     ax.set(xlabel="imagined step j", ylabel="log10 condition number of dz_j+1/dz_j (median)")
-    save_figure(fig, out / "gradients.png", f"H = {cmd.horizon}: sigma_max of dz_H/dz_0 (median), gradient variance / squared "
-                f"mean norm; {cmd.starts} start states, {cmd.minibatches} minibatches of {cmd.batch_size}")  # fmt: skip
+    note = f"H = {cmd.horizon}: sigma_max of dz_H/dz_0 (median), gradient variance / squared mean norm; {cmd.starts} start "
+    save_figure(fig, out / "gradients.png", note + f"states, {cmd.minibatches} minibatches of {cmd.batch_size}")
     write_csv(out / "gradients.csv", rows)
     write_csv(out / "gradients_summary.csv", summary)
     print_table(summary, ["model", "H", "log10_condition", "product_sigma_max", "grad_norm", "grad_relative_variance"])
@@ -552,16 +556,17 @@ def gating_result(cmd: Gating, meta: dict, agent: tdmpc.TDMPC2, config: dict, ta
     dt = env.seconds_per_step
     r = meta | {"force_N": list(cmd.force), "push_at": cmd.push_at, "push_steps": cmd.push_steps, "seconds_per_step": dt}
     r |= {"return_unpushed": u["return"], "return_pushed": p["return"], "return_lost": u["return"] - p["return"]}
-    windows = {"before": slice(max(0, cmd.push_at - cmd.window), cmd.push_at), "during": slice(cmd.push_at, end),
-               "after": slice(end, end + cmd.window)}  # fmt: skip
+    before, after = slice(max(0, cmd.push_at - cmd.window), cmd.push_at), slice(end, end + cmd.window)
+    windows = {"before": before, "during": slice(cmd.push_at, end), "after": after}
     r |= {f"entropy_{k}": float(p["entropy"][window].mean()) for k, window in windows.items()}
     w = torch.from_numpy(u["w"])  # the unpushed episode: mean entropy, largest load, routing information over its steps
-    r |= {"entropy_episode": float(u["entropy"].mean()), "load_max": float(w.mean(0).max()),
-          "routing": float(prism.routing_information(w))}  # fmt: skip
+    r |= {"entropy_episode": float(u["entropy"].mean()), "load_max": float(w.mean(0).max())}
+    r["routing"] = float(prism.routing_information(w))
     for k in ("entropy", "reward"):
         steps = recovery_steps(p[k], cmd.push_at, end, cmd.window, cmd.tolerance, cmd.settle)
         r[f"{k}_recovery_steps"], r[f"{k}_recovery_s"] = steps, None if steps is None else steps * dt
-    contacts, r["contact_names"] = u["contacts"], env.contact_names  # MI on the unpushed episode: the undisturbed gait
+    contacts = u["contacts"]  # MI on the unpushed episode: the undisturbed gait
+    r["contact_names"] = env.contact_names
     if contacts.shape[1]:
         pattern = (contacts * (1 << np.arange(contacts.shape[1]))).sum(1)  # (L,) contact vector as one integer
         r["mi_argmax"] = mi_test(u["w"].argmax(1), pattern, cmd.permutations, cmd.seed)
@@ -572,8 +577,7 @@ def gating_result(cmd: Gating, meta: dict, agent: tdmpc.TDMPC2, config: dict, ta
 
 
 def run_gating(cmd: Gating) -> None:
-    require_positive(push_steps=cmd.push_steps, window=cmd.window, tolerance=cmd.tolerance, settle=cmd.settle,
-                     permutations=cmd.permutations)  # fmt: skip
+    require_positive(cmd, "push_steps", "window", "tolerance", "settle", "permutations")
     if cmd.push_at < 2:
         raise UsageError(f"--push-at must be at least 2 (got {cmd.push_at}): the band needs steps before the push")
     out, loaded = load_all(cmd)
@@ -594,15 +598,15 @@ def run_gating(cmd: Gating) -> None:
         ax_h.set(ylabel="gate entropy H(w) (nats)")
         if names:
             ax_c.imshow(p["contacts"].T, aspect="auto", cmap="Greys", extent=(0, len(p["w"]), len(names), 0))
-        ax_c.set(yticks=np.arange(len(names)) + 0.5, yticklabels=names, xlabel="agent step",
-                 ylabel="contacts (pushed)" if names else "no contact readout for this domain")  # fmt: skip
+        ylabel = "contacts (pushed)" if names else "no contact readout for this domain"
+        ax_c.set(yticks=np.arange(len(names)) + 0.5, yticklabels=names, xlabel="agent step", ylabel=ylabel)
     for ax in axes.flat:
         ax.axvspan(cmd.push_at, cmd.push_at + cmd.push_steps, color="red", alpha=0.2)
     save_figure(fig, out / "gating.png", f"shaded: push of {tuple(cmd.force)} N on the root body", y=0.005)
     (out / "gating.json").write_text(json.dumps(results, indent=1, default=lambda x: x.tolist()) + "\n")
-    columns = ["model", "entropy_episode", "load_max", "routing", "entropy_before", "entropy_during", "entropy_after",
-               "return_lost", "entropy_recovery_s", "reward_recovery_s", "mi_bits", "shuffled_p95", "cmi_bits",
-               "cmi_shuffled_p95", "posture_mi_bits"]  # fmt: skip
+    columns = ["model", "entropy_episode", "load_max", "routing", "entropy_before", "entropy_during", "entropy_after"]
+    columns += ["return_lost", "entropy_recovery_s", "reward_recovery_s", "mi_bits", "shuffled_p95", "cmi_bits"]
+    columns += ["cmi_shuffled_p95", "posture_mi_bits"]
     print_table([r | r.get("mi_argmax", {}) | r.get("mi_within_posture", {}) for r in results], columns)
     print(f"wrote {out / 'gating.png'}, {out / 'gating.json'} (entropy in nats, MI in bits, recovery from the push end)")
 
@@ -619,7 +623,7 @@ class Tsne(Analysis):
 
 
 def run_tsne(cmd: Tsne) -> None:
-    require_positive(episodes=cmd.episodes, points_per_task=cmd.points_per_task)
+    require_positive(cmd, "episodes", "points_per_task")
     out, loaded = load_all(cmd)
     if bad := [m["checkpoint"] for m, _, c, task_envs, _ in loaded if len(task_envs) < 2 or c["agent"]["dynamics"] == "mlp"]:
         raise UsageError(f"{bad[0]} is a single-task or mlp checkpoint: tsne needs a multi-task prism/moe run")
@@ -638,9 +642,9 @@ def run_tsne(cmd: Tsne) -> None:
             ax.scatter(*points[index == i].T, s=4, color=colours(i % colours.N), label=task)
         ax.set(title=f"{meta['model']}\n{method}; MI(task; argmax) {mi['mi_bits']:.3f} bits", xticks=[], yticks=[])
         ax.legend(fontsize=5, markerscale=2, ncol=2)
-        stats = {"method": method, "task_mi_bits": mi["mi_bits"], "task_mi_shuffled_p95": mi["shuffled_p95"]}
-        rows += [meta | {"task": tasks[i], "x": x, "y": y} | stats | {f"w{k}": v for k, v in enumerate(w)}
-                 for i, (x, y), w in zip(index, points.tolist(), weights.tolist())]  # fmt: skip
+        task_mi = {"method": method, "task_mi_bits": mi["mi_bits"], "task_mi_shuffled_p95": mi["shuffled_p95"]}
+        for i, (x, y), w in zip(index, points.tolist(), weights.tolist()):
+            rows.append(meta | {"task": tasks[i], "x": x, "y": y} | task_mi | {f"w{k}": v for k, v in enumerate(w)})
     save_figure(fig, out / "tsne.png")
     write_csv(out / "tsne.csv", rows)
     print(f"embedding: {rows[0]['method']}; {len(rows)} points; MI(task; argmax), shuffled p95 -> {out / 'tsne.csv'}")
@@ -663,8 +667,8 @@ class Transfer(OneTask):
 
 
 def run_transfer(cmd: Transfer) -> None:
-    require_positive(episodes=cmd.episodes, success_frac=cmd.success_frac, friction_scale=min(cmd.friction_scale, default=1),
-                     mass_scale=min(cmd.mass_scale, default=1))  # fmt: skip
+    scales = {"friction_scale": min(cmd.friction_scale, default=1), "mass_scale": min(cmd.mass_scale, default=1)}
+    require_positive(cmd, "episodes", "success_frac", **scales)
     shifts = {"source": {}} | {f"friction x{f:g}": {"friction_scale": f} for f in cmd.friction_scale}
     shifts |= {f"mass x{m:g}": {"mass_scale": m} for m in cmd.mass_scale}
     shifts |= {f"solref {' '.join(map(str, cmd.solref))}": {"solref": cmd.solref}} if cmd.solref else {}
@@ -676,11 +680,12 @@ def run_transfer(cmd: Transfer) -> None:
             env = make_eval_envs(config, cmd.seed, **physics)[i]
             returns[shift] = np.array(recorded(agent, env, cmd.episodes, task, cmd.seed)[0])
         source = returns["source"]
-        rows += [meta | {"shift": shift, "episodes": cmd.episodes, "source_mean": float(source.mean()),
-                  "source_std": float(source.std()), "target_mean": float(target.mean()), "target_std": float(target.std()),
-                  "drop_pct": float(100 * (1 - target.mean() / source.mean())) if source.mean() else None,
-                  "success_pct": float(100 * (target >= cmd.success_frac * source.mean()).mean())}
-                 for shift, target in returns.items()]  # fmt: skip
+        of_source = {"episodes": cmd.episodes, "source_mean": float(source.mean()), "source_std": float(source.std())}
+        for shift, target in returns.items():
+            of_target = {"target_mean": float(target.mean()), "target_std": float(target.std())}
+            drop = float(100 * (1 - target.mean() / source.mean())) if source.mean() else None
+            success = float(100 * (target >= cmd.success_frac * source.mean()).mean())
+            rows.append(meta | {"shift": shift} | of_source | of_target | {"drop_pct": drop, "success_pct": success})
     fig, ax = pyplot().subplots(figsize=(max(6, 1.2 * len(shifts) * len(loaded)), 4))
     width = 0.8 / len(loaded)  # grouped bars: each model's mean target return (std as error bar) labelled with its success
     for j, (meta, *_) in enumerate(loaded):
@@ -760,19 +765,22 @@ def random_batch(agent: tdmpc.TDMPC2, obs_dim: int) -> tuple[torch.Tensor, ...]:
 
 def agent_timings(cmd: Speed, agent: tdmpc.TDMPC2, env) -> dict:
     """Parameter counts, median times of one act() and one update() (of a random_batch) after 5 warm-ups (and compiles)."""
-    m, cfg, device, obs, batch = agent.model, agent.cfg, str(agent.device), env.reset(), random_batch(agent, env.obs_dim)
+    m, count, device = agent.model, prism.count_parameters, str(agent.device)
+    obs = env.reset()
+    batch = random_batch(agent, env.obs_dim)
     plan_s = median_seconds(lambda: agent.act(obs, t0=False), cmd.repeats, device, warmup=5)
     update_s = median_seconds(lambda: agent.update(*batch), cmd.repeats, device, warmup=5)
-    return {"mlp_dim": cfg.widths()["mlp"], "params": prism.count_parameters(m) - prism.count_parameters(m.target_qs),
-            "dyn_reward_params": prism.count_parameters(m.dynamics) + prism.count_parameters(m.reward),
-            "plan_s": plan_s, "plan_ms": plan_s * 1e3, "plans_per_s": 1 / plan_s, "update_s": update_s, "device": device,
-            "threads": torch.get_num_threads(), "compile": cmd.compile, "precision": cmd.precision}  # fmt: skip
+    params = {"params": count(m) - count(m.target_qs), "dyn_reward_params": count(m.dynamics) + count(m.reward)}
+    times = {"plan_s": plan_s, "plan_ms": plan_s * 1e3, "plans_per_s": 1 / plan_s, "update_s": update_s, "device": device}
+    settings = {"threads": torch.get_num_threads(), "compile": cmd.compile, "precision": cmd.precision}
+    return {"mlp_dim": agent.cfg.widths()["mlp"]} | params | times | settings
 
 
 def speed_variants(cmd: Speed) -> list[tuple]:
     """(size, name, family, K) of every row: the mlp once per size, prism and moe once per K."""
-    return [(size, family if family == "mlp" else f"{family} K={k}", family, k) for size in cmd.sizes
-            for family in cmd.dynamics for k in ([4] if family == "mlp" else cmd.num_experts)]  # fmt: skip
+    ks = {family: [4] if family == "mlp" else cmd.num_experts for family in cmd.dynamics}  # the mlp's 4 is unused
+    rows = [(size, family, k) for size in cmd.sizes for family in cmd.dynamics for k in ks[family]]
+    return [(size, family if family == "mlp" else f"{family} K={k}", family, k) for size, family, k in rows]
 
 
 def with_rel_speed(rows: list[dict]) -> list[dict]:
@@ -786,8 +794,7 @@ def with_rel_speed(rows: list[dict]) -> list[dict]:
 
 
 def run_speed(cmd: Speed) -> None:
-    require_positive(repeats=cmd.repeats, num_samples=cmd.num_samples, iterations=cmd.iterations,
-                     num_experts=min(cmd.num_experts, default=1))  # fmt: skip
+    require_positive(cmd, "repeats", "num_samples", "iterations", num_experts=min(cmd.num_experts, default=1))
     if warning := bf16_warning(resolve_device(cmd.device), cmd.precision):
         print(warning, file=sys.stderr)
     torch.set_num_threads(cmd.threads or torch.get_num_threads())
@@ -798,165 +805,20 @@ def run_speed(cmd: Speed) -> None:
         rows.append({"model_size": size, "model": name} | agent_timings(cmd, speed_agent(cmd, size, family, k, env), env))
     with_rel_speed(rows)
     write_csv(cmd.out, rows)
-    print_table(rows, ["model_size", "model", "dyn_reward_params", "plan_ms", "plans_per_s", "update_s", "rel_speed",
-                       "vs_mlp"])  # fmt: skip
+    print_table(rows, ["model_size", "model", "dyn_reward_params", "plan_ms", "plans_per_s", "update_s", "rel_speed", "vs_mlp"])
     print(f"rel_speed: the mlp's plan time / this one; vs_mlp: plan + update / the mlp's -> {cmd.out}")
 
 
-LN, FEEDBACK = {"gate": "layernorm"}, {"tau_schedule": "feedback", "tau_decay_updates": 10_000}  # feedback: 500 frozen updates
-ROUTING = LN | {"gate_objective": "routing", "gate_warmup": 1000}  # the objective ramps in over 1000 probe updates
-RESP = {"gate_objective": "responsibility", "gate_warmup": 1000}
-PROBE_VARIANTS = {  # name -> AgentConfig overrides of PROBE_SETTINGS; "prism": the default
-    "mlp": {"dynamics": "mlp"}, "prism": {}, "moe": {"dynamics": "moe"}, "prism-layernorm-gate": LN,
-    "prism-layernorm-gate-top2": LN | {"gate_top_k": 2}, "prism-routing-gate": ROUTING,
-    "prism-feedback-tau": FEEDBACK, "prism-layernorm-gate-feedback-tau": LN | FEEDBACK,
-    "prism-responsibility": RESP, "prism-responsibility0.1": RESP | {"gate_coef": 0.1},
-    "prism-responsibility1": RESP | {"gate_coef": 1.0}, "prism-responsibility0.1-T0.3": RESP | {"gate_coef": 0.1, "gate_temperature": 0.3},
-    "prism-layernorm-responsibility": LN | RESP, "prism-layernorm-responsibility0.1": LN | RESP | {"gate_coef": 0.1},
-    "prism-responsibility-compete": RESP | {"expert_compete": 0.1},
-    "prism-layernorm-responsibility-compete": LN | RESP | {"expert_compete": 0.1},
-}  # fmt: skip
-PROBE_SETTINGS = {"model_size": 1, "mlp_dim": 128, "enc_dim": 128, "latent_dim": 64, "batch_size": 64}
-
-
-@dataclass
-class Probe:
-    """Offline probe of the world-model blocks, every variant on the same episodes and batches: the losses, latent health,
-    both gates' entropy, routing information and largest load, and at the end each gate's argmax's MI (bits) with the known
-    mode of held-out transitions, against shuffled labels. --data synthetic: a piecewise-linear system, its mode (of 4) set
-    by 2 hyperplanes of the state; synthetic-offset: the same with every other episode moved --offset along a direction
-    that changes no mode (a nuisance, as posture is for contacts; the last two episodes are held out, one of each, and the
-    gate's I(offset; argmax) in nats is reported); agent: --checkpoint's planner's episodes (eval mode), the mode its
-    foot contacts."""
-
-    data: Literal["synthetic", "synthetic-offset", "agent"] = "synthetic"
-    """what the blocks train on (see above)"""
-    offset: float = 10.0
-    """with --data synthetic-offset: the nuisance offset's length (the state's own norm is ~2)"""
-    checkpoint: Path | None = None
-    """with --data agent: the trained agent whose episodes are recorded"""
-    variants: list[str] = field(default_factory=lambda: list(PROBE_VARIANTS))
-    """variants to train (names of eval.PROBE_VARIANTS)"""
-    episodes: int = 5
-    """episodes: all but the last train, the last is held out"""
-    updates: int = 2000
-    """gradient updates per variant"""
-    every: int = 500
-    """write a row every this many updates (training metrics averaged over them)"""
-    permutations: int = 200
-    """shuffled-label draws of the MI baseline"""
-    seed: int = 0
-    """seed of the data, the batches and the initial weights"""
-    out: Path = Path("results/probe.csv")
-    """output CSV"""
-
-
-def synthetic_episodes(episodes: int, seed: int, length: int = 200, obs_dim: int = 12, action_dim: int = 4,
-                       offset: float = 0.0):  # fmt: skip
-    """A switched linear system with known modes: mode(x) = 2 [h1.x > 0] + [h2.x > 0], x' = 0.9 Q_m x + B_m a + c_m + noise
-    with Q_m orthogonal, r = tanh(w_m.x + v_m.a). Returns episodes (obs (L+1, O), action (L, A), reward (L,)) of uniform
-    random actions, and each transition's mode (L,). offset > 0 adds a nuisance: a unit direction d orthogonal to h1 and h2
-    that nothing sees (Q_m, B_m, c_m, w_m and the noise act on the rest, and x's coordinate along d is carried over
-    unchanged), with every other episode started offset along d: the shift changes no mode, transition or reward."""
-    rng = np.random.default_rng(1000 + seed)
-    hyperplanes = rng.normal(size=(2, obs_dim))
-    rotations = np.linalg.qr(rng.normal(size=(4, obs_dim, obs_dim)))[0]  # (4, O, O)
-    inputs, offsets = rng.normal(size=(4, obs_dim, action_dim)) * 0.3, rng.normal(size=(4, obs_dim)) * 0.3
-    reward_w, reward_v = rng.normal(size=(4, obs_dim)) * 0.5, rng.normal(size=(4, action_dim)) * 0.5
-    keep, carry = np.eye(obs_dim), np.zeros((obs_dim, obs_dim))  # the projection off d, and d d^T
-    if offset > 0:  # its own generator: the system without the nuisance stays as it was
-        d = np.linalg.qr(np.concatenate([hyperplanes.T, np.random.default_rng(2000 + seed).normal(size=(obs_dim, 1))], 1))[0]
-        carry = np.outer(d[:, 2], d[:, 2])
-        keep = np.eye(obs_dim) - carry
-        rotations, inputs, offsets, reward_w = keep @ rotations @ keep, keep @ inputs, offsets @ keep, reward_w @ keep
-    out, modes = [], []
-    for _ in range(episodes):
-        x, xs, actions, rewards, mode = rng.normal(size=obs_dim), [], [], [], []
-        if offset > 0 and len(out) % 2:
-            x = x + offset * d[:, 2]
-        for _ in range(length):
-            a, m = rng.uniform(-1, 1, action_dim), int(2 * (hyperplanes[0] @ x > 0) + (hyperplanes[1] @ x > 0))
-            for seen, value in ((xs, x), (actions, a), (mode, m), (rewards, np.tanh(reward_w[m] @ x + reward_v[m] @ a))):
-                seen.append(value)
-            noise = keep @ rng.normal(size=obs_dim)
-            x = 0.9 * rotations[m] @ x + carry @ x + inputs[m] @ a + offsets[m] + 0.01 * noise
-        out.append((np.array(xs + [x], np.float32), np.array(actions, np.float32), np.array(rewards, np.float32)))
-        modes.append(np.array(mode))
-    return out, modes
-
-
-def probe_variant(cfg: tdmpc.AgentConfig, episodes: list, modes: list | None = None, updates: int = 2000, every: int = 500,
-                  permutations: int = 200, seed: int = 0, held_out: int = 1) -> list[dict]:  # fmt: skip
-    """Train one agent on all but the last `held_out` episodes (the same batches for any cfg); every `every` updates a row
-    of training metrics averaged since the last, the held-out latent variance and rank, at the end each gate's MI with the
-    modes and, with held_out 2 (synthetic-offset: one episode of each), the dynamics gate's I(offset; argmax) in nats."""
-    torch.manual_seed(seed)
-    obs_dim, action_dim, length = episodes[0][0].shape[1], episodes[0][1].shape[1], len(episodes[0][1])
-    agent = tdmpc.TDMPC2(cfg, obs_dim, action_dim, episode_lengths=(length,))
-    buffer = tdmpc.ReplayBuffer(len(episodes) * length, obs_dim, action_dim, cfg.horizon, length, seed=seed)
-    for episode in episodes[:-held_out]:
-        buffer.add(*episode)
-    held = episodes[-held_out:]
-    rows, window = [], []
-    for i in range(1, updates + 1):
-        metrics = agent.update(*buffer.sample(cfg.batch_size, agent.device)[:3])
-        window.append({k: float(v) for k, v in metrics.items() if v.numel() == 1})  # the losses and gate statistics
-        if i % every == 0:
-            with torch.no_grad():
-                z = agent.model.encode(torch.as_tensor(np.concatenate([obs for obs, *_ in held])))  # (., latent)
-            rows.append({"update": i, **{k: float(np.mean([w[k] for w in window])) for k in window[0]},
-                         "latent_var": float(z.var(0).mean()), "latent_rank": float(tdmpc.effective_rank(z))})  # fmt: skip
-            window = []
-    if modes is not None and cfg.dynamics != "mlp":
-        mode = np.concatenate(modes[-held_out:])
-        for name, reward in (("", False), ("reward_", True)):
-            w = np.concatenate([gate_weights(agent, obs, action, reward=reward) for obs, action, _ in held])
-            mi = mi_test(w.argmax(1), mode, permutations, seed)
-            rows[-1] |= {f"{name}mode_mi_bits": mi["mi_bits"], f"{name}mode_mi_shuffled_p95": mi["shuffled_p95"]}
-            if held_out == 2 and not reward:  # one episode of each offset: I(offset; argmax) in nats
-                offset = np.repeat([0, 1], [len(held[0][1]), len(held[1][1])])
-                rows[-1]["offset_mi_nats"] = mutual_information(w.argmax(1), offset) * np.log(2)
-    return rows
-
-
-def run_probe(cmd: Probe, variants: dict[str, dict] = PROBE_VARIANTS, data: tuple[list, list | None] | None = None) -> None:
-    """variants: the AgentConfig overrides --variants names; data: (episodes, modes or None) in place of --data's
-    (bench/probe.py passes earlier blocks and random-action episodes)."""
-    require_positive(updates=cmd.updates, every=cmd.every, permutations=cmd.permutations)
-    if unknown := [v for v in cmd.variants if v not in variants]:
-        raise UsageError(f"unknown probe variant {', '.join(unknown)}; choose from {', '.join(variants)}")
-    held_out = 2 if cmd.data == "synthetic-offset" else 1
-    if cmd.episodes < held_out + 1:
-        raise UsageError(f"--episodes must be at least {held_out + 1} ({held_out} held out), got {cmd.episodes}")
-    if (cmd.data == "agent") != (cmd.checkpoint is not None):
-        raise UsageError("--data agent needs --checkpoint (the agent whose episodes are recorded), and only it takes one")
-    if data is not None:
-        episodes, modes = data
-    elif cmd.data.startswith("synthetic"):
-        episodes, modes = synthetic_episodes(cmd.episodes, cmd.seed, offset=cmd.offset * (cmd.data == "synthetic-offset"))
-    else:  # the planner in eval mode at the evaluation seed; modes: each step's contacts as one int
-        agent, config, task_envs = load_agent(cmd.checkpoint, seed=cmd.seed)
-        evaluate(agent, task_envs[0], cmd.episodes, task=chosen_task(config, None)[1], record=(record := []))
-        episodes = [(r["obs"], r["action"], r["reward"]) for r in record]
-        modes = [(r["contacts"] * (2 ** np.arange(r["contacts"].shape[1]))).sum(1) for r in record]
-    rows = []
-    for name in cmd.variants:
-        start = time.perf_counter()
-        trained = probe_variant(tdmpc.AgentConfig(**PROBE_SETTINGS | variants[name]), episodes, modes, cmd.updates, cmd.every,
-                                cmd.permutations, cmd.seed, held_out)  # fmt: skip
-        rows += [{"data": cmd.data, "variant": name, **row} for row in trained]
-        print(f"{name}: {cmd.updates} updates in {time.perf_counter() - start:.0f} s", flush=True)
-    columns = ["variant", "update", "reward_loss", "identity_ratio", "latent_rank", "gate_entropy", "gate_routing",
-               "expert_load_max", "reward_gate_entropy", "reward_gate_routing"]  # fmt: skip
-    mi = ["mode_mi_bits", "mode_mi_shuffled_p95", "reward_mode_mi_bits"] + ["offset_mi_nats"] * (held_out == 2)
-    print_table(rows, columns + ["gate_loss"] + (mi if modes else []))
-    write_csv(cmd.out, rows)
-    print(f"-> {cmd.out}")
-
-
-COMMANDS = {"returns": (Returns, run_returns), "curves": (Curves, run_curves), "fidelity": (Fidelity, run_fidelity),
-            "gating": (Gating, run_gating), "tsne": (Tsne, run_tsne), "transfer": (Transfer, run_transfer),
-            "speed": (Speed, run_speed), "probe": (Probe, run_probe), "gradients": (Gradients, run_gradients)}  # fmt: skip
+COMMANDS = {
+    "returns": (Returns, run_returns),
+    "curves": (Curves, run_curves),
+    "fidelity": (Fidelity, run_fidelity),
+    "gating": (Gating, run_gating),
+    "tsne": (Tsne, run_tsne),
+    "transfer": (Transfer, run_transfer),
+    "speed": (Speed, run_speed),
+    "gradients": (Gradients, run_gradients),
+}
 
 
 def cli(argv: list[str]) -> int:
@@ -966,7 +828,7 @@ def cli(argv: list[str]) -> int:
     try:
         {cls: run for cls, run in COMMANDS.values()}[type(cmd)](cmd)
         return 0
-    except (UsageError, tdmpc.CheckpointError) as e:
+    except (UsageError, CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
 

@@ -22,23 +22,21 @@ trained toward each expert's responsibility for a transition (`responsibilities`
     python -c "import torch, prism; print(prism.PrismBlock(10, 3, num_experts=4, expert_dim=16)(torch.randn(5, 10)).shape)"
 """
 
-import math
 from typing import Literal, get_args
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-__all__ = ["PrismBlock", "Dynamics", "gram_schmidt", "routing_information", "responsibilities", "responsibility_loss",
-           "gate_entropy", "make_head", "mlp", "SimNorm"]  # what an agent that copies this file uses
+# what an agent that copies this file uses
+__all__ = ["PrismBlock", "Dynamics", "make_head", "gram_schmidt", "responsibilities", "responsibility_loss", "gate_entropy"]
 
 Family = Literal["prism", "moe", "mlp"]  # orthogonal MoE, the same without Gram-Schmidt, TD-MPC2's monolithic net
 FAMILIES = get_args(Family)
 Residual = Literal["none", "log", "linear"]
 Mixture = Literal["layernorm", "unit"]
-GateNet = Literal["linear", "layernorm"]
 GateObjective = Literal["none", "routing", "responsibility"]  # what trains the gate besides the world-model loss
-RESIDUALS, MIXTURES, GATE_NETS, GATE_OBJECTIVES = get_args(Residual), get_args(Mixture), get_args(GateNet), get_args(GateObjective)
+RESIDUALS, MIXTURES, GATE_OBJECTIVES = get_args(Residual), get_args(Mixture), get_args(GateObjective)
 
 
 def mish(x: torch.Tensor) -> torch.Tensor:
@@ -85,9 +83,7 @@ class NormedLinear(nn.Sequential):
         super().__init__(*layers, LayerNorm(out_dim), act if act is not None else Mish())
 
 
-def mlp(
-    in_dim: int, hidden_dims: list[int], out_dim: int, act: nn.Module | None = None, dropout: float = 0.0
-) -> nn.Sequential:
+def mlp(in_dim: int, hidden_dims: list[int], out_dim: int, act: nn.Module | None = None, dropout: float = 0.0) -> nn.Sequential:
     """TD-MPC2's MLP: NormedLinear hidden layers (dropout on the first only), then a Linear, or a NormedLinear with `act`."""
     dims = [in_dim] + hidden_dims
     layers = [NormedLinear(dims[i], dims[i + 1], dropout=dropout * (i == 0)) for i in range(len(dims) - 1)]
@@ -163,29 +159,18 @@ def gram_schmidt_coefficients(u: torch.Tensor, eps: float = 1e-6) -> tuple[torch
 
 
 class Gate(nn.Module):
-    """The gate network G(c) -> (N, K) logits; the paper leaves it unspecified. 'linear': a Linear on the raw c, init std
-    0.02 (TD-MPC2's). 'layernorm': on LayerNorm(c) (no affine), init std 1/sqrt(d_c), so that logits vary by O(1) across
-    a batch from the start (SimNorm latents are mostly a constant vector). top_k > 0: the top_k weights, renormalised."""
+    """The gate network G(c) -> (N, K) logits, which the paper leaves unspecified: a Linear on the raw c, init std 0.02
+    (TD-MPC2's), so that the gate starts near uniform and sharpens only as the world-model loss asks."""
 
-    def __init__(self, in_dim: int, num_experts: int, net: str = "linear", top_k: int = 0):
+    def __init__(self, in_dim: int, num_experts: int):
         super().__init__()
-        if net not in GATE_NETS:
-            raise ValueError(f"unknown gate {net!r}; choose one of {', '.join(GATE_NETS)}")
-        if not 0 <= top_k <= num_experts:
-            raise ValueError(f"gate top_k={top_k} must be in [0, num_experts={num_experts}] (0 = dense)")
-        self.norm = LayerNorm(in_dim, elementwise_affine=False) if net == "layernorm" else nn.Identity()
         self.weight = nn.Parameter(torch.empty(num_experts, in_dim))  # not an nn.Linear: init_weights leaves it alone
         self.bias = nn.Parameter(torch.zeros(num_experts))
-        nn.init.trunc_normal_(self.weight, std=in_dim**-0.5 if net == "layernorm" else 0.02)
-        self.top_k = top_k
+        nn.init.trunc_normal_(self.weight, std=0.02)
 
     def forward(self, c: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
-        """w = softmax(G(c) / tau), (N, K) in float32; with top_k, the weights outside the top_k are exactly 0."""
-        logits = F.linear(self.norm(c), self.weight, self.bias).float() / tau
-        if self.top_k and self.top_k < logits.shape[-1]:
-            kth = logits.topk(self.top_k, dim=-1).values[..., -1:]  # (N, 1), the k-th largest logit
-            logits = logits.masked_fill(logits < kth, float("-inf"))
-        return F.softmax(logits, dim=-1)
+        """w = softmax(G(c) / tau), (N, K) in float32."""
+        return F.softmax(F.linear(c, self.weight, self.bias).float() / tau, dim=-1)
 
 
 class PrismBlock(nn.Module):
@@ -198,9 +183,17 @@ class PrismBlock(nn.Module):
     expert's v_k alone (a one-hot gate). The learner sets `tau`; `fused` computes the mixture as (w^T C) u with
     gram_schmidt_coefficients (the compiled form); Eq. 5 as written is the reference."""
 
-    def __init__(self, in_dim: int, out_dim: int, num_experts: int, expert_dim: int, orthogonal: bool = True,
-                 eps: float = 1e-6, mixture: str = "layernorm", gate: str = "linear", top_k: int = 0,
-                 gate_objective: str = "none"):  # fmt: skip
+    def __init__(
+        self,
+        in_dim: int,
+        out_dim: int,
+        num_experts: int,
+        expert_dim: int,
+        orthogonal: bool = True,
+        eps: float = 1e-6,
+        mixture: str = "layernorm",
+        gate_objective: str = "none",
+    ):
         super().__init__()
         if mixture not in MIXTURES:
             raise ValueError(f"unknown mixture {mixture!r}; choose one of {', '.join(MIXTURES)}")
@@ -211,7 +204,7 @@ class PrismBlock(nn.Module):
         self.num_experts, self.orthogonal, self.eps = num_experts, orthogonal, eps
         self.expert1 = StackedLinear(num_experts, in_dim, expert_dim)  # Linear -> LayerNorm -> Mish, per expert
         self.expert2 = StackedLinear(num_experts, expert_dim, expert_dim)
-        self.gate = Gate(in_dim, num_experts, gate, top_k)
+        self.gate = Gate(in_dim, num_experts)
         # LayerNorm(m): the head's input gets norm ~sqrt(h) whatever the gate does ("unit": the raw mixture, ||m|| <= 1)
         self.mixture_norm = LayerNorm(expert_dim) if mixture == "layernorm" else nn.Identity()
         self.head = nn.Linear(expert_dim, out_dim)
@@ -285,9 +278,9 @@ def moe_diagnostics(w: torch.Tensor, gram: torch.Tensor) -> dict[str, torch.Tens
     """Gate weights w (N, K), mean gate entropy H(w) in nats, routing information H(mean w) - mean H(w), mean
     ||V V^T - I||_F from the basis' Gram matrix V V^T (N, K, K), per-expert load (mean w, (K,)). w is detached: no_grad
     does not detach an input, and an undetached w would keep the update's graph alive."""
-    eye = torch.eye(gram.shape[-1], device=gram.device)
-    return {"w": w.detach(), "entropy": gate_entropy(w).mean(), "routing": routing_information(w),
-            "ortho_error": torch.linalg.matrix_norm(gram - eye).mean(), "load": w.mean(0)}  # fmt: skip
+    ortho_error = torch.linalg.matrix_norm(gram - torch.eye(gram.shape[-1], device=gram.device)).mean()
+    entropy, routing = gate_entropy(w).mean(), routing_information(w)
+    return {"w": w.detach(), "entropy": entropy, "routing": routing, "ortho_error": ortho_error, "load": w.mean(0)}
 
 
 def make_head(family: str, in_dim: int, out_dim: int, mlp_dim: int, num_experts: int, expert_dim: int, **block) -> nn.Module:
@@ -342,15 +335,6 @@ def tau_schedule(update: int, tau_start: float, tau_end: float, decay_updates: i
     """Gate temperature after `update` gradient steps: linear from tau_start to tau_end over decay_updates, then flat."""
     frac = min(max(update, 0) / max(decay_updates, 1), 1.0)
     return tau_start + frac * (tau_end - tau_start)
-
-
-FEEDBACK_TAU_START, FEEDBACK_TAU_MIN, FEEDBACK_TAU_MAX, FEEDBACK_TARGET = 1.8, 0.5, 2.0, 0.75  # authors' code
-
-
-def tau_feedback(tau: torch.Tensor, entropy: torch.Tensor, num_experts: int, step: float) -> torch.Tensor:
-    """tau + step * tanh(0.75 ln K - H) in [0.5, 2]: a gate sharper than the target is softened, a flatter one sharpened."""
-    tau = tau + step * torch.tanh(FEEDBACK_TARGET * math.log(num_experts) - entropy)
-    return tau.clamp(FEEDBACK_TAU_MIN, FEEDBACK_TAU_MAX)
 
 
 def count_parameters(module: nn.Module) -> int:

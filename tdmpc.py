@@ -8,9 +8,7 @@ support follows TD-MPC2: a learned task embedding fed to every component and per
 """
 
 import copy
-import os
 import dataclasses
-from pathlib import Path
 from typing import Literal, get_args
 
 import numpy as np
@@ -24,61 +22,14 @@ import prism
 MODEL_SIZES = {1: (256, 384, 128, 2), 5: (256, 512, 512, 5), 19: (1024, 1024, 768, 5), 48: (1792, 1792, 768, 5)}
 ENCODER_LAYERS = {1: 1, 5: 1, 19: 2, 48: 3}  # hidden layers of the encoder (TD-MPC2: max(num_enc_layers - 1, 1))
 PolicyUpdate = Literal["tdmpc2", "imagined", "imagined-return"]
-TauSchedule = Literal["linear", "feedback"]
 Precision = Literal["fp32", "bf16"]  # bf16: matmuls under torch.autocast; normalisations, softmaxes and losses in float32
 POLICY_UPDATES = get_args(PolicyUpdate)
 
 
-@dataclasses.dataclass
+@dataclasses.dataclass(kw_only=True)
 class AgentConfig:
-    """TD-MPC2 + PRISM hyperparameters (defaults: official TD-MPC2, PRISM K=4)."""
+    """TD-MPC2 + PRISM hyperparameters (defaults: official TD-MPC2, PRISM K=4): TD-MPC2's first, then the block's."""
 
-    dynamics: prism.Family = "prism"
-    """world-model family for dynamics and reward: prism (orthogonal MoE), moe (no Gram-Schmidt), mlp (TD-MPC2)"""
-    num_experts: int = 4
-    """K, the number of experts (prism and moe only)"""
-    expert_dim: int | None = None
-    """expert width h (default mlp_dim // 2, which keeps PRISM K=4 near the MLP's parameter count)"""
-    gs_eps: float = 1e-6
-    """eps of the stabilised Gram-Schmidt, Eq. 5"""
-    residual: prism.Residual = "none"
-    """prism/moe dynamics ending: none (SimNorm(LayerNorm(y)), TD-MPC2's), log (SimNorm(log z + y)), linear (SimNorm(z + y))"""
-    mixture: prism.Mixture = "layernorm"
-    """what the prism/moe output head reads: layernorm (LayerNorm(m), norm ~sqrt(h)) or unit (m itself, ||m|| <= 1)"""
-    gate: prism.GateNet = "linear"
-    """gate network G(c): linear (on the raw c, init std 0.02) or layernorm (a Linear on LayerNorm(c), init std 1/sqrt(d_c))"""
-    gate_top_k: int = 0
-    """keep the N largest gate weights of each sample, renormalised to sum 1 (0 = dense, the paper's gate)"""
-    gate_objective: prism.GateObjective = "none"
-    """what trains the dynamics gate besides the world-model loss: none; routing (maximise I(sample; expert) =
-    H(mean_B w) - mean_B H(w)); responsibility (a cross-entropy toward each expert's posterior responsibility for the
-    transition, r_k ~ w_k exp(-e_k / s), e_k the error of that expert's own prediction of the next latent, and the load
-    balance H(mean_B w))"""
-    gate_coef: float = 0.01
-    """weight of the gate objective in the world-model loss"""
-    gate_warmup: int = 10_000
-    """updates over which the gate objective's weight ramps linearly from 0 (experts first, then the gate)"""
-    gate_within: Literal["task", "batch"] = "task"
-    """multi-task routing objective: I(sample; expert | task) within each task, or over the batch"""
-    gate_temperature: float = 0.1
-    """responsibility: s = this x the sample's mean expert error (smaller: sharper responsibilities)"""
-    gate_recent: int = 0
-    """balance the gate on recent data: the load entropy (responsibility) or the routing information (routing) of a second
-    batch of single states from the newest N episodes, the current policy's (0: of the training batch)"""
-    expert_compete: float = 0.0
-    """responsibility: weight, relative to the consistency loss, of sum_k r_k e_k: each expert trained on the transitions it
-    is responsible for (the mixture likelihood's gradient), so that the experts compete rather than only blend"""
-    tau_schedule: TauSchedule = "linear"
-    """gate temperature schedule: linear (--tau-start to --tau-end over --tau-decay-updates) or feedback (the authors': from
-    1.8, tau += --tau-feedback-step * tanh(0.75 ln K - H), H the gate's entropy, in [0.5, 2], frozen for 5% of the decay)"""
-    tau_start: float = 1.0
-    """gate temperature at the first update (linear schedule)"""
-    tau_end: float = 0.5
-    """gate temperature after --tau-decay-updates updates (linear schedule)"""
-    tau_decay_updates: int = 100_000
-    """number of gradient updates over which the gate temperature anneals (feedback: 5% of it is the freeze)"""
-    tau_feedback_step: float = 0.01
-    """beta, the step of the feedback schedule"""
     model_size: Literal[1, 5, 19, 48] = 5
     """TD-MPC2 model-size preset: 1, 5, 19 or 48 (million parameters, roughly)"""
     mlp_dim: int | None = None
@@ -144,12 +95,50 @@ class AgentConfig:
     termination_coef: float = 1.0
     """weight of the termination loss (episodic)"""
 
+    # PRISM (paper §III-B): the world-model family, its experts and its gate
+    dynamics: prism.Family = "prism"
+    """world-model family for dynamics and reward: prism (orthogonal MoE), moe (no Gram-Schmidt), mlp (TD-MPC2)"""
+    num_experts: int = 4
+    """K, the number of experts (prism and moe only)"""
+    expert_dim: int | None = None
+    """expert width h (default mlp_dim // 2, which keeps PRISM K=4 near the MLP's parameter count)"""
+    gs_eps: float = 1e-6
+    """eps of the stabilised Gram-Schmidt, Eq. 5"""
+    residual: prism.Residual = "none"
+    """prism/moe dynamics ending: none (SimNorm(LayerNorm(y)), TD-MPC2's), log (SimNorm(log z + y)), linear (SimNorm(z + y))"""
+    mixture: prism.Mixture = "layernorm"
+    """what the prism/moe output head reads: layernorm (LayerNorm(m), norm ~sqrt(h)) or unit (m itself, ||m|| <= 1)"""
+    gate_objective: prism.GateObjective = "none"
+    """what trains the dynamics gate besides the world-model loss: none; routing (maximise H(mean_B w) - mean_B H(w));
+    responsibility (cross-entropy toward r_k ~ w_k exp(-e_k / s), e_k expert k's own error on the next latent, and the
+    load balance H(mean_B w))"""
+    gate_coef: float = 0.01
+    """weight of the gate objective in the world-model loss"""
+    gate_warmup: int = 10_000
+    """updates over which the gate objective's weight ramps linearly from 0 (experts first, then the gate)"""
+    gate_within: Literal["task", "batch"] = "task"
+    """multi-task routing objective: I(sample; expert | task) within each task, or over the batch"""
+    gate_temperature: float = 0.1
+    """responsibility: s = this x the sample's mean expert error (smaller: sharper responsibilities)"""
+    gate_recent: int = 0
+    """balance the gate on recent data: the load entropy (responsibility) or the routing information (routing) of a second
+    batch of single states from the newest N episodes, the current policy's (0: of the training batch)"""
+    expert_compete: float = 0.0
+    """responsibility: weight, relative to the consistency loss, of sum_k r_k e_k: each expert trained on the transitions it
+    is responsible for (the mixture likelihood's gradient), so that the experts compete rather than only blend"""
+    tau_start: float = 1.0
+    """gate temperature at the first update"""
+    tau_end: float = 0.5
+    """gate temperature after --tau-decay-updates updates"""
+    tau_decay_updates: int = 100_000
+    """number of gradient updates over which the gate temperature anneals linearly"""
+
     def widths(self) -> dict[str, int]:
         """The sizes this config builds (the preset's, overridden by the flags): enc, mlp, latent, expert, num_q, task."""
         enc, mlp, latent, num_q = MODEL_SIZES[self.model_size]
         mlp = self.mlp_dim or mlp
-        return dict(enc=self.enc_dim or enc, mlp=mlp, latent=self.latent_dim or latent, expert=self.expert_dim or mlp // 2,
-                    num_q=num_q, task=self.task_dim or 96)  # fmt: skip
+        widths = dict(enc=self.enc_dim or enc, mlp=mlp, latent=self.latent_dim or latent, expert=self.expert_dim or mlp // 2)
+        return widths | dict(num_q=num_q, task=self.task_dim or 96)
 
 
 def symlog(x):
@@ -193,16 +182,22 @@ class RunningScale(nn.Module):
     @torch.no_grad()
     def update(self, q):
         lo, hi = torch.quantile(q.detach().float().flatten(), torch.tensor([0.05, 0.95], device=q.device))
-        self.value.lerp_((hi - lo).clamp(min=1.0), self.rate)  # the floor applies to the new range, before the Polyak step
+        new = torch.lerp(self.value, (hi - lo).clamp(min=1.0), self.rate)  # the floor applies to the range, before Polyak
+        self.value.copy_(torch.where(torch.isfinite(new), new, self.value))  # a NaN batch (a skipped step) leaves it
+
+
+LOST_OPTIONS = {"gate": "linear", "gate_top_k": 0, "tau_schedule": "linear"}  # gate options removed after commit 71cc956
 
 
 def agent_config(saved: dict) -> AgentConfig:
-    """The AgentConfig of a saved run (config.json's "agent"): missing fields take their default, unknown keys are dropped."""
+    """The AgentConfig of a saved run (config.json's "agent"): missing fields take their default, unknown keys are dropped.
+    A gated run that used an option which lost its experiments (RESULTS.md section 3) is a ValueError naming the commit."""
+    lost = [f"{k}={saved[k]}" for k, default in LOST_OPTIONS.items() if saved.get(k, default) != default]
+    if lost and saved.get("dynamics") != "mlp":
+        raise ValueError(
+            f"this run used {', '.join(lost)}, removed after commit 71cc956: analyse it there (git checkout 71cc956)"
+        )
     fields = {f.name for f in dataclasses.fields(AgentConfig)}
-    if saved.get("gate_balance", 0) > 0:  # configs before --gate-objective: the routing objective was --gate-balance
-        saved = saved | {"gate_objective": "routing", "gate_coef": saved["gate_balance"],
-                         "gate_warmup": saved.get("gate_balance_warmup", 10_000),
-                         "gate_within": saved.get("gate_balance_within", "task")}  # fmt: skip
     return AgentConfig(**{k: v for k, v in saved.items() if k in fields})
 
 
@@ -226,11 +221,10 @@ class WorldModel(nn.Module):
         enc_hidden = [enc_dim] * ENCODER_LAYERS[cfg.model_size]
         self.encoder = prism.mlp(obs_dim + task_dim, enc_hidden, latent_dim, act=prism.SimNorm(cfg.simnorm_dim))
         xa_dim = latent_dim + action_dim + task_dim
-        block = dict(eps=cfg.gs_eps, mixture=cfg.mixture, gate=cfg.gate, top_k=cfg.gate_top_k)
-        head = prism.make_head(cfg.dynamics, xa_dim, latent_dim, mlp_dim, cfg.num_experts, expert_dim,
-                               gate_objective=cfg.gate_objective, **block)  # fmt: skip
+        block = dict(mlp_dim=mlp_dim, num_experts=cfg.num_experts, expert_dim=expert_dim, eps=cfg.gs_eps, mixture=cfg.mixture)
+        head = prism.make_head(cfg.dynamics, xa_dim, latent_dim, gate_objective=cfg.gate_objective, **block)
         self.dynamics = prism.Dynamics(head, cfg.simnorm_dim, cfg.residual)
-        self.reward = prism.make_head(cfg.dynamics, xa_dim, cfg.num_bins, mlp_dim, cfg.num_experts, expert_dim, **block)
+        self.reward = prism.make_head(cfg.dynamics, xa_dim, cfg.num_bins, **block)
         self.pi = prism.mlp(latent_dim + task_dim, [mlp_dim, mlp_dim], 2 * action_dim)
         if cfg.episodic:  # the logit of "z is a terminal state" (TD-MPC2's termination head)
             self.termination = prism.mlp(latent_dim + task_dim, [mlp_dim, mlp_dim], 1)
@@ -331,6 +325,14 @@ def latent_health(z: torch.Tensor, next_z: torch.Tensor, consistency: torch.Tens
     return {"latent_var": z.var(0).mean(), "identity_ratio": identity_ratio}
 
 
+# the update's outputs whose NaN/inf stops it, and how the error names them
+FINITE_CHECKS = {"consistency_loss": "consistency loss", "reward_loss": "reward loss", "value_loss": "value loss"}
+FINITE_CHECKS |= {"gate_entropy": "gate weights"}
+
+
+OPTIMISER_KEYS = ("optim", "pi_optim")  # the parts of TDMPC2.state_dict() that model.pt leaves out
+
+
 class NonFiniteError(RuntimeError):
     """A loss, gradient or gate weight became NaN or inf; the update that produced it was not applied."""
 
@@ -338,8 +340,17 @@ class NonFiniteError(RuntimeError):
 class TDMPC2:
     """TD-MPC2 agent: act() plans with MPPI in latent space, update() trains the world model and the policy prior."""
 
-    def __init__(self, cfg: AgentConfig, obs_dim: int, action_dim: int, num_tasks: int = 1, action_masks=None,
-                 episode_lengths=(500,), device: str = "cpu", precision: Precision = "fp32"):  # fmt: skip
+    def __init__(
+        self,
+        cfg: AgentConfig,
+        obs_dim,
+        action_dim,
+        num_tasks=1,
+        action_masks=None,
+        episode_lengths=(500,),
+        device="cpu",
+        precision="fp32",
+    ):
         if precision not in get_args(Precision):
             raise ValueError(f"unknown precision {precision!r}; choose one of {', '.join(get_args(Precision))}")
         self.cfg, self.device, self.precision = cfg, torch.device(device), precision
@@ -355,6 +366,9 @@ class TDMPC2:
         lengths = torch.as_tensor(episode_lengths, dtype=torch.float32)  # episode length L in agent steps, one per task
         self.discounts = ((lengths / 5 - 1) / (lengths / 5)).clamp(0.95, 0.995).to(self.device)  # (num_tasks,)
         self.num_updates, self.latents, self.cuda_graphs = 0, None, False
+        # CUDA: NaN/inf found on the device skips the optimiser step there, counted here and read at log time (no sync)
+        self.defer_checks, self.skipped_steps = self.device.type == "cuda", torch.zeros((), dtype=torch.int64, device=self.device)
+        self.task_ids = torch.arange(num_tasks, device=self.device)  # act()'s task index, without an upload per step
         self.prev_mean = torch.zeros(cfg.horizon, action_dim, device=self.device)
         self.gate_ramp = torch.zeros((), device=self.device)  # the gate objective's warm-up, 0 to 1 (a tensor: no recompiles)
         self.set_tau()
@@ -383,30 +397,21 @@ class TDMPC2:
         return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16")
 
     def set_tau(self) -> None:
-        """The gate temperature after num_updates on the linear schedule (feedback: its start, then tau_feedback's steps)."""
-        cfg = self.cfg
-        if cfg.tau_schedule == "linear" or self.num_updates == 0:
-            tau = prism.tau_schedule(self.num_updates, cfg.tau_start, cfg.tau_end, cfg.tau_decay_updates)
-            for block in self.model.moe_blocks():
-                block.tau.fill_(tau if cfg.tau_schedule == "linear" else prism.FEEDBACK_TAU_START)
+        """The gate temperature after num_updates updates, on the linear schedule."""
+        tau = prism.tau_schedule(self.num_updates, self.cfg.tau_start, self.cfg.tau_end, self.cfg.tau_decay_updates)
+        for block in self.model.moe_blocks():
+            block.tau.fill_(tau)
 
     def ramp_gate(self) -> None:
         """The gate objective's warm-up after num_updates: linear from 0 to 1 over cfg.gate_warmup updates."""
         self.gate_ramp.fill_(min(self.num_updates / max(self.cfg.gate_warmup, 1), 1.0))
-
-    def tau_feedback(self, entropies: list[torch.Tensor]) -> None:
-        """The feedback schedule's step after an update, each gate from its own entropy; frozen for 5% of tau_decay_updates."""
-        if self.cfg.tau_schedule != "feedback" or self.num_updates < 0.05 * self.cfg.tau_decay_updates:
-            return
-        for block, entropy in zip(self.model.moe_blocks(), entropies):
-            block.tau.copy_(prism.tau_feedback(block.tau, entropy, block.num_experts, self.cfg.tau_feedback_step))
 
     # ---------------------------------------------------------------- planning
     @torch.no_grad()
     def act(self, obs: np.ndarray, t0: bool, eval_mode: bool = False, task: int | None = None) -> np.ndarray:
         """Plan from one observation (t0: an episode's first step, no warm start); without MPC, pi's sample (mean in eval)."""
         obs = torch.as_tensor(obs, dtype=torch.float32, device=self.device).unsqueeze(0)
-        task_t = None if task is None else torch.tensor([task], device=self.device)
+        task_t = None if task is None else self.task_ids[task : task + 1]
         with self.autocast():
             if not self.cfg.mpc:
                 action, mean, _ = self.model.policy(self.model.encode(obs, task_t), task_t)
@@ -494,22 +499,30 @@ class TDMPC2:
         self.optim.zero_grad(set_to_none=True)
         loss.backward()
         grad_norm = nn.utils.clip_grad_norm_([p for g in self.optim.param_groups for p in g["params"]], cfg.grad_clip)
-        names = {"consistency_loss": "consistency loss", "reward_loss": "reward loss", "value_loss": "value loss",
-                 "gate_entropy": "gate weights"}  # fmt: skip
-        self.check_finite({text: out[k] for k, text in names.items() if k in out} | {"world-model gradient": grad_norm})
+        checked = {text: out[k] for k, text in FINITE_CHECKS.items() if k in out} | {"world-model gradient": grad_norm}
+        skipped = self.skip_if_nonfinite(self.optim, checked)
         self.optim.step()
         self.latents = zs[0].clone()  # the batch's encoded first observations, for effective_rank at log time
-        pi_loss, pi_entropy = self.update_pi(zs, task)
-        with torch.no_grad():  # the target Qs' Polyak step, one fused call
-            torch._foreach_lerp_(list(m.target_qs.parameters()), list(m.qs.parameters()), cfg.polyak)
+        pi_loss, pi_entropy, skipped = self.update_pi(zs, task, skipped)
+        self.polyak_step(skipped)
         m.eval()
         self.num_updates += 1
-        if "gate_entropy" in out:
-            self.tau_feedback([out["gate_entropy"], out["reward_gate_entropy"]])
         self.set_tau()  # planning between updates, and a resumed run, see the same temperature
         self.ramp_gate()
-        return out | {"pi_loss": pi_loss, "pi_entropy": pi_entropy, "grad_norm": grad_norm.detach(),
-                      "q_scale": self.scale.value.clone(), "tau": tau}  # fmt: skip
+        q_scale = self.scale.value.clone()
+        policy = {"pi_loss": pi_loss, "pi_entropy": pi_entropy, "grad_norm": grad_norm.detach(), "q_scale": q_scale}
+        return out | policy | {"tau": tau}
+
+    @torch.no_grad()
+    def polyak_step(self, skipped: torch.Tensor) -> None:
+        """The target Qs' Polyak step, one fused call; with deferred checks, none after a skipped update (counted here)."""
+        targets, online = list(self.model.target_qs.parameters()), list(self.model.qs.parameters())
+        if not self.defer_checks:
+            torch._foreach_lerp_(targets, online, self.cfg.polyak)
+            return
+        weight = self.cfg.polyak * (~skipped).float()  # a device tensor (lerp would read it on the host)
+        torch._foreach_add_(targets, torch._foreach_mul(torch._foreach_sub(online, targets), weight))
+        self.skipped_steps += skipped
 
     def world_model_loss(self, obs, action, reward, task=None, terminal=None, recent=None):
         """TD-MPC2's world-model objective: the latent rolled along the data's actions, consistency with the encoded next
@@ -547,9 +560,10 @@ class TDMPC2:
                 objective, compete, gate_out = self.gate_loss(infos, next_z, rho, task, self.recent_gate(recent))
                 loss = loss + self.gate_ramp * (cfg.gate_coef * objective + cfg.consistency_coef * cfg.expert_compete * compete)
                 out |= gate_out
-            out |= {"gate_entropy": mean("entropy"), "gate_routing": mean("routing"), "ortho_error": mean("ortho_error"),
-                    "expert_load_max": mean("load").max(), "reward_gate_entropy": reward_info["entropy"],
-                    "reward_gate_routing": reward_info["routing"], "reward_expert_load_max": reward_info["load"].max()}  # fmt: skip
+            out |= {"gate_entropy": mean("entropy"), "gate_routing": mean("routing"), "ortho_error": mean("ortho_error")}
+            out["expert_load_max"] = mean("load").max()
+            out |= {"reward_gate_entropy": reward_info["entropy"], "reward_gate_routing": reward_info["routing"]}
+            out["reward_expert_load_max"] = reward_info["load"].max()
             if task is not None:  # per-task sums over the batch (index_add: no host sync); the caller divides
                 w = torch.stack([i["w"] for i in infos])  # (H, B, K)
                 entropy = prism.gate_entropy(w).mean(0)  # (B,)
@@ -599,8 +613,9 @@ class TDMPC2:
             z = m.encode(obs, task)
         return block.gate(m.with_task(torch.cat([z, action], -1), task), block.tau)
 
-    def update_pi(self, zs, task):
-        """One policy-prior step on the world-model update's detached latents zs (H+1, B, L); returns (loss, mean entropy).
+    def update_pi(self, zs, task, skipped: torch.Tensor | None = None):
+        """One policy-prior step on the world-model update's detached latents zs (H+1, B, L); returns (loss, mean entropy,
+        whether this update's steps were skipped: see skip_if_nonfinite).
         Only the policy's parameters get gradients (an imagined rollout's cross the dynamics without reaching them)."""
         self.mark_step()
         with self.autocast():
@@ -609,10 +624,10 @@ class TDMPC2:
         for p, g in zip(params, torch.autograd.grad(loss, params)):
             p.grad = g
         grad_norm = nn.utils.clip_grad_norm_(params, self.cfg.grad_clip)
-        self.check_finite({"policy loss": loss, "policy gradient": grad_norm})
+        skipped = self.skip_if_nonfinite(self.pi_optim, {"policy loss": loss, "policy gradient": grad_norm}, skipped)
         self.pi_optim.step()
         self.pi_optim.zero_grad(set_to_none=True)
-        return loss.detach(), entropy.detach()
+        return loss.detach(), entropy.detach(), skipped
 
     def policy_loss(self, zs, task):
         """-(Q/scale + entropy_coef x entropy): TD-MPC2's on zs (rho-weighted over the H+1 latents), or along an
@@ -647,18 +662,28 @@ class TDMPC2:
         ret = ret + gamma * m.q(z, action, task, kind="avg", detach=True)
         return torch.stack(qs), torch.stack(entropies), ret
 
-    def check_finite(self, values: dict[str, torch.Tensor]) -> None:
-        """Raise NonFiniteError, naming the quantities and modules, before the optimiser step if any value is NaN/inf; the
-        gradients are dropped, so that nothing of the failed update is applied."""
-        ok = torch.stack([torch.isfinite(v).all() for v in values.values()])
-        if bool(ok.all()):
-            return
-        bad = [name for name, flag in zip(values, ok.tolist()) if not flag]
+    def skip_if_nonfinite(self, optim: torch.optim.Optimizer, values: dict[str, torch.Tensor], skipped=None) -> torch.Tensor:
+        """Before optim.step(): if a value is NaN/inf, nothing of the update may be applied. Eager checks (the CPU, where
+        reading a flag costs nothing): drop the gradients and raise NonFiniteError now. Deferred (CUDA): no host sync; the
+        fused Adam step skips itself on the device (its found_inf input, as under a GradScaler). skipped: the flag of this
+        update's earlier step, whose skip skips this one too. Returns the flag (a device bool)."""
+        bad = ~torch.stack([torch.isfinite(v).all() for v in values.values()]).all()
+        if self.defer_checks:
+            bad = bad if skipped is None else bad | skipped
+            optim.found_inf = bad.float()
+        elif bool(bad):
+            message = self.describe_nonfinite(values)
+            self.optim.zero_grad(set_to_none=True)
+            self.pi_optim.zero_grad(set_to_none=True)
+            raise NonFiniteError(message)
+        return bad
+
+    def describe_nonfinite(self, values: dict[str, torch.Tensor]) -> str:
+        """What is NaN/inf: the values, and the world model's parts with a non-finite weight or gradient."""
+        bad = [name for name, value in values.items() if not torch.isfinite(value).all()]
         modules = self.nonfinite_modules()
-        self.optim.zero_grad(set_to_none=True)
-        self.pi_optim.zero_grad(set_to_none=True)
         where = f" (non-finite weights or gradients in: {', '.join(modules)})" if modules else ""
-        raise NonFiniteError(f"non-finite {', '.join(bad)} at update {self.num_updates + 1}{where}")
+        return f"non-finite {', '.join(bad)} at update {self.num_updates + 1}{where}"
 
     def nonfinite_modules(self) -> list[str]:
         """The world model's parts (encoder, dynamics, ...) with a NaN/inf weight or gradient."""
@@ -667,7 +692,11 @@ class TDMPC2:
 
     def state_dict(self) -> dict:
         state = {"model": self.model.state_dict(), "optim": self.optim.state_dict(), "pi_optim": self.pi_optim.state_dict()}
-        return state | {"scale": self.scale.state_dict(), "num_updates": self.num_updates}
+        return state | {
+            "scale": self.scale.state_dict(),
+            "num_updates": self.num_updates,
+            "skipped_steps": int(self.skipped_steps),
+        }
 
     def weights(self) -> dict:
         """What analyses need (model.pt, a few MB): no optimiser state, so training cannot resume from it."""
@@ -681,19 +710,26 @@ class TDMPC2:
             self.pi_optim.load_state_dict(state["pi_optim"])
         self.scale.load_state_dict(state["scale"])
         self.num_updates = int(state["num_updates"])
+        self.skipped_steps.fill_(state.get("skipped_steps", 0))
         self.set_tau()
         self.ramp_gate()
 
 
 class ReplayBuffer:
     """Preallocated episodes (obs (L+1, O), action (L, A), reward (L,)) in contiguous rows, row i holding obs_i and the
-    action taken / reward received from it; samples sub-trajectories of horizon+1 observations within one episode."""
+    action taken / reward received from it; samples sub-trajectories of horizon+1 observations within one episode.
+    The rows are torch tensors: on the GPU when they fit in a quarter of its free memory (a batch is then one gather
+    there, TD-MPC2's choice), else in host memory, pinned when a GPU reads them. The indices are drawn on the host."""
 
-    def __init__(self, capacity: int, obs_dim: int, action_dim: int, horizon: int, max_episode_length: int, seed: int = 0):
+    def __init__(self, capacity: int, obs_dim: int, action_dim: int, horizon: int, max_episode_length: int, seed=0, device="cpu"):
         rows = capacity + capacity // max(max_episode_length, 1) + 1  # one extra obs row per episode
-        self.obs, self.action = np.zeros((rows, obs_dim), np.float32), np.zeros((rows, action_dim), np.float32)
-        self.reward, self.task = np.zeros(rows, np.float32), np.zeros(rows, np.int64)
-        self.terminal = np.zeros(rows, np.float32)  # 1 at the action that ended an episode in a terminal state
+        row_bytes = 4 * (obs_dim + action_dim + 4)  # float32 obs, action, reward and terminal, and an int64 task
+        cuda = torch.device(device).type == "cuda"
+        on_device = cuda and rows * row_bytes < torch.cuda.mem_get_info(device)[0] / 4
+        store = dict(device=device if on_device else "cpu", pin_memory=cuda and not on_device)
+        self.obs, self.action = torch.zeros(rows, obs_dim, **store), torch.zeros(rows, action_dim, **store)
+        self.reward, self.task = torch.zeros(rows, **store), torch.zeros(rows, dtype=torch.int64, **store)
+        self.terminal = torch.zeros(rows, **store)  # 1 at the action that ended an episode in a terminal state
         self.starts = np.zeros(rows, np.int64)  # valid slice starts
         self.horizon, self.num_rows, self.num_starts, self.num_steps, self.num_episodes = horizon, 0, 0, 0, 0
         self.episode_starts: list[int] = []  # each episode's first index into starts (its slices start there)
@@ -701,7 +737,8 @@ class ReplayBuffer:
 
     @property
     def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self.obs, self.action, self.reward, self.task, self.terminal, self.starts))
+        tensors = (self.obs, self.action, self.reward, self.task, self.terminal)
+        return sum(t.numel() * t.element_size() for t in tensors) + self.starts.nbytes
 
     def add(self, obs: np.ndarray, action: np.ndarray, reward: np.ndarray, task: int = 0, terminated: bool = False) -> None:
         """One episode; terminated: it ended in a terminal state (not at a time limit or an interruption)."""
@@ -709,8 +746,9 @@ class ReplayBuffer:
         if self.num_rows + length + 1 > len(self.obs):
             raise RuntimeError(f"replay buffer full ({self.num_steps} steps): raise --buffer-size")
         r = slice(self.num_rows, self.num_rows + length + 1)  # the episode's L+1 rows; the last has no action or reward
-        self.obs[r], self.task[r], self.action[r][:length], self.reward[r][:length] = obs, task, action, reward
-        self.terminal[r] = 0.0
+        self.obs[r] = torch.as_tensor(obs)
+        self.action[r][:length], self.reward[r][:length] = torch.as_tensor(action), torch.as_tensor(reward)
+        self.task[r], self.terminal[r] = task, 0.0
         self.terminal[r.start + length - 1] = float(terminated)
         new_starts = np.arange(self.num_rows, self.num_rows + length + 1 - self.horizon)
         self.starts[self.num_starts : self.num_starts + len(new_starts)] = new_starts
@@ -721,20 +759,20 @@ class ReplayBuffer:
     def sample(self, batch_size: int, device) -> tuple[torch.Tensor, ...]:
         """Returns obs (H+1, B, O), action (H, B, A), reward (H, B, 1), task (B,), terminal (H, B, 1) on device."""
         start = self.starts[self.rng.integers(0, self.num_starts, batch_size)]
-        rows = start[None, :] + np.arange(self.horizon + 1)[:, None]  # (H+1, B)
+        rows = torch.from_numpy(start[None, :] + np.arange(self.horizon + 1)[:, None]).to(self.obs.device)  # (H+1, B)
         acted = rows[:-1]  # (H, B): the rows whose action, reward and terminal flag the sub-trajectory uses
-        batch = (self.obs[rows], self.action[acted], self.reward[acted, None], self.task[start], self.terminal[acted, None])
-        return tuple(torch.from_numpy(x).to(device, non_blocking=True) for x in batch)
+        batch = (self.obs[rows], self.action[acted], self.reward[acted, None], self.task[rows[0]], self.terminal[acted, None])
+        return tuple(x.to(device, non_blocking=True) for x in batch)
 
     def recent(self, batch_size: int, device, episodes: int) -> tuple[torch.Tensor, ...]:
         """Single states of the newest `episodes` episodes: obs (B, O), action (B, A), task (B,) on device."""
         first = self.episode_starts[-min(episodes, len(self.episode_starts))]
-        rows = self.starts[self.rng.integers(first, self.num_starts, batch_size)]
-        return tuple(torch.from_numpy(x[rows]).to(device, non_blocking=True) for x in (self.obs, self.action, self.task))
+        rows = torch.from_numpy(self.starts[self.rng.integers(first, self.num_starts, batch_size)]).to(self.obs.device)
+        return tuple(x[rows].to(device, non_blocking=True) for x in (self.obs, self.action, self.task))
 
     def state_dict(self) -> dict:
         n = self.num_rows
-        state = {k: torch.from_numpy(getattr(self, k)[:n].copy()) for k in ("obs", "action", "reward", "task", "terminal")}
+        state = {k: getattr(self, k)[:n].cpu().clone() for k in ("obs", "action", "reward", "task", "terminal")}
         state["starts"] = torch.from_numpy(self.starts[: self.num_starts].copy())
         counts = [self.num_rows, self.num_starts, self.num_steps, self.num_episodes]
         return state | {"counts": counts, "rng": self.rng.bit_generator.state}
@@ -743,69 +781,11 @@ class ReplayBuffer:
         n, s = state["counts"][0], state["counts"][1]
         if n > len(self.obs):
             raise ValueError(f"checkpoint buffer holds {n} rows, this run's has room for {len(self.obs)}: raise --buffer-size")
-        self.obs[:n], self.action[:n], self.reward[:n] = state["obs"].numpy(), state["action"].numpy(), state["reward"].numpy()
-        self.task[:n], self.starts[:s] = state["task"].numpy(), state["starts"].numpy()
-        self.terminal[:n] = state["terminal"].numpy() if "terminal" in state else 0.0  # before terminations: none
+        for key in ("obs", "action", "reward", "task"):
+            getattr(self, key)[:n] = state[key]
+        self.terminal[:n] = state["terminal"] if "terminal" in state else 0.0  # before terminations: none
+        self.starts[:s] = state["starts"].numpy()
         self.num_rows, self.num_starts, self.num_steps, self.num_episodes = state["counts"]
         self.rng.bit_generator.state = state["rng"]
         starts = self.starts[: self.num_starts]  # consecutive within an episode, a jump at each episode's end
         self.episode_starts = np.flatnonzero(np.r_[True, np.diff(starts) != 1]).tolist() if len(starts) else []
-
-
-# -------------------------------------------------------------------- checkpoints
-CHECKPOINT_VERSION = 1
-OPTIMISER_KEYS = ("optim", "pi_optim")  # the parts of TDMPC2.state_dict() that model.pt leaves out
-
-
-class CheckpointError(Exception):
-    """A checkpoint that cannot be used: missing, corrupted, from another version or another configuration."""
-
-
-def save_checkpoint(state: dict, path: Path) -> None:
-    """Atomic save: write a temporary file, fsync, rename over the old one. A kill at any moment leaves a valid file."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        with open(tmp, "wb") as f:
-            torch.save({"version": CHECKPOINT_VERSION, **state}, f)
-            f.flush()
-            os.fsync(f.fileno())
-    except OSError:  # disk full, quota, I/O error: the previous checkpoint is untouched
-        tmp.unlink(missing_ok=True)
-        raise
-    os.replace(tmp, path)
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)  # make the rename itself durable
-    finally:
-        os.close(dir_fd)
-
-
-def export_weights(checkpoint: Path, out: Path) -> None:
-    """Write the weights-only model.pt (config, step, TDMPC2.weights()) of a checkpoint.pt, for a run that stopped early."""
-    state = load_checkpoint(checkpoint)
-    agent = {k: v for k, v in state["agent"].items() if k not in OPTIMISER_KEYS}
-    save_checkpoint({"config": state["config"], "agent": agent, "step": state["step"]}, out)
-
-
-def load_checkpoint(path: Path, config: dict | None = None, keys=("agent",)) -> dict:
-    """Load with weights_only=True (a checkpoint cannot run code); given `config`, its AgentConfig and task must match it."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: no such checkpoint file")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # truncated zip, not a torch file, unpickling refused: all mean "not a usable checkpoint"
-        reason = f"{type(e).__name__}: {str(e).splitlines()[0][:120]}"
-        raise CheckpointError(f"{path} is not a readable checkpoint ({reason})") from None
-    if not isinstance(state, dict) or "version" not in state or any(k not in state for k in keys):
-        raise CheckpointError(f"{path} is not a PRISM-WM checkpoint (written by train.py)")
-    if state["version"] != CHECKPOINT_VERSION:
-        raise CheckpointError(f"{path} has checkpoint version {state['version']}, this code reads {CHECKPOINT_VERSION}")
-    if config is not None:
-        saved = state.get("config", {})
-        for name in ["task", "tasks"] + [f.name for f in dataclasses.fields(AgentConfig)]:
-            a, b = (c.get("agent", {}).get(name, c.get(name)) for c in (saved, config))
-            if a != b:
-                raise CheckpointError(f"{path} was trained with {name}={a!r}, not {b!r}: use the run's config or a new run")
-    return state

@@ -4,6 +4,7 @@ Two tiers (pytest.ini): `python -m pytest -q test_prism.py -m "not slow"` runs t
 minute; the tests marked slow run train.py or eval.py (as subprocesses or on a trained run), kill and resume, or sweep.
 CI runs both: `python -m pytest -q test_prism.py`."""
 
+import copy
 import csv
 import dataclasses
 import importlib.util
@@ -17,6 +18,7 @@ import signal
 import subprocess
 import sys
 import time
+import types
 from collections import Counter
 from pathlib import Path
 
@@ -34,10 +36,11 @@ import train
 
 ROOT = Path(__file__).resolve().parent
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-# a model small enough, and episodes short enough (100 agent steps = 200 env steps), that a run takes seconds on one core
+# a model small enough, and episodes short enough (100 agent steps = 200 env steps), that a run takes seconds on one core;
+# on the CPU on every machine (the bit-identical resume tests are CPU facts; a GPU's are in the CUDA tests)
 TINY = ["--episode-length", "100", "--model-size", "1", "--mlp-dim", "32", "--expert-dim", "16", "--enc-dim", "32",
         "--latent-dim", "16", "--num-samples", "16", "--iterations", "1", "--num-elites", "4", "--num-pi-trajs", "2",
-        "--batch-size", "16", "--threads", "1", "--eval-episodes", "1"]  # fmt: skip
+        "--batch-size", "16", "--threads", "1", "--eval-episodes", "1", "--device", "cpu"]  # fmt: skip
 
 
 def run(script, *args, check=True, timeout=300):
@@ -230,28 +233,17 @@ def test_dynamics_residual_variants():
     torch.testing.assert_close(mlp_dyn(z, x), torch.softmax(y.view(5, 2, 8), -1).view(5, 16))
 
 
-def test_gates_against_their_formulas():
-    """The layernorm gate against softmax(W LayerNorm(c) / tau) and its init; top-k against a per-sample numpy top-k."""
+def test_gate_against_its_formula():
+    """The gate against softmax((W c + b) / tau) computed by hand in float64, and its init (std 0.02, zero bias)."""
     torch.manual_seed(0)
-    gate = prism.Gate(10, 4, "layernorm")
-    c, tau = torch.randn(7, 10) * 3 + 5, torch.tensor(0.7)
-    normed = (c - c.mean(-1, keepdim=True)) / torch.sqrt(c.var(-1, unbiased=False, keepdim=True) + 1e-5)
-    logits = normed @ gate.weight.T + gate.bias
-    torch.testing.assert_close(gate(c, tau), torch.softmax(logits / 0.7, -1))
-    assert abs(float(gate.weight.detach().std()) - 10**-0.5) < 0.1  # init scaled to the input width, not 0.02
-    assert abs(float(prism.Gate(10, 4, "linear").weight.detach().std()) - 0.02) < 0.01
-    pytest.raises(ValueError, prism.Gate, 10, 4, "mlp").match("unknown gate")
-    dense, sparse = prism.Gate(6, 5), prism.Gate(6, 5, top_k=2)
-    sparse.load_state_dict(dense.state_dict())
-    c = torch.randn(9, 6) * 50  # logits far apart enough to have no ties
-    w_dense = dense(c, torch.tensor(1.0)).detach().numpy()
-    expected = np.zeros_like(w_dense)
-    for i, row in enumerate(w_dense):  # an independent per-sample reference
-        keep = np.argsort(row)[-2:]
-        expected[i, keep] = row[keep] / row[keep].sum()
-    np.testing.assert_allclose(sparse(c, torch.tensor(1.0)).detach().numpy(), expected, rtol=1e-5, atol=1e-7)
-    with pytest.raises(ValueError, match="top_k=6"):
-        prism.Gate(6, 5, top_k=6)
+    gate = prism.Gate(300, 4)
+    with torch.no_grad():
+        gate.bias.copy_(torch.tensor([0.3, -0.2, 0.0, 0.1]))
+    c, tau = torch.randn(7, 300), 0.7
+    logits = c.double().numpy() @ gate.weight.detach().double().numpy().T + gate.bias.detach().double().numpy()
+    expected = np.exp(logits / tau) / np.exp(logits / tau).sum(-1, keepdims=True)
+    np.testing.assert_allclose(gate(c, torch.tensor(tau)).detach().numpy(), expected, rtol=1e-5)
+    assert abs(float(prism.Gate(300, 4).weight.detach().std()) - 0.02) < 0.002
 
 
 def test_routing_information_against_a_hand_count():
@@ -272,7 +264,7 @@ def test_routing_information_against_a_hand_count():
     hand = sum((tasks == t).sum() / 9 * prism.routing_information(w[tasks == t]) for t in (0, 2, 3))  # share x I within
     assert float(prism.routing_information(w, tasks, 4)) == pytest.approx(float(hand), rel=1e-5)
     torch.manual_seed(0)  # the gate objective trains the gate alone
-    block = prism.PrismBlock(6, 3, num_experts=4, expert_dim=8, gate="layernorm", gate_objective="routing")
+    block = prism.PrismBlock(6, 3, num_experts=4, expert_dim=8, gate_objective="routing")
     x = torch.randn(10, 6, requires_grad=True)
     _, info = block(x, diagnostics=True)
     prism.routing_information(info["gate_w"]).backward()
@@ -387,31 +379,21 @@ def test_gate_balance_on_recent_episodes():
     assert float(out["recent_load_max"]) == pytest.approx(float(load.max()))
 
 
-def test_tau_schedules_against_their_formulas():
-    """Linear and feedback temperature against their formulas, also in an agent's updates and after a checkpoint."""
+def test_tau_schedule_against_its_formula():
+    """The linear temperature against its formula, in an agent's updates, and after a checkpoint."""
     assert [prism.tau_schedule(n, 1.0, 0.5, 100) for n in (0, 50, 10**6)] == [1.0, 0.75, 0.5]  # linear, then flat
-    tau, K = torch.tensor(1.8), 4  # feedback: tau + step tanh(0.75 ln K - H), clipped to [0.5, 2]
-    target = 0.75 * math.log(K)
-    for h in (0.0, 0.5, target, 1.386):
-        expected = min(max(1.8 + 0.01 * math.tanh(target - h), 0.5), 2.0)
-        assert float(prism.tau_feedback(tau, torch.tensor(h), K, 0.01)) == pytest.approx(expected, rel=1e-6)
-    assert float(prism.tau_feedback(torch.tensor(0.5), torch.tensor(1.386), K, 1.0)) == 0.5  # the floor
-    torch.manual_seed(0)  # in an agent: frozen for 5% of --tau-decay-updates, then per gate, and saved with it
-    agent, buffer = tiny_agent(tau_schedule="feedback", tau_decay_updates=40), filled_buffer()
+    torch.manual_seed(0)
+    agent, buffer = tiny_agent(tau_start=2.0, tau_end=1.0, tau_decay_updates=4), filled_buffer()
     blocks = agent.model.moe_blocks()
-    start = float(torch.tensor(1.8))  # in float32
-    assert [float(b.tau) for b in blocks] == [start, start]
-    agent.update(*buffer.sample(8, "cpu")[:3])  # update 1 < 5% of 40 = 2: frozen
-    assert [float(b.tau) for b in blocks] == [start, start]
-    agent.update(*buffer.sample(8, "cpu")[:3])
-    before = [b.tau.clone() for b in blocks]
-    out = agent.update(*buffer.sample(8, "cpu")[:3])
-    for block, old, entropy in zip(blocks, before, (out["gate_entropy"], out["reward_gate_entropy"])):
-        expected = old + 0.01 * math.tanh(0.75 * math.log(4) - float(entropy))
-        assert float(block.tau) == pytest.approx(float(expected), rel=1e-6)
-    other = tiny_agent(tau_schedule="feedback", tau_decay_updates=40)
+    taus = [float(blocks[0].tau)]
+    for _ in range(5):
+        out = agent.update(*buffer.sample(8, "cpu")[:3])
+        taus.append(float(blocks[0].tau))
+    assert taus == pytest.approx([2.0, 1.75, 1.5, 1.25, 1.0, 1.0]) and float(out["tau"]) == pytest.approx(1.0)
+    assert float(blocks[1].tau) == taus[-1]  # the reward gate follows the same schedule
+    other = tiny_agent(tau_start=2.0, tau_end=1.0, tau_decay_updates=4)
     other.load_state_dict(agent.state_dict())
-    assert [float(b.tau) for b in other.model.moe_blocks()] == [float(b.tau) for b in blocks]
+    assert [float(b.tau) for b in other.model.moe_blocks()] == [1.0, 1.0]
 
 
 # -------------------------------------------------------------------- tdmpc.py
@@ -611,7 +593,7 @@ def test_cuda_agent_matches_cpu_and_compiles():
     torch.testing.assert_close(torch.rand(3, device="cuda"), first)
 
 
-def io_round_trip(state) -> "io.BytesIO":
+def io_round_trip(state):
     """torch.save into memory, rewound: what a checkpoint file holds."""
     import io
 
@@ -673,6 +655,64 @@ def test_update_holds_no_graph_and_applies_no_nonfinite_step():
     assert agent.num_updates == 1
 
 
+def test_deferred_checks_skip_a_nonfinite_step_on_the_device():
+    """CUDA's finiteness checks, run on the CPU: a NaN batch raises nothing, steps no weight and no Adam state (found_inf)
+    and moves no target Q; it is counted, saved with the agent, and train.py stops on it at log time unless
+    --skip-nonfinite. The eager check raises."""
+    torch.manual_seed(0)
+    agent, buffer = tiny_agent(), filled_buffer()
+    agent.defer_checks = True
+    agent.update(*buffer.sample(8, "cpu")[:3])
+    obs, action, reward = buffer.sample(8, "cpu")[:3]
+    obs[1, 0, 0] = float("nan")  # a corrupt observation
+    weights = lambda: {k: v.clone() for k, v in agent.model.state_dict().items() if not k.endswith(".tau")}  # noqa: E731
+    before, adam = weights(), copy.deepcopy(agent.optim.state_dict()["state"])  # (tau follows the update count)
+    agent.update(obs, action, reward)
+    assert all(torch.equal(before[k], v) for k, v in weights().items()) and int(agent.skipped_steps) == 1
+    assert all(torch.equal(v, adam[i][k]) for i, s in agent.optim.state_dict()["state"].items() for k, v in s.items())
+    assert torch.isfinite(agent.scale.value)  # the Q scale ignores the NaN batch
+    agent.update(*buffer.sample(8, "cpu")[:3])  # the next finite update steps again
+    assert not torch.equal(before["encoder.0.0.weight"], agent.model.state_dict()["encoder.0.0.weight"])
+    other = tiny_agent()
+    other.load_state_dict(agent.state_dict())
+    assert int(other.skipped_steps) == 1
+    run = types.SimpleNamespace(agent=agent, args=train.Args(), run_dir=Path("runs/x"))
+    with pytest.raises(tdmpc.NonFiniteError, match="1 non-finite updates before env step 40, skipped on the device"):
+        train.skipped_on_device(run, 40)
+    assert train.skipped_on_device(types.SimpleNamespace(agent=agent, args=train.Args(skip_nonfinite=True)), 40) == 1
+    with pytest.raises(tdmpc.NonFiniteError, match="non-finite consistency loss"):
+        other.update(obs, action, reward)  # eager: raises at once
+
+
+def test_update_and_plan_read_nothing_back_with_deferred_checks():
+    """With deferred checks an update and a plan never read a tensor on the host (.item(), bool() and float() dispatch to
+    _local_scalar_dense; the eager checks read 2 per update), and create no tensor without a device: under a meta default
+    device, one would fail to meet the agent's."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    class Reads(TorchDispatchMode):
+        count = 0
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            self.count += func.overloadpacket.__name__ in ("_local_scalar_dense", "is_nonzero")
+            return func(*args, **(kwargs or {}))
+
+    torch.manual_seed(0)
+    agent, buffer = tiny_agent(gate_objective="responsibility", gate_recent=2), filled_buffer()
+    batch = buffer.sample(8, "cpu")[:3]
+    recent = buffer.recent(8, "cpu", 2)
+    for deferred, expected in ((False, 2), (True, 0)):
+        agent.defer_checks = deferred
+        with Reads() as reads:
+            agent.update(*batch, recent=recent)
+        assert reads.count == expected
+    with Reads() as reads, torch.device("meta"):
+        agent.update(*batch, recent=recent)
+        for t0 in (True, False):
+            agent.act(np.zeros(5, np.float32), t0=t0)
+    assert reads.count == 0
+
+
 def test_latent_health_against_hand_computation():
     torch.manual_seed(0)
     z, next_z, rho = torch.randn(32, 8), torch.randn(3, 32, 8), 0.5 ** torch.arange(3.0)
@@ -697,12 +737,12 @@ def test_world_model_blocks_learn_as_fast_as_the_mlp():
     """200 updates on the same walker batches: PRISM keeps the latent variance and learns the reward as fast as the mlp."""
     torch.set_num_threads(1)
     sys.path.insert(0, str(ROOT / "bench"))
-    from probe import random_episodes  # bench/probe.py
+    import probe  # bench/probe.py
 
-    episodes = random_episodes("walker-run", 3, seed=0)
+    episodes, settings = probe.random_episodes("walker-run", 3, seed=0), probe.Probe(updates=200, every=100)
     small, final = dict(model_size=1, mlp_dim=64, enc_dim=64, latent_dim=32, batch_size=32), {}
     for name, kw in {"mlp": {"dynamics": "mlp"}, "prism": {}, "earlier": {"mixture": "unit", "residual": "log"}}.items():
-        final[name] = ev.probe_variant(tdmpc.AgentConfig(**small, **kw), episodes, updates=200, every=100)[-1]
+        final[name] = probe.probe_variant(tdmpc.AgentConfig(**small, **kw), episodes, None, settings)[-1]
     mlp, new, old = final["mlp"], final["prism"], final["earlier"]
     assert new["latent_var"] > 0.5 * mlp["latent_var"] and new["reward_loss"] < 1.5 * mlp["reward_loss"], (new, mlp)
     assert new["reward_gate_entropy"] > 0.9 * math.log(4)  # the reward gate stays spread over the experts
@@ -804,7 +844,7 @@ def test_replay_buffer_and_checkpoint_round_trips(tmp_path):
     for _ in range(2):
         agent.update(*buffer.sample(8, "cpu")[:3])
     path = tmp_path / "checkpoint.pt"
-    tdmpc.save_checkpoint({"config": {"task": "x", "agent": {}}, "agent": agent.state_dict()}, path)
+    train.save_checkpoint({"config": {"task": "x", "agent": {}}, "agent": agent.state_dict()}, path)
     state = torch.load(path, weights_only=True)  # plain tensors and data only
     other = tiny_agent()
     other.load_state_dict(state["agent"])
@@ -813,11 +853,11 @@ def test_replay_buffer_and_checkpoint_round_trips(tmp_path):
     assert other.num_updates == 2 and other.optim.state_dict()["state"].keys() == agent.optim.state_dict()["state"].keys()
     for bad in (b"not a checkpoint", path.read_bytes()[:1000]):
         (tmp_path / "bad.pt").write_bytes(bad)
-        with pytest.raises(tdmpc.CheckpointError, match="not a readable checkpoint"):
-            tdmpc.load_checkpoint(tmp_path / "bad.pt")
+        with pytest.raises(train.CheckpointError, match="not a readable checkpoint"):
+            train.load_checkpoint(tmp_path / "bad.pt")
     torch.save({"weights": torch.zeros(1)}, tmp_path / "other.pt")
-    with pytest.raises(tdmpc.CheckpointError, match="not a PRISM-WM checkpoint"):
-        tdmpc.load_checkpoint(tmp_path / "other.pt")
+    with pytest.raises(train.CheckpointError, match="not a PRISM-WM checkpoint"):
+        train.load_checkpoint(tmp_path / "other.pt")
 
 
 # -------------------------------------------------------------------- train.py / eval.py as a user runs them
@@ -913,9 +953,9 @@ def test_train_outputs_and_eval_returns(tiny_run, tmp_path):
     state = torch.load(ckpt, weights_only=True)
     assert state["step"] == 600 and state["buffer"]["counts"][2] == 600 and state["agent"]["num_updates"] == 600
     weights = torch.load(tiny_run / "model.pt", weights_only=True)
-    assert set(weights["agent"]) == {"model", "scale", "num_updates"} and "buffer" not in weights
+    assert set(weights["agent"]) == {"model", "scale", "num_updates", "skipped_steps"} and "buffer" not in weights
     assert (tiny_run / "model.pt").stat().st_size < ckpt.stat().st_size / 2
-    tdmpc.export_weights(ckpt, tmp_path / "exported.pt")  # the same file, from the checkpoint
+    train.export_weights(ckpt, tmp_path / "exported.pt")  # the same file, from the checkpoint
     exported = torch.load(tmp_path / "exported.pt", weights_only=True)
     assert exported["step"] == weights["step"] and set(exported["agent"]) == set(weights["agent"])
     from_weights, (from_checkpoint, _, task_envs) = ev.load_agent(tiny_run / "model.pt")[0], ev.load_agent(ckpt)
@@ -962,15 +1002,25 @@ def test_small_preset_and_run_names(tmp_path):
     resumed = [train.resolve_resume(train.Args(resume=str(run_dir), eval_episodes=10), flags) for flags in
                ({"resume"}, {"resume", "eval_episodes"})]  # fmt: skip
     assert [r.eval_episodes for r in resumed] == [3, 10] and resumed[1].agent.batch_size == 64
-    cfg = tdmpc.AgentConfig(gate_top_k=2, tau_schedule="feedback")  # on the default linear gate, no balance
-    assert train.block_name(cfg) == "prism-k4-top2-feedback-tau" and "top-2 gate, feedback tau" in train.describe_block(cfg)
-    names = [train.block_name(tdmpc.AgentConfig(gate="layernorm", gate_objective=o, gate_within=w, expert_compete=c))
-             for o, w, c in (("routing", "task", 0), ("routing", "batch", 0), ("responsibility", "batch", 0.1))]  # fmt: skip
-    assert names == ["prism-k4-layernorm-gate-routing0.01", "prism-k4-layernorm-gate-routing0.01-batchwide",
-                     "prism-k4-layernorm-gate-responsibility0.01-compete0.1"]  # fmt: skip
+    options = (("routing", "task", 0, 0), ("routing", "batch", 0, 0), ("responsibility", "batch", 0.1, 10))
+    cfgs = [tdmpc.AgentConfig(gate_objective=o, gate_within=w, expert_compete=c, gate_recent=n) for o, w, c, n in options]
+    assert [train.block_name(c) for c in cfgs] == [
+        "prism-k4-routing0.01", "prism-k4-routing0.01-batchwide", "prism-k4-responsibility0.01-recent10-compete0.1"
+    ]  # fmt: skip
+    assert "balanced on the newest 10 episodes" in train.describe_block(cfgs[2])
     assert train.block_name(tdmpc.AgentConfig(gate_within="batch")) == "prism-k4"  # no objective: nothing to take within
-    legacy = tdmpc.agent_config({"gate": "layernorm", "gate_balance": 0.01, "gate_balance_within": "batch"})
-    assert (legacy.gate_objective, legacy.gate_coef, legacy.gate_within) == ("routing", 0.01, "batch")
+    with pytest.raises(ValueError, match="gate=layernorm, gate_top_k=2, removed after commit 71cc956"):
+        tdmpc.agent_config({"dynamics": "prism", "gate": "layernorm", "gate_top_k": 2})
+    mlp = tdmpc.agent_config({"dynamics": "mlp", "gate": "layernorm", "tau_schedule": "feedback", "unknown": 1})
+    assert mlp == tdmpc.AgentConfig(dynamics="mlp")  # an mlp has no gate: its config loads
+
+
+def test_product_files_are_black_formatted():
+    """black --check passes on the product files (pyproject.toml's line length), with `# fmt: skip` on at most 10 tables."""
+    files = ["prism.py", "tdmpc.py", "envs.py", "train.py", "eval.py"]
+    proc = subprocess.run([sys.executable, "-m", "black", "--check", *files], cwd=ROOT, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    assert sum((ROOT / f).read_text().count("# fmt: skip") for f in files) <= 10
 
 
 def killed_and_resumed(args, marker, delay, run_dir):
@@ -1165,7 +1215,7 @@ def corrupted(tiny_run, run_dir, edit):
     shutil.copytree(tiny_run, run_dir)
     state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
     edit(state)
-    tdmpc.save_checkpoint({k: v for k, v in state.items() if k != "version"}, run_dir / "checkpoint.pt")
+    train.save_checkpoint({k: v for k, v in state.items() if k != "version"}, run_dir / "checkpoint.pt")
     return run_dir
 
 
@@ -1175,7 +1225,7 @@ def test_faults_found_on_resume(tmp_path, tiny_run):
     run_dir = corrupted(tiny_run, tmp_path / "tmp", lambda state: None)
     good = (run_dir / "checkpoint.pt").read_bytes()
     (run_dir / "checkpoint.pt.tmp").write_bytes(good[: len(good) // 2])  # what a kill during the write leaves
-    assert tdmpc.load_checkpoint(run_dir / "checkpoint.pt")["step"] == 600
+    assert train.load_checkpoint(run_dir / "checkpoint.pt")["step"] == 600
     run("train.py", "--resume", run_dir, "--steps", 1600)
     assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["step"] == 800
     nan_weight = lambda s: s["agent"]["model"]["dynamics.head.expert1.weight"].view(-1)[0].fill_(float("nan"))  # noqa: E731
@@ -1223,7 +1273,7 @@ def checkpoints(tmp_path_factory):
         agent = tdmpc.TDMPC2(cfg, env.obs_dim, env.action_dim)
         paths[dynamics] = tmp_path_factory.mktemp("runs") / f"{dynamics}.pt"
         config = dataclasses.asdict(train.Args(task="walker-walk", steps=1000, episode_length=100, agent=cfg))
-        tdmpc.save_checkpoint({"config": config, "agent": agent.state_dict()}, paths[dynamics])
+        train.save_checkpoint({"config": config, "agent": agent.state_dict()}, paths[dynamics])
     return paths
 
 
@@ -1252,7 +1302,7 @@ def test_dynamics_jacobians_match_autograd():
 
 @pytest.mark.slow
 def test_gradients_analysis(checkpoints, tmp_path, capsys):
-    """gradients.csv and its summary against numpy SVDs and products of the Jacobians, and numpy on the same gradients."""
+    """gradients.csv and its summary against numpy SVDs and products of the Jacobians, and autograd on a hand rollout."""
     args = ["--horizon", 3, "--starts", 8, "--minibatches", 3, "--batch-size", 4, "--out", tmp_path]
     code, err = in_process(ev, "gradients", "--checkpoints", checkpoints["prism"], checkpoints["mlp"], *args, capsys=capsys)
     assert code == 0, err
@@ -1260,9 +1310,8 @@ def test_gradients_analysis(checkpoints, tmp_path, capsys):
     assert [r["model"].split()[0] for r in summary] == ["prism", "mlp"] and len(rows) == 2 * 3
     lower_median = lambda x: np.sort(x, axis=-1)[..., (x.shape[-1] - 1) // 2]  # noqa: E731  (torch's median)
     for name, row in zip(("prism", "mlp"), summary):
-        agent, episode = own_episode(checkpoints[name])
-        with torch.no_grad():
-            z = agent.model.encode(torch.as_tensor(episode["obs"]))
+        (agent, episode), gs = own_episode(checkpoints[name]), []
+        m, z = agent.model, agent.model.encode(torch.as_tensor(episode["obs"])).detach()
         jac = ev.dynamics_jacobians(agent, z[torch.linspace(0, len(z) - 1, 8).long()], 3, None).double().numpy()
         s = np.linalg.svd(jac, compute_uv=False)[..., :14]  # (H, N, 14): 16 latents in 2 simplices, 2 null directions
         cond = lower_median(np.log10(s[..., 0] / s[..., -1]))  # (H,)
@@ -1270,11 +1319,15 @@ def test_gradients_analysis(checkpoints, tmp_path, capsys):
         assert float(row["log10_condition"]) == pytest.approx(np.median(cond), abs=1e-3)
         product = np.linalg.norm(jac[2] @ jac[1] @ jac[0], 2, axis=(1, 2))  # (N,), ||dz_3/dz_0||_2
         assert float(row["product_sigma_max"]) == pytest.approx(lower_median(product), rel=1e-4)
-        agent.cfg = dataclasses.replace(agent.cfg, horizon=3)
-        g = ev.policy_gradients(agent, z, 3, 4, None).numpy()  # (minibatches, parameters)
-        assert float(row["grad_norm"]) == pytest.approx(np.linalg.norm(g, axis=1).mean(), rel=1e-4)
-        variance = ((g - g.mean(0)) ** 2).sum(1).mean() / (g.mean(0) ** 2).sum()
-        assert float(row["grad_relative_variance"]) == pytest.approx(variance, rel=1e-3)
+        for zj in z[torch.randint(len(z), (3, 4), generator=torch.Generator().manual_seed(0))]:  # its 3 minibatches of 4
+            loss = 0.0  # Algorithm 1: -(1/H) sum_j mean_B [Q(z_j, a_j) / scale + 1e-4 entropy_j], a_j ~ pi(z_j), H = 3
+            for _ in range(3):
+                a, _, entropy = m.policy(zj)
+                loss, zj = loss - (m.q(zj, a, kind="avg") / agent.scale.value + 1e-4 * entropy).mean() / 3, m.next(zj, a)
+            m.q(zj, m.policy(zj)[0], kind="avg")  # the return's bootstrap draws noise too, as in the analysis
+            gs.append(torch.cat([g.flatten() for g in torch.autograd.grad(loss, m.pi.parameters())]).numpy())
+        assert float(row["grad_norm"]) == pytest.approx(np.linalg.norm(gs, axis=1).mean(), rel=1e-4)
+        assert float(row["grad_relative_variance"]) == pytest.approx(np.var(gs, 0).sum() / (np.mean(gs, 0) ** 2).sum(), rel=1e-3)
     assert (tmp_path / "gradients.png").stat().st_size > 5000
 
 
@@ -1340,11 +1393,9 @@ def test_gating_push_and_mutual_information(checkpoints, tmp_path):
     np.testing.assert_array_equal(pushed["reward"][:20], unpushed["reward"][:20])  # same seed: identical until the push
     assert not np.array_equal(pushed["reward"][20:40], unpushed["reward"][20:40])  # the 60 N push changes what follows
     assert (tmp_path / "gating.png").stat().st_size > 5000
-    (empty := tmp_path / "empty").mkdir()
-    with pytest.raises(ev.UsageError, match="only mlp checkpoints"):  # in-process: the errors main() prints, exit 2
-        ev.run_gating(ev.Gating(checkpoints=[checkpoints["mlp"]], out=empty))
-    with pytest.raises(ev.UsageError, match="single-task"):
-        ev.run_tsne(ev.Tsne(checkpoints=[checkpoints["prism"]], out=empty))
+    (empty := tmp_path / "empty").mkdir()  # in-process: the errors main() prints, exit 2
+    pytest.raises(ev.UsageError, ev.run_gating, ev.Gating(checkpoints=[checkpoints["mlp"]], out=empty)).match("only mlp")
+    pytest.raises(ev.UsageError, ev.run_tsne, ev.Tsne(checkpoints=[checkpoints["prism"]], out=empty)).match("single-task")
     assert not any(empty.iterdir())  # nothing written on an error
 
 
@@ -1378,18 +1429,17 @@ def test_bench_gflop_and_matched_mlp_against_hand_counts():
     x = torch.randn(n, d, requires_grad=True)
     forward = 2 * n * (k * d * h + k * h * h + d * k + h * out)  # experts, gate, head; Eq. 5's loop has no matmul
     sys.path.insert(0, str(ROOT / "bench"))
-    import speed as bench_speed
+    from speed import BenchSpeed, gflop, matched_mlp_dim  # bench/speed.py
 
-    gflop = bench_speed.gflop
     assert gflop(lambda: block(x)) * 1e9 == forward
     assert gflop(lambda: block(x).sum().backward()) * 1e9 == 3 * forward  # grad of input and weight per matmul
-    model = tdmpc.WorldModel(tdmpc.AgentConfig("mlp", model_size=1, mlp_dim=24, latent_dim=16), 9, 2)
+    model = tdmpc.WorldModel(tdmpc.AgentConfig(dynamics="mlp", model_size=1, mlp_dim=24, latent_dim=16), 9, 2)
     z, a = torch.randn(n, 16), torch.randn(n, 2)
     assert gflop(lambda: model.next(z, a)) * 1e9 == 2 * n * (18 * 24 + 24 * 24 + 24 * 16)
-    width = bench_speed.matched_mlp_dim(bench_speed.BenchSpeed(mlp_dim=32), 1, 24, 6)
+    width = matched_mlp_dim(BenchSpeed(mlp_dim=32), 1, 24, 6)
 
     def count(family, w):  # an independent count: dynamics + reward of a model built at that width
-        model = tdmpc.WorldModel(tdmpc.AgentConfig(family, model_size=1, mlp_dim=w), 24, 6)
+        model = tdmpc.WorldModel(tdmpc.AgentConfig(dynamics=family, model_size=1, mlp_dim=w), 24, 6)
         return sum(p.numel() for net in (model.dynamics, model.reward) for p in net.parameters())
 
     target, counts = count("prism", 32), [count("mlp", width + i) for i in (-1, 0, 1)]
@@ -1407,7 +1457,7 @@ def test_speed_table_ii(tmp_path):
     assert list(rows) == ["mlp", "prism K=2"]
     env, count = envs.make_env("walker-run", 0), lambda *nets: sum(p.numel() for net in nets for p in net.parameters())
     for name, r in rows.items():  # the parameters counted here, on a model built from the row's own settings
-        model = tdmpc.WorldModel(tdmpc.AgentConfig(name.split()[0], num_experts=2, model_size=1), env.obs_dim, env.action_dim)
+        model = tdmpc.WorldModel(tdmpc.AgentConfig(dynamics=name.split()[0], num_experts=2, model_size=1), env.obs_dim, env.action_dim)
         assert int(r["params"]) == count(model) - count(model.target_qs)
         assert int(r["dyn_reward_params"]) == count(model.dynamics, model.reward)
     mlp, moe = rows["mlp"], rows["prism K=2"]

@@ -1,4 +1,4 @@
-"""Online training of TD-MPC2 with a PRISM world model on DeepMind Control tasks (paper §IV; TD-MPC2's loop).
+"""Online training of TD-MPC2 with a PRISM world model on DMC, Gymnasium and MyoSuite tasks (paper §IV; TD-MPC2's loop).
 
     python train.py --task walker-run --num-experts 4
     python train.py --task cartpole-swingup --model-size 1 --steps 100000
@@ -7,13 +7,16 @@
 
 Writes runs/{run_name}/: config.json, eval.csv (step,reward,seed; env steps), train.csv, checkpoint.pt (resume; not for
 git: mostly the replay buffer) and, at the end, model.pt (weights only). Every step flag counts environment steps.
-Reading order: Args; prepare() (effective config, run directory); Run (what is built, its checkpoint); Logs; evaluate(),
-the one evaluation loop (eval.py uses it too); the terminal and Ctrl-C; learn(); main(), one loop over agent steps.
+Reading order: Args, the flags; main(), one loop over agent steps; the loop's parts (learn(), evaluate(), the one
+evaluation loop, which eval.py uses too, Ctrl-C); prepare() (the effective config, the run directory); Run (what is
+built, its checkpoint) and Logs; the command line (one-line errors, run names).
 
 Multi-task (--tasks, TD-MPC2's recipe): one agent and one buffer; episode e collects task e % num_tasks; observations are
 zero-padded to the largest task's, actions masked to each task's own. eval.csv gains a task column; eval_summary.csv
 holds step,score,seed and each task's return (score: the mean return / 1000, the paper's 0-1 scale).
 """
+
+from __future__ import annotations
 
 import contextlib
 import csv
@@ -39,71 +42,6 @@ from tqdm import tqdm
 import envs
 import prism
 import tdmpc
-
-STRUCTURAL = ("task", "tasks", "seed", "buffer_size", "seed_steps", "episode_length", "action_repeat", "preset",
-              *tdmpc.AgentConfig.__dataclass_fields__)
-
-
-class UsageError(Exception):
-    """A mistake on the command line of train.py or eval.py: printed as one line, exit code 2."""
-
-
-def resolve_device(device: str) -> str:
-    """--device: auto is CUDA when present, else the CPU; asking for CUDA without it is a UsageError."""
-    if device == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise UsageError(f"--device {device} asked for CUDA, which this torch build or machine lacks: use --device cpu")
-    return device
-
-
-def cpu_has_bf16_units() -> bool:
-    """Whether oneDNN finds bf16 arithmetic on this CPU (x86: AVX512-BF16 or AMX; Arm: the BF16 extension)."""
-    try:
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    except (AttributeError, RuntimeError):  # a torch build without oneDNN
-        return torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
-
-
-def bf16_warning(device: str, precision: str) -> str | None:
-    """A one-line warning for --precision bf16 on a CPU without bf16 units (torch falls back to a slow matmul), else None."""
-    if precision != "bf16" or torch.device(device).type != "cpu" or cpu_has_bf16_units():
-        return None
-    return ("warning: --precision bf16 on a CPU without bf16 units (AVX512-BF16 / AMX): its matmuls fall back to a "
-            "reference kernel, an agent step ~15x slower than float32; use --precision fp32 on this machine")  # fmt: skip
-
-
-def block_options(cfg: tdmpc.AgentConfig) -> list[tuple[str, str]]:
-    """The block's non-default settings as (run-name part, description): [("layernorm-gate", "layernorm gate"), ...]."""
-    d, coef = tdmpc.AgentConfig.__dataclass_fields__, f"{cfg.gate_coef:g}"
-    objective = cfg.gate_objective != "none"
-    options = [
-        (cfg.residual != d["residual"].default, f"{cfg.residual}-residual", f"{cfg.residual} residual"),
-        (cfg.mixture != d["mixture"].default, f"{cfg.mixture}-mixture", f"{cfg.mixture} mixture"),
-        (cfg.gate != d["gate"].default, f"{cfg.gate}-gate", f"{cfg.gate} gate"),
-        (cfg.gate_top_k > 0, f"top{cfg.gate_top_k}", f"top-{cfg.gate_top_k} gate"),
-        (objective, f"{cfg.gate_objective}{coef}", f"{cfg.gate_objective} objective x{coef}"),
-        (objective and cfg.gate_objective == "routing" and cfg.gate_within != "task", "batchwide", "over the batch"),
-        (objective and cfg.gate_recent > 0, f"recent{cfg.gate_recent}", f"balanced on the newest {cfg.gate_recent} episodes"),
-        (cfg.expert_compete > 0, f"compete{cfg.expert_compete:g}", f"competing experts x{cfg.expert_compete:g}"),
-        (cfg.tau_schedule != "linear", f"{cfg.tau_schedule}-tau", f"{cfg.tau_schedule} tau"),
-    ]
-    return [(name, text) for differs, name, text in options if differs]
-
-
-def block_name(cfg: tdmpc.AgentConfig) -> str:
-    """The run name's block part: 'mlp', 'prism-k4', 'moe-k2', plus the non-default options ('prism-k4-layernorm-gate')."""
-    if cfg.dynamics == "mlp":
-        return "mlp"
-    return f"{cfg.dynamics}-k{cfg.num_experts}" + "".join(f"-{name}" for name, _ in block_options(cfg))
-
-
-def describe_block(cfg: tdmpc.AgentConfig) -> str:
-    """Human-readable block: 'mlp' or 'prism K=4, h=64' with the block's options when not the default."""
-    if cfg.dynamics == "mlp":
-        return "mlp"
-    text = f"{cfg.dynamics} K={cfg.num_experts}, h={cfg.widths()['expert']}"
-    return text + "".join(f", {text}" for _, text in block_options(cfg))
 
 
 @dataclass
@@ -159,11 +97,297 @@ class Args:
     agent: Annotated[tdmpc.AgentConfig, tyro.conf.OmitArgPrefixes] = field(default_factory=tdmpc.AgentConfig)
 
 
-PRESETS = {  # name -> (Args settings, AgentConfig settings)
-    "small": (dict(steps=100_000, eval_episodes=3), dict(model_size=1, mlp_dim=128, enc_dim=128, latent_dim=64,
-              num_samples=64, iterations=2, num_elites=16, num_pi_trajs=8, batch_size=64)),
-    "paper": ({}, {}),
-}  # fmt: skip
+SMALL = dict(model_size=1, mlp_dim=128, enc_dim=128, latent_dim=64, num_samples=64, iterations=2, num_elites=16, num_pi_trajs=8)
+
+
+PRESETS = {"small": (dict(steps=100_000, eval_episodes=3), SMALL | dict(batch_size=64)), "paper": ({}, {})}  # (Args, AgentConfig)
+
+
+PRESET_NOTES = {  # the first line of a run whose preset was left to auto
+    "small": "no GPU here: training --preset small, the committed runs' CPU settings (walker-run: a return of about 500 at "
+    "100k env steps, about an hour on one core); --preset paper trains the paper's (TD-MPC2 model size 5, 1M env steps)",
+    "paper": "CUDA: training --preset paper, TD-MPC2's settings (model size 5, 1M env steps); --preset small is the quick one",
+}
+
+
+PAPER_ON_CPU = "note: --preset paper on a CPU plans a few agent steps/s, its first evaluation takes long; --preset small is quick"
+
+
+def main(args: Args, typed: set[str]) -> None:
+    """Train: args as parsed, typed the flags the command line gave (typed_flags)."""
+    auto = args.preset == "auto" and not args.resume
+    args, run_dir, run_name = prepare(args, typed)
+    if auto:
+        say(PRESET_NOTES[args.preset])
+    lock = lock_run_dir(run_dir)  # held until this process ends, however it ends  # noqa: F841
+    run = Run(args, run_dir)
+    agent, buffer, AR = run.agent, run.buffer, args.action_repeat
+    step, episode, skipped = run.restore() if args.resume else (0, 0, 0)  # agent steps, episodes, skipped updates
+    (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
+    logs = Logs(run, run_name, step * AR if args.resume else None)
+    stop = Stop()
+    saved = False
+    bar = progress_bar(args.steps, step * AR)
+    last_log_step, last_time = step, time.time()
+    next_eval, next_checkpoint = run.next_eval, (step * AR // args.checkpoint_freq + 1) * args.checkpoint_freq  # env steps
+    try:
+        while step < run.total_steps and not stop.requested:
+            if step * AR >= next_eval:  # at the first episode start at or past each multiple of --eval-freq
+                evaluate_tasks(run, step, logs, stop)
+                next_eval = run.next_eval = (step * AR // args.eval_freq + 1) * args.eval_freq
+            i = episode % len(run.task_names)  # round-robin over the tasks, episode by episode
+            env, task = run.train_envs[i], (i if run.multitask else None)
+            obs, done, t0 = env.reset(), False, True
+            seen = {"obs": [obs], "action": [], "reward": []}
+            while not done and not stop.requested and step < run.total_steps:  # the last episode may be cut at --steps
+                if step < run.seed_steps:  # random in the task's own dimensions, 0 in the padded ones
+                    action = envs.pad(run.np_rng.uniform(-1, 1, run.task_action_dims[i]).astype(np.float32), env.action_dim)
+                else:
+                    action = agent.act(obs, t0=t0, task=task)  # masked by the planner
+                obs, reward, done, info = env.step(action)
+                for key, value in (("obs", obs), ("action", action), ("reward", reward)):
+                    seen[key].append(value)
+                step, t0 = step + 1, False
+                bar.update(AR)
+                if done:  # store the episode before this step's updates (pretraining then sees every seed episode)
+                    store(buffer, seen, i, info["terminated"])
+                if step >= run.seed_steps and buffer.num_starts > 0:
+                    skipped = learn(run, step - agent.num_updates - skipped, skipped, stop, logs, step * AR)
+            if not done and seen["action"]:  # interrupted or cut at --steps: kept as a truncated episode (like a time limit)
+                store(buffer, seen, i)
+            episode += 1
+            now = time.time()  # logging and checkpoints, at episode ends; the ETA at the SPS since the last row, once
+            sps = (step - last_log_step) * AR / max(now - last_time, 1e-9)  # past the seed phase (it runs far faster)
+            eta = f"{(args.steps - step * AR) / sps / 3600:5.2f} h" if sps and step > run.seed_steps else "after pretraining"
+            ep_return = sum(seen["reward"])
+            if (step - last_log_step) * AR >= args.log_freq or step >= run.total_steps:
+                row = {"step": step * AR, "agent_step": step, "episode": episode, "episode_reward": f"{ep_return:.2f}"}
+                if agent.latents is not None:  # the latest update's batch: an eigensolve per row, not per update
+                    row["latent_rank"] = f"{float(tdmpc.effective_rank(agent.latents)):.6g}"
+                row["skipped_updates"] = skipped + skipped_on_device(run, step * AR)
+                logs.write_train(row | {"sps": f"{sps:.2f}"})
+                last_log_step, last_time = step, now
+            if step * AR >= next_checkpoint or step >= run.total_steps:
+                run.save(step, episode, skipped)
+                next_checkpoint = (step * AR // args.checkpoint_freq + 1) * args.checkpoint_freq
+            bar.set_postfix_str(f"SPS {sps:.1f}, ETA {eta}", refresh=False)
+            task_name = f" ({run.task_names[i]})" if run.multitask else ""
+            progress = f"train step {step * AR:>8}/{args.steps} (agent {step}) | episode {episode}{task_name}"
+            say(f"{progress} | return {ep_return:7.1f} | SPS {sps:5.1f} | ETA {eta}")
+        if stop.requested:
+            run.save(step, episode, skipped)
+            saved = True
+            raise KeyboardInterrupt
+        evaluate_tasks(run, step, logs, stop, final=True)
+        weights = {"config": dataclasses.asdict(args), "agent": agent.weights(), "step": step}
+        save_checkpoint(weights, run_dir / "model.pt")  # weights only: what eval.py's analyses load
+    except KeyboardInterrupt:
+        if stop.in_eval and not stop.requested:  # abandoned evaluation: the agent is as at the last episode end
+            run.save(step, episode, skipped)
+            saved = True
+        bar.close()  # before the message, which the bar's redraw would overwrite
+        interrupted(run, step, saved)
+        sys.exit(130)
+    finally:
+        bar.close()
+        if logs.wandb:
+            logs.wandb.finish()
+
+
+# ---------------------------------------------------------------- the loop's parts
+
+
+def learn(run: Run, owed: int, skipped: int, stop: Stop, logs: Logs, env_step: int) -> int:
+    """The updates owed at this agent step: all seed steps at once when the seed phase ends (pretraining), then one per
+    agent step. A stop request ends the burst within an update; the resumed run then owes (and does) the rest. Returns
+    the count of non-finite updates skipped (--skip-nonfinite); without that flag one stops the run (exit 3)."""
+    cfg = run.args.agent
+    for _ in range(owed):
+        if stop.requested:
+            break
+        obs, action, reward, task, terminal = run.buffer.sample(cfg.batch_size, run.agent.device)
+        balanced = cfg.gate_recent and cfg.gate_objective != "none"
+        recent = run.buffer.recent(cfg.batch_size, run.agent.device, cfg.gate_recent) if balanced else None
+        task, terminal = task if run.multitask else None, terminal if cfg.episodic else None
+        try:
+            logs.add(run.agent.update(obs, action, reward, task, terminal, recent))
+        except tdmpc.NonFiniteError as e:
+            if not run.args.skip_nonfinite:
+                raise nonfinite_stop(run, f"{e} (env step {env_step})") from None
+            skipped += 1
+            say(f"skipped update at env step {env_step}: {e}")
+    return skipped
+
+
+def store(buffer: tdmpc.ReplayBuffer, episode: dict, task: int, terminated: bool = False) -> None:
+    """One episode's lists of observations, actions and rewards into the replay buffer."""
+    obs, actions, rewards = np.stack(episode["obs"]), np.stack(episode["action"]), np.array(episode["reward"], np.float32)
+    buffer.add(obs, actions, rewards, task, terminated)
+
+
+def evaluate_tasks(run: Run, step: int, logs: Logs, stop: Stop, final: bool = False) -> None:
+    """--eval-episodes episodes of every task with the planner in eval mode, each printed as it ends, under a bar of env
+    steps on a terminal (an evaluation of the paper's model on a CPU takes minutes). Ctrl-C stops it at once."""
+    args, env_step, means = run.args, step * run.args.action_repeat, []
+    total = args.eval_episodes * sum(e.episode_length for e in run.eval_envs) * args.action_repeat
+    stop.in_eval = True
+    with tqdm(total=total, desc=f"eval at env step {env_step}", unit="env step", leave=False, disable=None, position=1) as bar:
+        for i, (name, env) in enumerate(zip(run.task_names, run.eval_envs)):
+            video = run.run_dir / "videos" / (f"step{env_step}_{name}.mp4" if run.multitask else f"step{env_step}.mp4")
+            video = video if args.save_video and not final else None
+            task, successes = i if run.multitask else None, []
+            on_step = lambda: bar.update(args.action_repeat)  # noqa: E731
+            returns = evaluate(run.agent, env, args.eval_episodes, task, video, log=say, on_step=on_step, successes=successes)
+            means.append(float(np.mean(returns)))
+    stop.in_eval = False
+    for name, mean in zip(run.task_names, means):  # eval.csv rows (one per task), eval_summary.csv (multi-task), W&B
+        row = {"step": env_step, "reward": f"{mean:.2f}", "seed": args.seed, "task": name}
+        logs.eval.write(row | {"success": f"{np.mean(successes):.3f}"})  # MyoSuite runs only have the column
+    score, end = float(np.mean(means)) / envs.EPISODE_ENV_STEPS, " (final)" if final else ""  # DMC returns <= 1000
+    if run.multitask:
+        per_task = {t: f"{r:.2f}" for t, r in zip(run.task_names, means)}
+        logs.summary.write({"step": env_step, "score": f"{score:.4f}", "seed": args.seed, **per_task})
+        shown = ", ".join(f"{t} {r:.0f}" for t, r in zip(run.task_names, means))
+        say(f"eval  step {env_step:>8} | score {score:.3f}" + (f" | {shown}" if len(means) <= 8 else "") + end)
+    else:
+        success = f" | success {np.mean(successes):.2f}" if run.myosuite else ""
+        say(f"eval  step {env_step:>8} | return {means[0]:7.1f} +- {np.std(returns):5.1f}{success}{end}")
+    if logs.wandb:
+        per_task = {f"eval/episode_reward/{t}": r for t, r in zip(run.task_names, means)} if run.multitask else {}
+        logs.wandb.log({"eval/episode_reward": np.mean(means), "eval/score": score, **per_task}, step=env_step)
+
+
+def evaluate(
+    agent, env, episodes: int, task=None, video_path=None, record=None, push=None, log=None, on_step=None, successes=None
+) -> list[float]:
+    """Returns of `episodes` episodes of agent (a TDMPC2) on env (an envs.py env) with the planner in eval mode (no
+    exploration noise), of task (an int, multi-task) or None; optionally an MP4 of the first at video_path.
+    record: a list that receives one dict per episode: obs (L+1, O), action (L, A), reward (L,) and contacts (L, C) (the
+    contacts at obs_t). push: (first agent step, agent steps, world-frame force (3,) in N) on the root body, every episode.
+    log: called with a line as each episode ends; on_step: called after every agent step (train.py's evaluation bar);
+    successes: a list that receives each episode's success at its last step (MyoSuite's solved; 0 elsewhere)."""
+    returns, start = [], time.perf_counter()
+    for i in range(episodes):
+        obs, done, t, frames = env.reset(), False, 0, []
+        trajectory = {"obs": [obs], "action": [], "reward": [], "contacts": []}
+        while not done:
+            if video_path is not None and i == 0:
+                frames.append(env.render())
+            if push is not None and t in (push[0], push[0] + push[1]):
+                env.push(push[2] if t == push[0] else np.zeros(3))
+            if record is not None:
+                trajectory["contacts"].append(env.contacts())
+            action = agent.act(obs, t0=t == 0, eval_mode=True, task=task)
+            obs, reward, done, info = env.step(action)
+            t += 1
+            for key, value in zip(("obs", "action", "reward"), (obs, action, reward)):
+                trajectory[key].append(value)
+            if on_step is not None:
+                on_step()
+        returns.append(float(sum(trajectory["reward"])))
+        if successes is not None:
+            successes.append(info.get("success", 0.0))
+        if log is not None:
+            log(f"  eval episode {i + 1}/{episodes}: return {returns[-1]:7.1f} ({time.perf_counter() - start:.0f} s)")
+        if record is not None:
+            record.append({k: np.array(v, dtype=bool if k == "contacts" else np.float32) for k, v in trajectory.items()})
+        if frames:
+            import imageio  # needed only for videos
+
+            Path(video_path).parent.mkdir(parents=True, exist_ok=True)
+            imageio.mimsave(video_path, frames, fps=30, macro_block_size=1)
+    return returns
+
+
+def skipped_on_device(run: Run, env_step: int) -> int:
+    """The updates whose optimiser steps the device skipped for a NaN/inf (TDMPC2's deferred checks, on CUDA), read at log
+    time: the one host sync they need. Without --skip-nonfinite any is an error; the steps were not applied."""
+    count = int(run.agent.skipped_steps)
+    if count and not run.args.skip_nonfinite:
+        raise nonfinite_stop(run, f"{count} non-finite updates before env step {env_step}, skipped on the device")
+    return count
+
+
+def nonfinite_stop(run: Run, what: str) -> tdmpc.NonFiniteError:
+    kept = run.run_dir / "checkpoint.pt"
+    return tdmpc.NonFiniteError(f"{what}; the last good checkpoint {kept} is kept (or rerun with --skip-nonfinite)")
+
+
+class Stop:
+    """Ctrl-C / SIGTERM. The first asks the loop to stop after the current agent step (or update, inside the pretraining
+    burst): it keeps the partial episode, saves and exits 130. A second one, or one during an evaluation, stops at once;
+    an abandoned evaluation leaves the agent as it was at the last episode end, so it is saved as it is."""
+
+    def __init__(self):
+        self.requested, self.in_eval = False, False
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, self.handle)
+
+    def handle(self, signum, frame):
+        if self.requested or self.in_eval:
+            raise KeyboardInterrupt
+        self.requested = True
+
+
+def interrupted(run: Run, step: int, saved: bool) -> None:
+    """The message of a stopped run, and how to continue it."""
+    kept = "checkpoint saved" if saved else "stopped at once, the last checkpoint is kept"
+    resume = f"continue with: python train.py --resume {run.run_dir}"
+    print(f"interrupted at env step {step * run.args.action_repeat}, {kept}; {resume}", file=sys.stderr)
+
+
+def progress_bar(total: int, initial: int) -> tqdm:
+    """The bar over env steps, on a terminal only (disable=None: off when stdout is a pipe or a file)."""
+    bar_format = "{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]"
+    return tqdm(total=total, initial=initial, unit="env step", disable=None, dynamic_ncols=True, bar_format=bar_format)
+
+
+def say(line: str) -> None:
+    """Print a line above the progress bar (plain print when there is none), flushed for logs and pipes."""
+    tqdm.write(line)
+    sys.stdout.flush()
+
+
+# ---------------------------------------------------------------- the effective config and the run directory
+def prepare(args: Args, typed: set[str]) -> tuple[Args, Path, str]:
+    """The effective config (resume, default task, preset, task embedding size), checked; the run name and directory.
+    typed: the flags of the command line (typed_flags), which win over a preset and over a resumed run's config."""
+    try:
+        args = dataclasses.replace(args, tasks=None if args.tasks is None else envs.expand_tasks(args.tasks))
+        args = resolve_resume(args, typed) if args.resume else apply_preset(args, typed)  # a saved config is resolved
+        if args.tasks is None:
+            args = dataclasses.replace(args, task=args.task or "walker-run")  # the default task
+            envs.check_task(args.task)
+        elif gym := [t for t in args.tasks if envs.is_gym(t)]:
+            raise UsageError(f"multi-task runs are DMC-only: {', '.join(gym)} is a Gymnasium task; train it with --task")
+        args = with_task_defaults(args, typed)
+    except ValueError as e:  # an unknown or repeated task, too few tasks, an unreadable config.json
+        raise UsageError(str(e)) from None
+    check_args(args)
+    if args.tasks and args.agent.task_dim is None:  # TD-MPC2: 96, and 64 for mt30 at model sizes 5-48
+        mt30 = sorted(args.tasks) == sorted(envs.MT30) and args.agent.model_size >= 5
+        args = dataclasses.replace(args, agent=dataclasses.replace(args.agent, task_dim=64 if mt30 else 96))
+    run_name = f"{envs.set_name(args.tasks) if args.tasks else args.task}__{block_name(args.agent)}__s{args.seed}"
+    run_dir = Path(args.run_dir or f"runs/{run_name}")
+    if not args.resume and (run_dir / "checkpoint.pt").exists():
+        raise UsageError(f"{run_dir} already holds a run: pass --resume {run_dir} to continue it, or choose another --run-dir")
+    logs = [] if args.resume else [name for name in ("eval.csv", "train.csv") if (run_dir / name).is_file()]
+    if logs:  # a finished run (a clone keeps no checkpoint.pt) or one that died before its first checkpoint
+        fix = "choose another --run-dir, or delete it to start the run over (a new run would append to them)"
+        raise UsageError(f"{run_dir} holds another run's {' and '.join(logs)} but no checkpoint.pt to resume: {fix}")
+    return args, run_dir, run_name
+
+
+def with_task_defaults(args: Args, typed: set[str]) -> Args:
+    """The task's action repeat and episode length where not given, and TD-MPC2's episodic mode for a task that can
+    terminate (a new run, unless --episodic or --no-episodic is typed)."""
+    task = (args.tasks or [args.task])[0]
+    repeat = args.action_repeat or envs.default_action_repeat(task)
+    length = args.episode_length or envs.default_episode_length(task, repeat)
+    agent = args.agent
+    if not args.resume and "episodic" not in typed:
+        agent = dataclasses.replace(agent, episodic=args.tasks is None and envs.can_terminate(task))
+    return dataclasses.replace(args, action_repeat=repeat, episode_length=length, agent=agent)
 
 
 def typed_flags(argv: list[str]) -> set[str]:
@@ -173,7 +397,7 @@ def typed_flags(argv: list[str]) -> set[str]:
     return {name[3:] if name not in fields and name.startswith("no_") else name for name in names} & fields
 
 
-def apply_preset(args: "Args", typed: set[str]) -> "Args":
+def apply_preset(args: Args, typed: set[str]) -> Args:
     """The preset resolved (auto: paper with CUDA, else small) and its settings, except on the flags in `typed`."""
     preset = args.preset
     if preset == "auto":
@@ -182,6 +406,39 @@ def apply_preset(args: "Args", typed: set[str]) -> "Args":
     run = {k: v for k, v in run.items() if k not in typed}
     agent = {k: v for k, v in agent.items() if k not in typed}
     return dataclasses.replace(args, preset=preset, **run, agent=dataclasses.replace(args.agent, **agent))
+
+
+# what defines an experiment: a resumed run keeps these
+STRUCTURAL = (
+    *"task tasks seed buffer_size seed_steps episode_length action_repeat preset".split(),
+    *tdmpc.AgentConfig.__dataclass_fields__,
+)
+
+
+def resolve_resume(args: Args, typed: set[str]) -> Args:
+    """Effective config of a resumed run: its config.json, with the flags typed on this command line (`typed`) that are
+    not STRUCTURAL (those define the experiment: a resumed run keeps them)."""
+    run_dir = Path(args.resume)
+    if not (run_dir / "config.json").is_file() or not (run_dir / "checkpoint.pt").is_file():
+        raise UsageError(f"--resume {run_dir}: no config.json and checkpoint.pt there; give a run directory of train.py")
+    saved = json.loads((run_dir / "config.json").read_text())
+    flat = lambda d: {**{k: v for k, v in d.items() if k != "agent"}, **d["agent"]}  # noqa: E731
+    default, given = flat(dataclasses.asdict(Args())), flat(dataclasses.asdict(args))
+    merged = {**default, **flat(saved)}
+    if given["tasks"] is not None and merged.get("tasks") is None:
+        raise UsageError(f"--resume {run_dir} holds a single-task run ({merged['task']}), not a multi-task one: drop --tasks")
+    if given["task"] is not None and merged.get("tasks") is not None:
+        raise UsageError(f"--resume {run_dir} holds a multi-task run on {envs.set_name(merged['tasks'])}, not one --task")
+    for name in sorted(typed - {"resume", "run_dir"}):
+        if (value := given[name]) == merged.get(name):
+            continue
+        if name in STRUCTURAL:
+            flag = f"--{name.replace('_', '-')} {merged.get(name)}"
+            raise UsageError(f"--resume {run_dir} holds a run with {flag}, not {value}: drop the flag or start a new run")
+        merged[name] = value
+    agent = tdmpc.AgentConfig(**{k: merged[k] for k in tdmpc.AgentConfig.__dataclass_fields__})
+    top = {k: v for k, v in merged.items() if k in Args.__dataclass_fields__ and k != "agent"}
+    return dataclasses.replace(Args(**top, agent=agent), resume=str(run_dir), run_dir=str(run_dir))
 
 
 def check_args(args: Args) -> None:
@@ -193,24 +450,20 @@ def check_args(args: Args) -> None:
         raise UsageError(f"--latent-dim {latent_dim} must be a multiple of --simnorm-dim {a.simnorm_dim}")
     if a.dynamics != "mlp" and not 1 <= a.num_experts <= expert_dim:
         raise UsageError(f"--num-experts {a.num_experts} must be between 1 and the expert width {expert_dim} (or raise it)")
-    if a.dynamics != "mlp" and not 0 <= a.gate_top_k <= a.num_experts:
-        raise UsageError(f"--gate-top-k {a.gate_top_k} must be between 0 (dense) and --num-experts {a.num_experts}")
-    checks = [(args, "steps eval_freq eval_episodes checkpoint_freq log_freq", "positive"), (args, "seed_steps", ">= 0"),
-              (a, "horizon batch_size num_samples iterations num_elites lr gs_eps tau_start tau_end temperature min_std",
-               "positive"), (a, "gate_coef gate_warmup gate_recent expert_compete", ">= 0"),
-              (a, "gate_temperature", "positive")]  # fmt: skip
+    positive = "horizon batch_size num_samples iterations num_elites lr gs_eps tau_start tau_end temperature min_std"
+    checks = [(args, "steps eval_freq eval_episodes checkpoint_freq log_freq", "positive"), (args, "seed_steps", ">= 0")]
+    checks += [(a, positive + " gate_temperature", "positive"), (a, "gate_coef gate_warmup gate_recent expert_compete", ">= 0")]
     for config, names, bound in checks:
         for name in names.split():
             value = getattr(config, name)
             if value is not None and not (value > 0 if bound == "positive" else value >= 0):
                 raise UsageError(f"--{name.replace('_', '-')} must be {bound} (got {value})")
     if not 0 <= a.num_pi_trajs <= a.num_samples - a.num_elites:
-        raise UsageError(f"need 0 <= --num-pi-trajs <= --num-samples - --num-elites (got {a.num_pi_trajs}, {a.num_samples}, "
-                         f"{a.num_elites})")  # fmt: skip
+        got = f"{a.num_pi_trajs}, {a.num_samples}, {a.num_elites}"
+        raise UsageError(f"need 0 <= --num-pi-trajs <= --num-samples - --num-elites (got {got})")
     limit = envs.default_episode_length((args.tasks or [args.task])[0], args.action_repeat)
     if not a.horizon < args.episode_length <= limit:
-        raise UsageError(f"--episode-length {args.episode_length} must be between --horizon + 1 ({a.horizon + 1}) and "
-                         f"{limit}")  # fmt: skip
+        raise UsageError(f"--episode-length {args.episode_length} must be between --horizon + 1 ({a.horizon + 1}) and {limit}")
     if args.buffer_size is not None and args.buffer_size < args.steps:
         raise UsageError(f"--buffer-size {args.buffer_size} is smaller than --steps {args.steps} (it never overwrites)")
 
@@ -236,100 +489,7 @@ def lock_run_dir(run_dir: Path):
     return f
 
 
-def resolve_resume(args: Args, typed: set[str]) -> Args:
-    """Effective config of a resumed run: its config.json, with the flags typed on this command line (`typed`) that are
-    not STRUCTURAL (those define the experiment: a resumed run keeps them)."""
-    run_dir = Path(args.resume)
-    if not (run_dir / "config.json").is_file() or not (run_dir / "checkpoint.pt").is_file():
-        raise UsageError(f"--resume {run_dir}: no config.json and checkpoint.pt there; give a run directory of train.py")
-    saved = json.loads((run_dir / "config.json").read_text())
-    flat = lambda d: {**{k: v for k, v in d.items() if k != "agent"}, **d["agent"]}  # noqa: E731
-    default, given = flat(dataclasses.asdict(Args())), flat(dataclasses.asdict(args))
-    merged = {**default, **flat(saved)}
-    if given["tasks"] is not None and merged.get("tasks") is None:
-        raise UsageError(f"--resume {run_dir} holds a single-task run ({merged['task']}), not a multi-task one: drop --tasks")
-    if given["task"] is not None and merged.get("tasks") is not None:
-        raise UsageError(f"--resume {run_dir} holds a multi-task run on {envs.set_name(merged['tasks'])}, not one --task")
-    for name in sorted(typed - {"resume", "run_dir"}):
-        if (value := given[name]) == merged.get(name):
-            continue
-        if name in STRUCTURAL:
-            raise UsageError(f"--resume {run_dir} holds a run with --{name.replace('_', '-')} {merged.get(name)}, not "
-                             f"{value}: drop the flag or start a new run")  # fmt: skip
-        merged[name] = value
-    agent = tdmpc.AgentConfig(**{k: merged[k] for k in tdmpc.AgentConfig.__dataclass_fields__})
-    top = {k: v for k, v in merged.items() if k in Args.__dataclass_fields__ and k != "agent"}
-    return dataclasses.replace(Args(**top, agent=agent), resume=str(run_dir), run_dir=str(run_dir))
-
-
-class CSVLog:
-    """Append-only CSV with a fixed header, flushed each row so a crash loses nothing already written. A resumed run
-    first drops the rows after `keep_to` (env steps): the run logs them again."""
-
-    def __init__(self, path: Path, header: list[str], keep_to: int | None = None):
-        lines = path.read_text().splitlines(keepends=True) if path.is_file() else []
-        old = lines[0].rstrip("\n").split(",") if lines else None
-        if keep_to is not None and old == header:
-            path.write_text("".join(lines[:1] + [ln for ln in lines[1:] if int(ln.split(",", 1)[0]) <= keep_to]))
-        if old not in (None, header):
-            raise UsageError(f"{path} has the columns of another version of train.py: start a new run (another --run-dir)")
-        self.file = open(path, "a", newline="")
-        self.writer = csv.DictWriter(self.file, fieldnames=header, extrasaction="ignore")
-        if old is None:
-            self.writer.writeheader()
-
-    def write(self, row: dict) -> None:
-        self.writer.writerow(row)
-        self.file.flush()
-
-
-TRAIN_FIELDS = ("step agent_step episode episode_reward sps skipped_updates consistency_loss reward_loss value_loss pi_loss "
-                "pi_entropy grad_norm q_scale tau latent_var latent_rank identity_ratio gate_entropy gate_routing ortho_error "
-                "expert_load_max reward_gate_entropy reward_gate_routing reward_expert_load_max gate_loss expert_best_error "
-                "recent_load_max termination_loss").split()  # fmt: skip
-
-
-def with_task_defaults(args: Args, typed: set[str]) -> Args:
-    """The task's action repeat and episode length where not given, and TD-MPC2's episodic mode for a task that can
-    terminate (a new run, unless --episodic or --no-episodic is typed)."""
-    task = (args.tasks or [args.task])[0]
-    repeat = args.action_repeat or envs.default_action_repeat(task)
-    length = args.episode_length or envs.default_episode_length(task, repeat)
-    agent = args.agent
-    if not args.resume and "episodic" not in typed:
-        agent = dataclasses.replace(agent, episodic=args.tasks is None and envs.can_terminate(task))
-    return dataclasses.replace(args, action_repeat=repeat, episode_length=length, agent=agent)
-
-
-def prepare(args: Args, typed: set[str]) -> tuple[Args, Path, str]:
-    """The effective config (resume, default task, preset, task embedding size), checked; the run name and directory.
-    typed: the flags of the command line (typed_flags), which win over a preset and over a resumed run's config."""
-    try:
-        args = dataclasses.replace(args, tasks=None if args.tasks is None else envs.expand_tasks(args.tasks))
-        args = resolve_resume(args, typed) if args.resume else apply_preset(args, typed)  # a saved config is resolved
-        if args.tasks is None:
-            args = dataclasses.replace(args, task=args.task or "walker-run")  # the default task
-            envs.check_task(args.task)
-        elif gym := [t for t in args.tasks if envs.is_gym(t)]:
-            raise UsageError(f"multi-task runs are DMC-only: {', '.join(gym)} is a Gymnasium task; train it with --task")
-        args = with_task_defaults(args, typed)
-    except ValueError as e:  # an unknown or repeated task, too few tasks, an unreadable config.json
-        raise UsageError(str(e)) from None
-    check_args(args)
-    if args.tasks and args.agent.task_dim is None:  # TD-MPC2: 96, and 64 for mt30 at model sizes 5-48
-        mt30 = sorted(args.tasks) == sorted(envs.MT30) and args.agent.model_size >= 5
-        args = dataclasses.replace(args, agent=dataclasses.replace(args.agent, task_dim=64 if mt30 else 96))
-    run_name = f"{envs.set_name(args.tasks) if args.tasks else args.task}__{block_name(args.agent)}__s{args.seed}"
-    run_dir = Path(args.run_dir or f"runs/{run_name}")
-    if not args.resume and (run_dir / "checkpoint.pt").exists():
-        raise UsageError(f"{run_dir} already holds a run: pass --resume {run_dir} to continue it, or choose another --run-dir")
-    logs = [] if args.resume else [name for name in ("eval.csv", "train.csv") if (run_dir / name).is_file()]
-    if logs:  # a finished run (a clone keeps no checkpoint.pt) or one that died before its first checkpoint
-        raise UsageError(f"{run_dir} holds another run's {' and '.join(logs)} but no checkpoint.pt to resume: choose "
-                         "another --run-dir, or delete it to start the run over (a new run would append to them)")  # fmt: skip
-    return args, run_dir, run_name
-
-
+# ---------------------------------------------------------------- what a run is made of, and its outputs
 class Run:
     """What a run is made of, set up once: seeding, device, environments (multi-task: padded to the largest observation
     and action), agent, replay buffer; and its checkpoint. The loop's counters (agent steps) live in main()."""
@@ -345,8 +505,7 @@ class Run:
         if warning := bf16_warning(device, args.precision):
             print(warning, file=sys.stderr)
         if device == "cpu" and args.preset == "paper":
-            print("note: --preset paper on a CPU plans ~2 agent steps/s on 2 cores (its first evaluation takes ~40 min); "
-                  "--preset small trains the committed runs' CPU settings, walker-run in about an hour")  # fmt: skip
+            print(PAPER_ON_CPU)
         cfg, self.task_names, self.multitask = args.agent, args.tasks or [args.task], args.tasks is not None
         self.train_envs = envs.make_envs(self.task_names, args.seed, args.episode_length, args.action_repeat)
         self.eval_envs = envs.make_envs(self.task_names, args.seed + 10_000, args.episode_length, args.action_repeat)
@@ -361,7 +520,7 @@ class Run:
             self.seed_steps = -(-self.seed_steps // sum(lengths)) * sum(lengths)
         capacity = (args.buffer_size or args.steps) // args.action_repeat + max(lengths)
         self.agent = tdmpc.TDMPC2(cfg, obs_dim, action_dim, len(self.task_names), masks, lengths, device, args.precision)
-        self.buffer = tdmpc.ReplayBuffer(capacity, obs_dim, action_dim, cfg.horizon, max(lengths), seed=args.seed)
+        self.buffer = tdmpc.ReplayBuffer(capacity, obs_dim, action_dim, cfg.horizon, max(lengths), args.seed, device)
         if args.compile:
             self.agent.compile()
         m, count, names = self.agent.model, prism.count_parameters, self.task_names
@@ -369,25 +528,25 @@ class Run:
         tasks = f"{envs.set_name(names)} ({shown}), obs {obs_dim}, action {action_dim}, task dim {cfg.task_dim}"
         print(f"{tasks if args.tasks else args.task} | {describe_block(cfg)} | size {cfg.model_size} | {device} | {run_dir}")
         parts = {"encoder": m.encoder, "dynamics": m.dynamics, "reward": m.reward, "policy": m.pi, "Q ensemble": m.qs}
-        print(f"parameters: {', '.join(f'{k} {count(v) / 1e6:.3f}M' for k, v in parts.items())}, total "
-              f"{count(m) - count(m.target_qs):,}; replay buffer: {self.buffer.nbytes / 1e6:.1f} MB for {capacity:,} "
-              f"transitions; {self.seed_steps * args.action_repeat} seed env steps")  # fmt: skip
+        sizes = ", ".join(f"{k} {count(v) / 1e6:.3f}M" for k, v in parts.items())
+        replay = f"{self.buffer.nbytes / 1e6:.1f} MB for {capacity:,} transitions"
+        seeding = f"{self.seed_steps * args.action_repeat} seed env steps"
+        print(f"parameters: {sizes}, total {count(m) - count(m.target_qs):,}; replay buffer: {replay}; {seeding}")
 
     def save(self, step: int, episode: int, skipped: int) -> None:
         """checkpoint.pt at an episode end: agent, buffer, counters and every RNG state, so a resumed run is bit-identical."""
-        rng = {"numpy": self.np_rng.bit_generator.state, "torch": torch.get_rng_state(),
-               "env": [e.get_rng_state() for e in self.train_envs + self.eval_envs]}  # fmt: skip
+        env_rngs = [e.get_rng_state() for e in self.train_envs + self.eval_envs]
+        rng = {"numpy": self.np_rng.bit_generator.state, "torch": torch.get_rng_state(), "env": env_rngs}
         if self.agent.device.type == "cuda":  # the planner's and the updates' draws on the GPU
             rng["cuda"] = torch.cuda.get_rng_state(self.agent.device)
-        state = {"config": dataclasses.asdict(self.args), "agent": self.agent.state_dict(), "rng": rng, "step": step,
-                 "next_eval": self.next_eval,
-                 "buffer": self.buffer.state_dict(), "episode": episode, "skipped_updates": skipped}  # fmt: skip
-        tdmpc.save_checkpoint(state, self.run_dir / "checkpoint.pt")
+        state = {"config": dataclasses.asdict(self.args), "agent": self.agent.state_dict(), "buffer": self.buffer.state_dict()}
+        state |= {"rng": rng, "step": step, "next_eval": self.next_eval, "episode": episode, "skipped_updates": skipped}
+        save_checkpoint(state, self.run_dir / "checkpoint.pt")
 
     def restore(self) -> tuple[int, int, int]:
         """Load checkpoint.pt (it must match the config): the counters (agent step, episode = the task cycle's position,
         skipped updates)."""
-        ckpt = tdmpc.load_checkpoint(self.run_dir / "checkpoint.pt", config=dataclasses.asdict(self.args))
+        ckpt = load_checkpoint(self.run_dir / "checkpoint.pt", config=dataclasses.asdict(self.args))
         self.agent.load_state_dict(ckpt["agent"])
         self.buffer.load_state_dict(ckpt["buffer"])
         self.np_rng.bit_generator.state = ckpt["rng"]["numpy"]
@@ -396,8 +555,8 @@ class Run:
             torch.cuda.set_rng_state(ckpt["rng"]["cuda"], self.agent.device)
         for env, state in zip(self.train_envs + self.eval_envs, ckpt["rng"]["env"], strict=True):
             env.set_rng_state(state)
-        print(f"resumed at env step {ckpt['step'] * self.args.action_repeat} (episode {ckpt['episode']}, {self.buffer.num_steps} "
-              "transitions in the buffer)")  # fmt: skip
+        buffered = f"{self.buffer.num_steps} transitions in the buffer"
+        print(f"resumed at env step {ckpt['step'] * self.args.action_repeat} (episode {ckpt['episode']}, {buffered})")
         env_step, every = ckpt["step"] * self.args.action_repeat, self.args.eval_freq  # before next_eval: the old rule
         legacy = env_step - env_step % every if env_step % every < self.episode_length * self.args.action_repeat else None
         self.next_eval = ckpt.get("next_eval", legacy if legacy is not None else (env_step // every + 1) * every)
@@ -439,45 +598,148 @@ class Logs:
         self.sums, self.count = {}, 0
 
 
-def evaluate(agent: tdmpc.TDMPC2, env: envs.DMCEnv, episodes: int, task: int | None = None, video_path: Path | None = None,
-             record: list | None = None, push: tuple[int, int, np.ndarray] | None = None, log=None,
-             on_step=None, successes: list | None = None) -> list[float]:  # fmt: skip
-    """Returns of `episodes` episodes with the planner in eval mode (no exploration noise); optionally an MP4 of the first.
-    record: a list that receives one dict per episode: obs (L+1, O), action (L, A), reward (L,) and contacts (L, C) (the
-    contacts at obs_t). push: (first agent step, agent steps, world-frame force (3,) in N) on the root body, every episode.
-    log: called with a line as each episode ends; on_step: called after every agent step (train.py's evaluation bar);
-    successes: a list that receives each episode's success at its last step (MyoSuite's solved; 0 elsewhere)."""
-    returns, start = [], time.perf_counter()
-    for i in range(episodes):
-        obs, done, t, frames = env.reset(), False, 0, []
-        trajectory = {"obs": [obs], "action": [], "reward": [], "contacts": []}
-        while not done:
-            if video_path is not None and i == 0:
-                frames.append(env.render())
-            if push is not None and t in (push[0], push[0] + push[1]):
-                env.push(push[2] if t == push[0] else np.zeros(3))
-            if record is not None:
-                trajectory["contacts"].append(env.contacts())
-            action = agent.act(obs, t0=t == 0, eval_mode=True, task=task)
-            obs, reward, done, info = env.step(action)
-            t += 1
-            for key, value in zip(("obs", "action", "reward"), (obs, action, reward)):
-                trajectory[key].append(value)
-            if on_step is not None:
-                on_step()
-        returns.append(float(sum(trajectory["reward"])))
-        if successes is not None:
-            successes.append(info.get("success", 0.0))
-        if log is not None:
-            log(f"  eval episode {i + 1}/{episodes}: return {returns[-1]:7.1f} ({time.perf_counter() - start:.0f} s)")
-        if record is not None:
-            record.append({k: np.array(v, dtype=bool if k == "contacts" else np.float32) for k, v in trajectory.items()})
-        if frames:
-            import imageio  # needed only for videos
+class CSVLog:
+    """Append-only CSV with a fixed header, flushed each row so a crash loses nothing already written. A resumed run
+    first drops the rows after `keep_to` (env steps): the run logs them again."""
 
-            Path(video_path).parent.mkdir(parents=True, exist_ok=True)
-            imageio.mimsave(video_path, frames, fps=30, macro_block_size=1)
-    return returns
+    def __init__(self, path: Path, header: list[str], keep_to: int | None = None):
+        lines = path.read_text().splitlines(keepends=True) if path.is_file() else []
+        old = lines[0].rstrip("\n").split(",") if lines else None
+        if keep_to is not None and old == header:
+            path.write_text("".join(lines[:1] + [ln for ln in lines[1:] if int(ln.split(",", 1)[0]) <= keep_to]))
+        if old not in (None, header):
+            raise UsageError(f"{path} has the columns of another version of train.py: start a new run (another --run-dir)")
+        self.file = open(path, "a", newline="")
+        self.writer = csv.DictWriter(self.file, fieldnames=header, extrasaction="ignore")
+        if old is None:
+            self.writer.writeheader()
+
+    def write(self, row: dict) -> None:
+        self.writer.writerow(row)
+        self.file.flush()
+
+
+TRAIN_FIELDS = """step agent_step episode episode_reward sps skipped_updates consistency_loss reward_loss value_loss pi_loss
+pi_entropy grad_norm q_scale tau latent_var latent_rank identity_ratio gate_entropy gate_routing ortho_error expert_load_max
+reward_gate_entropy reward_gate_routing reward_expert_load_max gate_loss expert_best_error recent_load_max termination_loss""".split()
+
+
+# ---------------------------------------------------------------- checkpoint files
+CHECKPOINT_VERSION = 1
+
+
+class CheckpointError(Exception):
+    """A checkpoint that cannot be used: missing, corrupted, from another version or another configuration."""
+
+
+def save_checkpoint(state: dict, path: Path) -> None:
+    """Atomic save: write a temporary file, fsync, rename over the old one. A kill at any moment leaves a valid file."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    try:
+        with open(tmp, "wb") as f:
+            torch.save({"version": CHECKPOINT_VERSION, **state}, f)
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError:  # disk full, quota, I/O error: the previous checkpoint is untouched
+        tmp.unlink(missing_ok=True)
+        raise
+    os.replace(tmp, path)
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)  # make the rename itself durable
+    finally:
+        os.close(dir_fd)
+
+
+def export_weights(checkpoint: Path, out: Path) -> None:
+    """Write the weights-only model.pt (config, step, TDMPC2.weights()) of a checkpoint.pt, for a run that stopped early."""
+    state = load_checkpoint(checkpoint)
+    agent = {k: v for k, v in state["agent"].items() if k not in tdmpc.OPTIMISER_KEYS}
+    save_checkpoint({"config": state["config"], "agent": agent, "step": state["step"]}, out)
+
+
+def load_checkpoint(path: Path, config: dict | None = None, keys=("agent",)) -> dict:
+    """Load with weights_only=True (a checkpoint cannot run code); given `config`, its AgentConfig and task must match it."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncated zip, not a torch file, unpickling refused: all mean "not a usable checkpoint"
+        reason = f"{type(e).__name__}: {str(e).splitlines()[0][:120]}"
+        raise CheckpointError(f"{path} is not a readable checkpoint ({reason})") from None
+    if not isinstance(state, dict) or "version" not in state or any(k not in state for k in keys):
+        raise CheckpointError(f"{path} is not a PRISM-WM checkpoint (written by train.py)")
+    if state["version"] != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{path} has checkpoint version {state['version']}, this code reads {CHECKPOINT_VERSION}")
+    if config is not None:
+        saved = state.get("config", {})
+        for name in ["task", "tasks"] + [f.name for f in dataclasses.fields(tdmpc.AgentConfig)]:
+            a, b = (c.get("agent", {}).get(name, c.get(name)) for c in (saved, config))
+            if a != b:
+                raise CheckpointError(f"{path} was trained with {name}={a!r}, not {b!r}: use the run's config or a new run")
+    return state
+
+
+# ---------------------------------------------------------------- the command line
+class UsageError(Exception):
+    """A mistake on the command line of train.py or eval.py: printed as one line, exit code 2."""
+
+
+def resolve_device(device: str) -> str:
+    """--device: auto is CUDA when present, else the CPU; asking for CUDA without it is a UsageError."""
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise UsageError(f"--device {device} asked for CUDA, which this torch build or machine lacks: use --device cpu")
+    return device
+
+
+def cpu_has_bf16_units() -> bool:
+    """Whether oneDNN finds bf16 arithmetic on this CPU (x86: AVX512-BF16 or AMX; Arm: the BF16 extension)."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):  # a torch build without oneDNN
+        return torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+
+
+def bf16_warning(device: str, precision: str) -> str | None:
+    """A one-line warning for --precision bf16 on a CPU without bf16 units (torch falls back to a slow matmul), else None."""
+    if precision != "bf16" or torch.device(device).type != "cpu" or cpu_has_bf16_units():
+        return None
+    slow = "its matmuls fall back to a reference kernel, an agent step ~15x slower than float32"
+    return f"warning: --precision bf16 on a CPU without bf16 units (AVX512-BF16 / AMX): {slow}; use --precision fp32 here"
+
+
+def block_options(cfg: tdmpc.AgentConfig) -> list[tuple[str, str]]:
+    """The block's non-default settings as (run-name part, description): [("log-residual", "log residual"), ...]."""
+    d, coef = tdmpc.AgentConfig.__dataclass_fields__, f"{cfg.gate_coef:g}"
+    objective = cfg.gate_objective != "none"
+    options = [
+        (cfg.residual != d["residual"].default, f"{cfg.residual}-residual", f"{cfg.residual} residual"),
+        (cfg.mixture != d["mixture"].default, f"{cfg.mixture}-mixture", f"{cfg.mixture} mixture"),
+        (objective, f"{cfg.gate_objective}{coef}", f"{cfg.gate_objective} objective x{coef}"),
+        (objective and cfg.gate_objective == "routing" and cfg.gate_within != "task", "batchwide", "over the batch"),
+        (objective and cfg.gate_recent > 0, f"recent{cfg.gate_recent}", f"balanced on the newest {cfg.gate_recent} episodes"),
+        (cfg.expert_compete > 0, f"compete{cfg.expert_compete:g}", f"competing experts x{cfg.expert_compete:g}"),
+    ]
+    return [(name, text) for differs, name, text in options if differs]
+
+
+def block_name(cfg: tdmpc.AgentConfig) -> str:
+    """The run name's block part: 'mlp', 'prism-k4', 'moe-k2', plus the non-default options ('prism-k4-log-residual')."""
+    if cfg.dynamics == "mlp":
+        return "mlp"
+    return f"{cfg.dynamics}-k{cfg.num_experts}" + "".join(f"-{name}" for name, _ in block_options(cfg))
+
+
+def describe_block(cfg: tdmpc.AgentConfig) -> str:
+    """Human-readable block: 'mlp' or 'prism K=4, h=64' with the block's options when not the default."""
+    if cfg.dynamics == "mlp":
+        return "mlp"
+    text = f"{cfg.dynamics} K={cfg.num_experts}, h={cfg.widths()['expert']}"
+    return text + "".join(f", {text}" for _, text in block_options(cfg))
 
 
 def parse_cli(parse):
@@ -504,183 +766,19 @@ def parse_cli(parse):
         raise SystemExit(2) from None
 
 
-def say(line: str) -> None:
-    """Print a line above the progress bar (plain print when there is none), flushed for logs and pipes."""
-    tqdm.write(line)
-    sys.stdout.flush()
-
-
-def evaluate_tasks(run: Run, step: int, logs: Logs, stop: "Stop", final: bool = False) -> None:
-    """--eval-episodes episodes of every task with the planner in eval mode, each printed as it ends, under a bar of env
-    steps on a terminal (an evaluation of the paper's model on a CPU takes minutes). Ctrl-C stops it at once."""
-    env_step, means, returns, stop.in_eval = step * run.args.action_repeat, [], [], True
-    total = run.args.eval_episodes * sum(e.episode_length for e in run.eval_envs) * run.args.action_repeat
-    with tqdm(total=total, desc=f"eval at env step {env_step}", unit="env step", leave=False, disable=None, position=1) as bar:
-        for i, (name, env) in enumerate(zip(run.task_names, run.eval_envs)):
-            video = run.run_dir / "videos" / (f"step{env_step}_{name}.mp4" if run.multitask else f"step{env_step}.mp4")
-            returns = evaluate(run.agent, env, run.args.eval_episodes, i if run.multitask else None,
-                               video if run.args.save_video and not final else None, log=say,
-                               on_step=lambda: bar.update(run.args.action_repeat),
-                               successes=(successes := []))  # fmt: skip
-            means.append(float(np.mean(returns)))
-    stop.in_eval = False
-    for name, mean in zip(run.task_names, means):  # eval.csv rows (one per task), eval_summary.csv (multi-task), W&B
-        row = {"step": env_step, "reward": f"{mean:.2f}", "seed": run.args.seed, "task": name}
-        logs.eval.write(row | {"success": f"{np.mean(successes):.3f}"})  # MyoSuite runs only have the column
-    score, end = float(np.mean(means)) / envs.EPISODE_ENV_STEPS, " (final)" if final else ""  # DMC returns <= 1000
-    if run.multitask:
-        logs.summary.write({"step": env_step, "score": f"{score:.4f}", "seed": run.args.seed,
-                            **{t: f"{r:.2f}" for t, r in zip(run.task_names, means)}})  # fmt: skip
-        shown = ", ".join(f"{t} {r:.0f}" for t, r in zip(run.task_names, means))
-        say(f"eval  step {env_step:>8} | score {score:.3f}" + (f" | {shown}" if len(means) <= 8 else "") + end)
-    else:
-        success = f" | success {np.mean(successes):.2f}" if run.myosuite else ""
-        say(f"eval  step {env_step:>8} | return {means[0]:7.1f} +- {np.std(returns):5.1f}{success}{end}")
-    if logs.wandb:
-        per_task = {f"eval/episode_reward/{t}": r for t, r in zip(run.task_names, means)} if run.multitask else {}
-        logs.wandb.log({"eval/episode_reward": np.mean(means), "eval/score": score, **per_task}, step=env_step)
-
-
-class Stop:
-    """Ctrl-C / SIGTERM. The first asks the loop to stop after the current agent step (or update, inside the pretraining
-    burst): it keeps the partial episode, saves and exits 130. A second one, or one during an evaluation, stops at once;
-    an abandoned evaluation leaves the agent as it was at the last episode end, so it is saved as it is."""
-
-    def __init__(self):
-        self.requested, self.in_eval = False, False
-        for signum in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(signum, self.handle)
-
-    def handle(self, signum, frame):
-        if self.requested or self.in_eval:
-            raise KeyboardInterrupt
-        self.requested = True
-
-
-def learn(run: Run, owed: int, skipped: int, stop: Stop, logs: Logs, env_step: int) -> int:
-    """The updates owed at this agent step: all seed steps at once when the seed phase ends (pretraining), then one per
-    agent step. A stop request ends the burst within an update; the resumed run then owes (and does) the rest. Returns
-    the count of non-finite updates skipped (--skip-nonfinite); without that flag one stops the run (exit 3)."""
-    for _ in range(owed):
-        if stop.requested:
-            break
-        cfg = run.args.agent
-        obs, action, reward, task, terminal = run.buffer.sample(cfg.batch_size, run.agent.device)
-        balanced = cfg.gate_recent and cfg.gate_objective != "none"
-        recent = run.buffer.recent(cfg.batch_size, run.agent.device, cfg.gate_recent) if balanced else None
-        try:
-            task, terminal = task if run.multitask else None, terminal if cfg.episodic else None
-            logs.add(run.agent.update(obs, action, reward, task, terminal, recent))
-        except tdmpc.NonFiniteError as e:
-            if not run.args.skip_nonfinite:
-                kept = run.run_dir / "checkpoint.pt"
-                raise tdmpc.NonFiniteError(f"{e} (env step {env_step}); the last good checkpoint {kept} is kept (or rerun "
-                                           "with --skip-nonfinite)") from None  # fmt: skip
-            skipped += 1
-            say(f"skipped update at env step {env_step}: {e}")
-    return skipped
-
-
-PRESET_NOTES = {  # the first line of a run whose preset was left to auto
-    "small": "no GPU here: training --preset small, the committed runs' CPU settings (walker-run: a return of about 500 at "
-    "100k env steps, about an hour on one core); --preset paper trains the paper's (TD-MPC2 model size 5, 1M env steps)",
-    "paper": "CUDA: training --preset paper, TD-MPC2's settings (model size 5, 1M env steps); --preset small is the quick one",
-}
-
-
-def main(args: Args, typed: set[str]) -> None:
-    """Train: args as parsed, typed the flags the command line gave (typed_flags)."""
-    auto = args.preset == "auto" and not args.resume
-    args, run_dir, run_name = prepare(args, typed)
-    if auto:
-        say(PRESET_NOTES[args.preset])
-    lock = lock_run_dir(run_dir)  # held until this process ends, however it ends  # noqa: F841
-    run = Run(args, run_dir)
-    agent, buffer, AR = run.agent, run.buffer, args.action_repeat
-    step, episode, skipped = run.restore() if args.resume else (0, 0, 0)  # agent steps, episodes, skipped updates
-    (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
-    logs, stop, saved = Logs(run, run_name, step * AR if args.resume else None), Stop(), False
-    bar = tqdm(total=args.steps, initial=step * AR, unit="env step", disable=None, dynamic_ncols=True,
-               bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]")  # on a terminal only  # fmt: skip
-    last_log_step, last_time = step, time.time()
-    next_eval, next_checkpoint = run.next_eval, (step * AR // args.checkpoint_freq + 1) * args.checkpoint_freq  # env steps
-    try:
-        while step < run.total_steps and not stop.requested:
-            if step * AR >= next_eval:  # at the first episode start at or past each multiple of --eval-freq
-                evaluate_tasks(run, step, logs, stop)
-                next_eval = run.next_eval = (step * AR // args.eval_freq + 1) * args.eval_freq
-            i = episode % len(run.task_names)  # round-robin over the tasks, episode by episode
-            env, task = run.train_envs[i], (i if run.multitask else None)
-            obs, done, t0 = env.reset(), False, True
-            ep_obs, ep_action, ep_reward = [obs], [], []
-            while not done and not stop.requested and step < run.total_steps:  # the last episode may be cut at --steps
-                if step < run.seed_steps:  # random in the task's own dimensions, 0 in the padded ones
-                    action = envs.pad(run.np_rng.uniform(-1, 1, run.task_action_dims[i]).astype(np.float32), env.action_dim)
-                else:
-                    action = agent.act(obs, t0=t0, task=task)  # masked by the planner
-                obs, reward, done, info = env.step(action)
-                for seen, value in ((ep_obs, obs), (ep_action, action), (ep_reward, reward)):
-                    seen.append(value)
-                step, t0 = step + 1, False
-                bar.update(AR)
-                if done:  # store the episode before this step's updates (pretraining then sees every seed episode)
-                    buffer.add(np.stack(ep_obs), np.stack(ep_action), np.array(ep_reward, np.float32), i, info["terminated"])
-                if step >= run.seed_steps and buffer.num_starts > 0:
-                    skipped = learn(run, step - agent.num_updates - skipped, skipped, stop, logs, step * AR)
-            if not done and ep_action:  # interrupted or cut at --steps: kept as a truncated episode (like a time limit)
-                buffer.add(np.stack(ep_obs), np.stack(ep_action), np.array(ep_reward, np.float32), task=i)
-            episode += 1
-            now = time.time()  # logging and checkpoints, at episode ends; the ETA at the SPS since the last row, once
-            sps = (step - last_log_step) * AR / max(now - last_time, 1e-9)  # past the seed phase (it runs far faster)
-            eta = f"{(args.steps - step * AR) / sps / 3600:5.2f} h" if sps and step > run.seed_steps else "after pretraining"
-            if (step - last_log_step) * AR >= args.log_freq or step >= run.total_steps:
-                row = {"step": step * AR, "agent_step": step, "episode": episode, "episode_reward": f"{sum(ep_reward):.2f}"}
-                if agent.latents is not None:  # the latest update's batch: an eigensolve per row, not per update
-                    row["latent_rank"] = f"{float(tdmpc.effective_rank(agent.latents)):.6g}"
-                logs.write_train(row | {"sps": f"{sps:.2f}", "skipped_updates": skipped})
-                last_log_step, last_time = step, now
-            if step * AR >= next_checkpoint or step >= run.total_steps:
-                run.save(step, episode, skipped)
-                next_checkpoint = (step * AR // args.checkpoint_freq + 1) * args.checkpoint_freq
-            bar.set_postfix_str(f"SPS {sps:.1f}, ETA {eta}", refresh=False)
-            task_name = f" ({run.task_names[i]})" if run.multitask else ""
-            say(f"train step {step * AR:>8}/{args.steps} (agent {step}) | episode {episode}{task_name} | return "
-                f"{sum(ep_reward):7.1f} | SPS {sps:5.1f} | ETA {eta}")  # fmt: skip
-        if stop.requested:
-            run.save(step, episode, skipped)
-            saved = True
-            raise KeyboardInterrupt
-        evaluate_tasks(run, step, logs, stop, final=True)
-        weights = {"config": dataclasses.asdict(args), "agent": agent.weights(), "step": step}
-        tdmpc.save_checkpoint(weights, run_dir / "model.pt")  # weights only: what eval.py's analyses load
-    except KeyboardInterrupt:
-        if stop.in_eval and not stop.requested:  # abandoned evaluation: the agent is as at the last episode end
-            run.save(step, episode, skipped)
-            saved = True
-        bar.close()  # before the message, which the bar's redraw would overwrite
-        kept = "checkpoint saved" if saved else "stopped at once, the last checkpoint is kept"
-        print(f"interrupted at env step {step * AR}, {kept}; continue with: python train.py --resume {run_dir}",
-              file=sys.stderr)  # fmt: skip
-        sys.exit(130)
-    finally:
-        bar.close()
-        if logs.wandb:
-            logs.wandb.finish()
-
-
 def cli(argv: list[str]) -> int:
     """The command line: train, and turn the errors a user can fix into one line and an exit code."""
     try:
         main(parse_cli(lambda: tyro.cli(Args, args=argv, prog="train.py")), typed_flags(argv))
         return 0
-    except (UsageError, tdmpc.CheckpointError, tdmpc.NonFiniteError) as e:  # a NaN/inf: exit 3, the last checkpoint kept
+    except (UsageError, CheckpointError, tdmpc.NonFiniteError) as e:  # a NaN/inf: exit 3, the last checkpoint kept
         print(f"error: {e}", file=sys.stderr)
         return 3 if isinstance(e, tdmpc.NonFiniteError) else 2
     except OSError as e:
         if e.errno != errno.ENOSPC:
             raise
-        print(f"error: disk full while writing the checkpoint or logs ({e.strerror}); the previous checkpoint is intact: "
-              "free space and continue with --resume", file=sys.stderr)  # fmt: skip
+        fix = "the previous checkpoint is intact: free space and continue with --resume"
+        print(f"error: disk full while writing the checkpoint or logs ({e.strerror}); {fix}", file=sys.stderr)
         return 2
 
 

@@ -73,8 +73,10 @@ def main(cmd: GateAge) -> None:
         strata, argmax = ev.posture_strata(obs, cmd.strata), w.argmax(1).numpy()  # age within posture clusters
         within = ev.conditional_mi_test(argmax, age, strata, cmd.permutations, 0)["cmi_bits"] * np.log(2)
         posture = ev.mutual_information(argmax, strata) * np.log(2)
-        print(f"{run.name}: I(age bin; expert) {age_info:.3f} nats; argmax: I(age; argmax | posture) {within:.3f}, "
-              f"I(posture; argmax) {posture:.3f} nats")
+        print(
+            f"{run.name}: I(age bin; expert) {age_info:.3f} nats; argmax: I(age; argmax | posture) {within:.3f}, "
+            f"I(posture; argmax) {posture:.3f} nats"
+        )
         for b, (m, load) in enumerate(zip(bins, loads)):
             entropy, first, last = prism.gate_entropy(w[torch.from_numpy(m)]).mean(), episode[m].min(), episode[m].max()
             print(f"  episodes {first:3d}-{last:3d}: load {' '.join(f'{x:.2f}' for x in load)}, entropy {entropy:.2f} nats")

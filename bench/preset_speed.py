@@ -2,9 +2,11 @@
 variants, timed in one process one call of each in turn (a rotating order), one thread; ratios to the mlp are medians
 of per-round ratios, so a slow spell of the machine hits every variant alike.
 
-    python bench/preset_speed.py --variants mlp prism prism-layernorm-gate-top2 --rounds 40 \
-        --out results/speed-preset-small.csv
+    python bench/preset_speed.py --variants mlp prism prism-routing --rounds 40 --out results/speed-preset-small.csv
     python bench/preset_speed.py --variants mlp prism --compile --out results/speed-preset-small-compiled.csv
+
+The rows prism-layernorm-gate* and prism-routing-gate of results/speed-preset-small*.csv (the layernorm gate and top-2,
+since removed) come from this script at commit 71cc956.
 """
 
 import statistics
@@ -19,14 +21,15 @@ import tyro
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import envs  # noqa: E402
 import eval as ev  # noqa: E402
+import probe  # noqa: E402  (bench/probe.py)
 import tdmpc  # noqa: E402
 import train  # noqa: E402
 
 
 @dataclass
 class PresetSpeed:
-    variants: list[str] = field(default_factory=lambda: ["mlp", "prism", "prism-layernorm-gate-top2"])
-    """names of eval.PROBE_VARIANTS (AgentConfig settings on top of the preset)"""
+    variants: list[str] = field(default_factory=lambda: ["mlp", "prism", "prism-routing"])
+    """names of bench/probe.py's PROBE_VARIANTS (AgentConfig settings on top of the preset)"""
     preset: str = "small"
     """train.py preset whose agent is timed"""
     task: str = "walker-run"
@@ -44,13 +47,14 @@ def main(cmd: PresetSpeed) -> None:
     obs, agents, batches = env.reset(), {}, {}
     for name in cmd.variants:
         torch.manual_seed(0)
-        cfg = tdmpc.AgentConfig(**{**settings, **ev.PROBE_VARIANTS[name]})
+        cfg = tdmpc.AgentConfig(**settings | probe.PROBE_VARIANTS[name])
         agents[name] = tdmpc.TDMPC2(cfg, env.obs_dim, env.action_dim)
         batches[name] = ev.random_batch(agents[name], env.obs_dim)
         if cmd.compile:
             agents[name].compile()
         for _ in range(20 if cmd.compile else 5):  # warm-up
-            agents[name].act(obs, t0=False), agents[name].update(*batches[name])
+            agents[name].act(obs, t0=False)
+            agents[name].update(*batches[name])
     times = {name: {"plan_s": [], "update_s": []} for name in agents}
     for r in range(cmd.rounds):
         for name in cmd.variants[r % len(agents) :] + cmd.variants[: r % len(agents)]:
@@ -59,13 +63,14 @@ def main(cmd: PresetSpeed) -> None:
             agent.act(obs, t0=False)
             middle = time.perf_counter()
             agent.update(*batches[name])
-            times[name]["plan_s"].append(middle - start), times[name]["update_s"].append(time.perf_counter() - middle)
+            times[name]["plan_s"].append(middle - start)
+            times[name]["update_s"].append(time.perf_counter() - middle)
     base = times.get("mlp")
     rows = []
     for name, t in times.items():
         steps = [p + u for p, u in zip(t["plan_s"], t["update_s"])]
-        row = {"variant": name, "plan_ms": 1e3 * statistics.median(t["plan_s"]),
-               "update_ms": 1e3 * statistics.median(t["update_s"]), "step_ms": 1e3 * statistics.median(steps)}  # fmt: skip
+        plan_ms, update_ms = 1e3 * statistics.median(t["plan_s"]), 1e3 * statistics.median(t["update_s"])
+        row = {"variant": name, "plan_ms": plan_ms, "update_ms": update_ms, "step_ms": 1e3 * statistics.median(steps)}
         if base is not None:
             ratios = [s / (p + u) for s, p, u in zip(steps, base["plan_s"], base["update_s"])]
             row["vs_mlp"], (row["vs_mlp_q1"], _, row["vs_mlp_q3"]) = statistics.median(ratios), statistics.quantiles(ratios)

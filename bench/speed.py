@@ -65,19 +65,13 @@ class BenchSpeed(ev.Speed):
     """also time official TD-MPC2 at each size: the tdmpc2/ directory of a CPU-patched checkout (bench/README.md)"""
     official_python: str = "python"
     """the Python of official's environment (a venv with tensordict, torchrl, hydra-core)"""
-    gate: prism.GateNet = tdmpc.AgentConfig.gate  # the defaults are train.py's, read from AgentConfig
-    """the prism/moe gate network (train.py --gate)"""
-    gate_top_k: int = tdmpc.AgentConfig.gate_top_k
-    """train.py --gate-top-k"""
-    gate_objective: prism.GateObjective = tdmpc.AgentConfig.gate_objective
+    gate_objective: prism.GateObjective = tdmpc.AgentConfig.gate_objective  # train.py's default, read from AgentConfig
     """train.py --gate-objective (on from the first update here: no warm-up)"""
 
 
 def gate_options(cmd: "BenchSpeed", family: str) -> dict:
-    """The AgentConfig settings of --gate, --gate-top-k, --gate-objective (none for the mlp, which has no gate)."""
-    if family == "mlp":
-        return {}
-    return {"gate": cmd.gate, "gate_top_k": cmd.gate_top_k, "gate_objective": cmd.gate_objective, "gate_warmup": 0}
+    """The AgentConfig settings of --gate-objective (none for the mlp, which has no gate)."""
+    return {} if family == "mlp" else {"gate_objective": cmd.gate_objective, "gate_warmup": 0}
 
 
 def fresh_processes():
@@ -200,7 +194,8 @@ def interleaved_rows(cmd: BenchSpeed, variants: list[tuple]) -> list[dict]:
         obs = env.reset()
         calls = {"plan_s": lambda a=agent, o=obs: a.act(o, t0=False), "update_s": lambda a=agent, b=batch: a.update(*b)}
         for _ in range(5):  # warm-up, and compilation
-            [call() for call in calls.values()]
+            for call in calls.values():
+                call()
         row = {"model_size": size, "model": name, "mlp_dim": agent.cfg.widths()["mlp"]}
         timed.append((row | flop_columns(cmd, size, family, k, mlp_dim), calls, {key: [] for key in calls}))
     for r in range(cmd.repeats):

@@ -29,7 +29,6 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 import eval as ev  # noqa: E402
 import prism  # noqa: E402
-import tdmpc  # noqa: E402
 import train  # noqa: E402
 from train import UsageError  # noqa: E402
 
@@ -226,9 +225,7 @@ def sweep_main(sweep: Sweep) -> int:
                 else:
                     failed.append(cell)
                     why = exit_text(outcome) if isinstance(outcome, int) else outcome
-                    print(
-                        f"[{i}/{len(pending)}] FAILED {cell.run_dir.name}: {why}; log {cell.run_dir / 'sweep.log'}", flush=True
-                    )
+                    print(f"[{i}/{len(pending)}] FAILED {cell.run_dir.name}: {why}; log {cell.run_dir / 'sweep.log'}", flush=True)
         except KeyboardInterrupt:
             print("interrupted: rerun the same command to resume the cells from their checkpoints", file=sys.stderr)
             return 130
@@ -396,7 +393,7 @@ def cli(argv: list[str]) -> int:
     try:
         code = fn(train.parse_cli(lambda: tyro.cli(cls, args=argv[1:], prog=f"bench/sweep.py {argv[0]}")))
         return code or 0
-    except (UsageError, tdmpc.CheckpointError) as e:
+    except (UsageError, train.CheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
 
