@@ -553,6 +553,9 @@ def gating_result(cmd: Gating, meta: dict, agent: tdmpc.TDMPC2, config: dict, ta
         w = gate_weights(agent, record["obs"], record["action"], task)  # (L, K)
         runs[kind] = {"return": returns[0], "w": w, "entropy": prism.gate_entropy(torch.from_numpy(w)).numpy(), **record}
     p, u = runs["pushed"], runs["unpushed"]
+    if len(p["reward"]) < end + cmd.window:  # an episode that terminated early (Gymnasium's Hopper falls)
+        fix = f"{len(p['reward'])} agent steps: lower --push-at (and --window) for this task"
+        print(f"note: {meta['model']}'s pushed episode ends before the push's window, at {fix}", file=sys.stderr)
     dt = env.seconds_per_step
     r = meta | {"force_N": list(cmd.force), "push_at": cmd.push_at, "push_steps": cmd.push_steps, "seconds_per_step": dt}
     r |= {"return_unpushed": u["return"], "return_pushed": p["return"], "return_lost": u["return"] - p["return"]}
