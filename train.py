@@ -47,7 +47,7 @@ import tdmpc
 @dataclass
 class Args:
     task: str | None = None
-    """DMC task, TD-MPC2's names (walker-run, cartpole-swingup, cup-catch, ...; see envs.TASKS); default walker-run"""
+    """DMC task by TD-MPC2's name (walker-run, the default; cup-catch, ...), Gymnasium id (Hopper-v5) or MyoSuite's (myo-reach)"""
     tasks: list[str] | None = None
     """multi-task training on 2 or more tasks instead of --task: names and/or named sets (mt30, walker, cheetah, cartpole)"""
     steps: int = 1_000_000
@@ -98,18 +98,12 @@ class Args:
 
 
 SMALL = dict(model_size=1, mlp_dim=128, enc_dim=128, latent_dim=64, num_samples=64, iterations=2, num_elites=16, num_pi_trajs=8)
-
-
 PRESETS = {"small": (dict(steps=100_000, eval_episodes=3), SMALL | dict(batch_size=64)), "paper": ({}, {})}  # (Args, AgentConfig)
-
-
 PRESET_NOTES = {  # the first line of a run whose preset was left to auto
     "small": "no GPU here: training --preset small, the committed runs' CPU settings (walker-run: a return of about 500 at "
     "100k env steps, about an hour on one core); --preset paper trains the paper's (TD-MPC2 model size 5, 1M env steps)",
     "paper": "CUDA: training --preset paper, TD-MPC2's settings (model size 5, 1M env steps); --preset small is the quick one",
 }
-
-
 PAPER_ON_CPU = "note: --preset paper on a CPU plans a few agent steps/s, its first evaluation takes long; --preset small is quick"
 
 
@@ -619,9 +613,10 @@ class CSVLog:
         self.file.flush()
 
 
-TRAIN_FIELDS = """step agent_step episode episode_reward sps skipped_updates consistency_loss reward_loss value_loss pi_loss
-pi_entropy grad_norm q_scale tau latent_var latent_rank identity_ratio gate_entropy gate_routing ortho_error expert_load_max
-reward_gate_entropy reward_gate_routing reward_expert_load_max gate_loss expert_best_error recent_load_max termination_loss""".split()
+TRAIN_FIELDS = """step agent_step episode episode_reward sps skipped_updates consistency_loss reward_loss value_loss
+pi_loss pi_entropy grad_norm q_scale tau latent_var latent_rank identity_ratio gate_entropy gate_routing ortho_error
+expert_load_max reward_gate_entropy reward_gate_routing reward_expert_load_max gate_loss expert_best_error
+recent_load_max termination_loss""".split()
 
 
 # ---------------------------------------------------------------- checkpoint files
