@@ -505,6 +505,8 @@ class TDMPC2:
         self.latents = zs[0].clone()  # the batch's encoded first observations, for effective_rank at log time
         pi_loss, pi_entropy, skipped = self.update_pi(zs, task, skipped)
         self.polyak_step(skipped)
+        if self.defer_checks:
+            self.skipped_steps += skipped  # read on the host at log time only
         m.eval()
         self.num_updates += 1
         self.set_tau()  # planning between updates, and a resumed run, see the same temperature
@@ -515,14 +517,13 @@ class TDMPC2:
 
     @torch.no_grad()
     def polyak_step(self, skipped: torch.Tensor) -> None:
-        """The target Qs' Polyak step, one fused call; with deferred checks, none after a skipped update (counted here)."""
+        """The target Qs' Polyak step, one fused call; with deferred checks, none after a skipped update."""
         targets, online = list(self.model.target_qs.parameters()), list(self.model.qs.parameters())
         if not self.defer_checks:
             torch._foreach_lerp_(targets, online, self.cfg.polyak)
             return
         weight = self.cfg.polyak * (~skipped).float()  # a device tensor (lerp would read it on the host)
         torch._foreach_add_(targets, torch._foreach_mul(torch._foreach_sub(online, targets), weight))
-        self.skipped_steps += skipped
 
     def world_model_loss(self, obs, action, reward, task=None, terminal=None, recent=None):
         """TD-MPC2's world-model objective: the latent rolled along the data's actions, consistency with the encoded next
