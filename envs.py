@@ -466,8 +466,7 @@ MYOSUITE: dict[str, str] = {
     for name, myo_name in _MYO_TASKS
     for hard in ("", "-hard")
 }
-MYOSUITE_EPISODE = 100
-MYOSUITE_INSTALL = "pip install -r requirements-myosuite.txt"
+MYOSUITE_EPISODE, MYOSUITE_INSTALL = 100, "pip install -r requirements-myosuite.txt"
 
 # Gymnasium MuJoCo env class -> {entry name: (foot geoms, floor geoms)}
 _ANT_ANKLES = {"front_left": "left_ankle_geom", "front_right": "right_ankle_geom",
@@ -497,6 +496,7 @@ def _gym_make(task: str, **kwargs):
             import myosuite  # noqa: F401  registers its envs with Gymnasium
         except ImportError:
             raise ValueError(f"--task {task} needs MyoSuite: {MYOSUITE_INSTALL}") from None
+        kwargs["max_episode_steps"] = MYOSUITE_EPISODE  # TD-MPC2's 100 on every task, not MyoSuite's (ObjHold 75, PenTwirl 50)
     try:
         return gym.make(MYOSUITE.get(task, task), **kwargs)
     except (gym.error.Error, ModuleNotFoundError) as e:

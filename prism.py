@@ -36,7 +36,8 @@ FAMILIES = get_args(Family)
 Residual = Literal["none", "log", "linear"]
 Mixture = Literal["layernorm", "unit"]
 GateObjective = Literal["none", "routing", "responsibility"]  # what trains the gate besides the world-model loss
-RESIDUALS, MIXTURES, GATE_OBJECTIVES = get_args(Residual), get_args(Mixture), get_args(GateObjective)
+GateInput = Literal["latent", "logits"]  # the dynamics gate's context: [z, a], or [SimNorm's input up to a shift, a]
+RESIDUALS, MIXTURES, GATE_OBJECTIVES, GATE_INPUTS = (get_args(t) for t in (Residual, Mixture, GateObjective, GateInput))
 
 
 def mish(x: torch.Tensor) -> torch.Tensor:
@@ -213,11 +214,13 @@ class PrismBlock(nn.Module):
             raise ValueError(f"unknown gate objective {gate_objective!r}; choose one of {', '.join(GATE_OBJECTIVES)}")
         self.fused, self.gate_objective = False, gate_objective
 
-    def forward(self, x: torch.Tensor, diagnostics: bool = False):
+    def forward(self, x: torch.Tensor, diagnostics: bool = False, context: torch.Tensor | None = None):
+        """y (..., out) of inputs x (..., in); the gate reads `context` (..., in) when given, else x."""
         lead = x.shape[:-1]
         x = x.reshape(-1, x.shape[-1])  # (N, in)
+        c = x if context is None else context.reshape(-1, context.shape[-1])
         u = self.expert2(self.expert1(x)).transpose(0, 1)  # (N, K, h)
-        w = self.gate(x, self.tau)  # (N, K)
+        w = self.gate(c, self.tau)  # (N, K)
         fused = self.fused and self.orthogonal  # the moe family has no Gram-Schmidt to fuse
         if fused:  # its products are matmuls, which bf16 autocast would run in bfloat16: Eq. 5 stays float32
             with torch.autocast(x.device.type, enabled=False):
@@ -233,7 +236,7 @@ class PrismBlock(nn.Module):
             gram = coef @ gram_u @ coef.transpose(-1, -2) if fused else v @ v.transpose(-1, -2)
         info = moe_diagnostics(w, gram)
         if self.gate_objective != "none":  # the objective trains the gate alone: from a detached c, it cannot move the latent
-            info["gate_w"] = self.gate(x.detach(), self.tau)
+            info["gate_w"] = self.gate(c.detach(), self.tau)
         if self.gate_objective == "responsibility":  # y_k = head(LayerNorm(v_k)), (N, K, out)
             if fused:
                 with torch.autocast(x.device.type, enabled=False):
@@ -296,15 +299,16 @@ class Dynamics(nn.Module):
     """Latent transition z' = f(z, x). MoE families, by `residual`: 'none' SimNorm(LayerNorm(head(x))), the default:
     TD-MPC2's ending, and the authors' structure; 'log' SimNorm(log z + head(x)) (a zero update returns z exactly, so
     an encoder that stops moving meets the consistency loss); 'linear' SimNorm(z + head(x)), the paper's residual as
-    printed (z_{t+1} = z_t + y). mlp: SimNorm(LayerNorm(head(x))), TD-MPC2's own."""
+    printed (z_{t+1} = z_t + y). mlp: SimNorm(LayerNorm(head(x))), TD-MPC2's own. The gate reads x = [z, a, ...]
+    (gate_input 'latent') or gate_context's [log z centred within each simplex, a, ...] ('logits')."""
 
-    def __init__(self, head: nn.Module, simplex_dim: int = 8, residual: str = "none"):
+    def __init__(self, head: nn.Module, simplex_dim: int = 8, residual: str = "none", gate_input: str = "latent"):
         super().__init__()
-        if residual not in RESIDUALS:
-            raise ValueError(f"unknown residual {residual!r}; choose one of {', '.join(RESIDUALS)}")
+        if residual not in RESIDUALS or gate_input not in GATE_INPUTS:
+            raise ValueError(f"unknown residual {residual!r} or gate input {gate_input!r}")
         self.head, self.simnorm = head, SimNorm(simplex_dim)
         self.moe = isinstance(head, PrismBlock)
-        self.residual = residual if self.moe else "none"
+        self.residual, self.gate_input = (residual, gate_input) if self.moe else ("none", "latent")
         self.out_norm = nn.Identity()  # TD-MPC2 ends its dynamics with LayerNorm before SimNorm
         if not self.moe:
             last = self.head[-1]
@@ -315,11 +319,21 @@ class Dynamics(nn.Module):
     def forward(self, z: torch.Tensor, x: torch.Tensor, diagnostics: bool = False):
         """z' (..., L); with diagnostics also the block's info, where `expert_y` becomes `expert_z` (N, K, L): each
         expert's own next latent, for the responsibility objective."""
-        y, info = self.head(x, diagnostics=True) if diagnostics and self.moe else (self.head(x), {})
+        kwargs = {"context": self.gate_context(z, x)} if self.moe else {}
+        y, info = self.head(x, diagnostics=True, **kwargs) if diagnostics and self.moe else (self.head(x, **kwargs), {})
         z_next = self.end(z, y)
         if "expert_y" in info:
             info["expert_z"] = self.end(z.reshape(-1, 1, z.shape[-1]), info.pop("expert_y"))
         return (z_next, info) if diagnostics else z_next
+
+    def gate_context(self, z: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """The gate's input: x ('latent'), or x with z = SimNorm(p) replaced by p - mean(p) within each simplex ('logits'):
+        SimNorm's input up to the shift it drops, of unit scale where z's features are ~1/simplex_dim, and a function of
+        z alone (no extra state in a rollout)."""
+        if self.gate_input == "latent":
+            return x
+        log_z = torch.log(z.clamp_min(1e-6)).unflatten(-1, (-1, self.simnorm.simplex_dim))
+        return torch.cat([(log_z - log_z.mean(-1, keepdim=True)).flatten(-2), x[..., z.shape[-1] :]], -1)
 
     def end(self, z: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """The transition's ending: SimNorm of the head's output y, normalised or added to z by `residual`."""

@@ -30,80 +30,49 @@ POLICY_UPDATES = get_args(PolicyUpdate)
 class AgentConfig:
     """TD-MPC2 + PRISM hyperparameters (defaults: official TD-MPC2, PRISM K=4): TD-MPC2's first, then the block's."""
 
-    model_size: Literal[1, 5, 19, 48] = 5
-    """TD-MPC2 model-size preset: 1, 5, 19 or 48 (million parameters, roughly)"""
-    mlp_dim: int | None = None
-    """override the preset's mlp width (e.g. a capacity-matched mlp baseline)"""
-    enc_dim: int | None = None
-    """override the preset's encoder width"""
-    latent_dim: int | None = None
-    """override the preset's latent size (a multiple of --simnorm-dim)"""
-    horizon: int = 3
-    """planning and training horizon H"""
-    batch_size: int = 256
-    """update batch size (sub-trajectories of horizon+1 observations)"""
-    lr: float = 3e-4
-    """learning rate (the encoder uses 0.3x)"""
-    num_samples: int = 512
-    """MPPI samples per iteration"""
-    num_elites: int = 64
-    """MPPI elites"""
-    num_pi_trajs: int = 24
-    """MPPI trajectories proposed by the policy prior"""
-    iterations: int = 6
-    """MPPI iterations (+2 when the action dimension is 20 or more)"""
-    temperature: float = 0.5
-    """MPPI temperature"""
-    min_std: float = 0.05
-    """MPPI minimum std"""
-    max_std: float = 2.0
-    """MPPI maximum (initial) std"""
-    rho: float = 0.5
-    """temporal weight of the losses over the horizon"""
-    consistency_coef: float = 20.0
-    """weight of the latent consistency loss"""
-    reward_coef: float = 0.1
-    """weight of the reward loss"""
-    value_coef: float = 0.1
-    """weight of the value (Q) loss"""
-    entropy_coef: float = 1e-4
-    """weight of the policy prior's entropy bonus"""
-    grad_clip: float = 20.0
-    """gradient-norm clip of the world-model and the policy updates"""
-    polyak: float = 0.01
-    """target-Q Polyak coefficient"""
-    num_bins: int = 101
-    """two-hot bins for reward and value regression (symlog space)"""
-    vmin: float = -10.0
-    """lower end of the two-hot support (symlog space)"""
-    vmax: float = 10.0
-    """upper end of the two-hot support (symlog space)"""
-    simnorm_dim: int = 8
-    """group size of the latent's SimNorm"""
+    model_size: Literal[1, 5, 19, 48] = 5  # TD-MPC2 model-size preset: 1, 5, 19 or 48 (million parameters, roughly)
+    mlp_dim: int | None = None  # override the preset's mlp width (e.g. a capacity-matched mlp baseline)
+    enc_dim: int | None = None  # override the preset's encoder width
+    latent_dim: int | None = None  # override the preset's latent size (a multiple of --simnorm-dim)
+    horizon: int = 3  # planning and training horizon H
+    batch_size: int = 256  # update batch size (sub-trajectories of horizon+1 observations)
+    lr: float = 3e-4  # learning rate (the encoder uses 0.3x)
+    num_samples: int = 512  # MPPI samples per iteration
+    num_elites: int = 64  # MPPI elites
+    num_pi_trajs: int = 24  # MPPI trajectories proposed by the policy prior
+    iterations: int = 6  # MPPI iterations (+2 when the action dimension is 20 or more)
+    temperature: float = 0.5  # MPPI temperature
+    min_std: float = 0.05  # MPPI minimum std
+    max_std: float = 2.0  # MPPI maximum (initial) std
+    rho: float = 0.5  # temporal weight of the losses over the horizon
+    consistency_coef: float = 20.0  # weight of the latent consistency loss
+    reward_coef: float = 0.1  # weight of the reward loss
+    value_coef: float = 0.1  # weight of the value (Q) loss
+    entropy_coef: float = 1e-4  # weight of the policy prior's entropy bonus
+    grad_clip: float = 20.0  # gradient-norm clip of the world-model and the policy updates
+    polyak: float = 0.01  # target-Q Polyak coefficient
+    num_bins: int = 101  # two-hot bins for reward and value regression (symlog space)
+    vmin: float = -10.0  # lower end of the two-hot support (symlog space)
+    vmax: float = 10.0  # upper end of the two-hot support (symlog space)
+    simnorm_dim: int = 8  # group size of the latent's SimNorm
     task_dim: int | None = None
     """task embedding size in multi-task training (default 96; train.py uses 64 for mt30 at model sizes 5-48)"""
-    dropout: float = 0.01
-    """dropout on the first Q layer"""
+    dropout: float = 0.01  # dropout on the first Q layer
     policy_update: PolicyUpdate = "tdmpc2"
     """policy prior objective: tdmpc2 (TD-MPC2's, on the data's latents), imagined (Algorithm 1: -(1/H) sum_j Q/scale +
     entropy along an H-step model rollout of pi) or imagined-return (PWM-style: model rewards plus a terminal Q)"""
-    mpc: bool = True
-    """plan with MPPI (--no-mpc: act from the policy prior alone, the PWM setting)"""
+    mpc: bool = True  # plan with MPPI (--no-mpc: act from the policy prior alone, the PWM setting)
     episodic: bool = False
     """TD-MPC2's episodic mode, for tasks that terminate (train.py switches it on for them): a termination head (binary
     cross-entropy on terminal transitions), TD targets masked by 1 - terminal, MPPI returns cut at predicted terminations"""
-    termination_coef: float = 1.0
-    """weight of the termination loss (episodic)"""
+    termination_coef: float = 1.0  # weight of the termination loss (episodic)
 
     # PRISM (paper §III-B): the world-model family, its experts and its gate
     dynamics: prism.Family = "prism"
     """world-model family for dynamics and reward: prism (orthogonal MoE), moe (no Gram-Schmidt), mlp (TD-MPC2)"""
-    num_experts: int = 4
-    """K, the number of experts (prism and moe only)"""
-    expert_dim: int | None = None
-    """expert width h (default mlp_dim // 2, which keeps PRISM K=4 near the MLP's parameter count)"""
-    gs_eps: float = 1e-6
-    """eps of the stabilised Gram-Schmidt, Eq. 5"""
+    num_experts: int = 4  # K, the number of experts (prism and moe only)
+    expert_dim: int | None = None  # expert width h (default mlp_dim // 2, which keeps PRISM K=4 near the MLP's parameter count)
+    gs_eps: float = 1e-6  # eps of the stabilised Gram-Schmidt, Eq. 5
     residual: prism.Residual = "none"
     """prism/moe dynamics ending: none (SimNorm(LayerNorm(y)), TD-MPC2's), log (SimNorm(log z + y)), linear (SimNorm(z + y))"""
     mixture: prism.Mixture = "layernorm"
@@ -112,26 +81,22 @@ class AgentConfig:
     """what trains the dynamics gate besides the world-model loss: none; routing (maximise H(mean_B w) - mean_B H(w));
     responsibility (cross-entropy toward r_k ~ w_k exp(-e_k / s), e_k expert k's own error on the next latent, and the
     load balance H(mean_B w))"""
-    gate_coef: float = 0.01
-    """weight of the gate objective in the world-model loss"""
+    gate_coef: float = 0.01  # weight of the gate objective in the world-model loss
     gate_warmup: int = 10_000
     """updates over which the gate objective's weight ramps linearly from 0 (experts first, then the gate)"""
     gate_within: Literal["task", "batch"] = "task"
     """multi-task routing objective: I(sample; expert | task) within each task, or over the batch"""
-    gate_temperature: float = 0.1
-    """responsibility: s = this x the sample's mean expert error (smaller: sharper responsibilities)"""
+    gate_temperature: float = 0.1  # responsibility: s = this x the sample's mean expert error (smaller: sharper responsibilities)
+    gate_input: prism.GateInput = "latent"  # the dynamics gate reads [z, a] or [SimNorm's input (up to a shift), a]
     gate_recent: int = 0
     """balance the gate on recent data: the load entropy (responsibility) or the routing information (routing) of a second
     batch of single states from the newest N episodes, the current policy's (0: of the training batch)"""
     expert_compete: float = 0.0
     """responsibility: weight, relative to the consistency loss, of sum_k r_k e_k: each expert trained on the transitions it
     is responsible for (the mixture likelihood's gradient), so that the experts compete rather than only blend"""
-    tau_start: float = 1.0
-    """gate temperature at the first update"""
-    tau_end: float = 0.5
-    """gate temperature after --tau-decay-updates updates"""
-    tau_decay_updates: int = 100_000
-    """number of gradient updates over which the gate temperature anneals linearly"""
+    tau_start: float = 1.0  # gate temperature at the first update
+    tau_end: float = 0.5  # gate temperature after --tau-decay-updates updates
+    tau_decay_updates: int = 100_000  # number of gradient updates over which the gate temperature anneals linearly
 
     def widths(self) -> dict[str, int]:
         """The sizes this config builds (the preset's, overridden by the flags): enc, mlp, latent, expert, num_q, task."""
@@ -223,7 +188,7 @@ class WorldModel(nn.Module):
         xa_dim = latent_dim + action_dim + task_dim
         block = dict(mlp_dim=mlp_dim, num_experts=cfg.num_experts, expert_dim=expert_dim, eps=cfg.gs_eps, mixture=cfg.mixture)
         head = prism.make_head(cfg.dynamics, xa_dim, latent_dim, gate_objective=cfg.gate_objective, **block)
-        self.dynamics = prism.Dynamics(head, cfg.simnorm_dim, cfg.residual)
+        self.dynamics = prism.Dynamics(head, cfg.simnorm_dim, cfg.residual, cfg.gate_input)
         self.reward = prism.make_head(cfg.dynamics, xa_dim, cfg.num_bins, **block)
         self.pi = prism.mlp(latent_dim + task_dim, [mlp_dim, mlp_dim], 2 * action_dim)
         if cfg.episodic:  # the logit of "z is a terminal state" (TD-MPC2's termination head)
@@ -612,7 +577,7 @@ class TDMPC2:
         m, block = self.model, self.model.dynamics.head
         with torch.no_grad():
             z = m.encode(obs, task)
-        return block.gate(m.with_task(torch.cat([z, action], -1), task), block.tau)
+        return block.gate(m.dynamics.gate_context(z, m.with_task(torch.cat([z, action], -1), task)), block.tau)
 
     def update_pi(self, zs, task, skipped: torch.Tensor | None = None):
         """One policy-prior step on the world-model update's detached latents zs (H+1, B, L); returns (loss, mean entropy,

@@ -8,6 +8,7 @@ import copy
 import csv
 import dataclasses
 import importlib.util
+import io
 import json
 import math
 import os
@@ -35,12 +36,20 @@ import tdmpc
 import train
 
 ROOT = Path(__file__).resolve().parent
+sys.path.insert(0, str(ROOT / "bench"))  # the bench/ scripts whose helpers are tested here
+import probe  # noqa: E402
+import sweep  # noqa: E402
+from gate_age import buffer_episodes  # noqa: E402
+from speed import BenchSpeed, gflop, matched_mlp_dim  # noqa: E402
+from torch.utils._python_dispatch import TorchDispatchMode  # noqa: E402
+
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "OMP_WAIT_POLICY": "PASSIVE", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
 # a model small enough, and episodes short enough (100 agent steps = 200 env steps), that a run takes seconds on one core;
 # on the CPU on every machine (the bit-identical resume tests are CPU facts; a GPU's are in the CUDA tests)
-TINY = ["--episode-length", "100", "--model-size", "1", "--mlp-dim", "32", "--expert-dim", "16", "--enc-dim", "32",
-        "--latent-dim", "16", "--num-samples", "16", "--iterations", "1", "--num-elites", "4", "--num-pi-trajs", "2",
-        "--batch-size", "16", "--threads", "1", "--eval-episodes", "1", "--device", "cpu"]  # fmt: skip
+SMALL = dict(model_size=1, mlp_dim=32, expert_dim=16, enc_dim=32, latent_dim=16, num_elites=4)
+TINY_AGENT = dict(**SMALL, num_samples=16, iterations=1, num_pi_trajs=2, batch_size=16)  # the agent TINY's flags build
+TINY = ["--episode-length", "100", *(f"--{k.replace('_', '-')}={v}" for k, v in TINY_AGENT.items())]
+TINY += "--threads 1 --eval-episodes 1 --device cpu".split()
 
 
 def run(script, *args, check=True, timeout=300):
@@ -51,9 +60,9 @@ def run(script, *args, check=True, timeout=300):
     return proc
 
 
-def start_train(args, **kw):
-    """train.py as a background process (kill and interrupt tests)."""
-    return subprocess.Popen([sys.executable, str(ROOT / "train.py"), *map(str, args)], text=True, env=ENV, cwd=ROOT, **kw)
+def popen(*args, **kw):
+    """python with args as a background process (kill and interrupt tests)."""
+    return subprocess.Popen([sys.executable, *map(str, args)], text=True, env=ENV, cwd=ROOT, **kw)
 
 
 def signal_after(proc, marker, sig, delay):
@@ -75,10 +84,12 @@ def in_process(module, *args, capsys):
     return code, capsys.readouterr().err
 
 
-def tiny_agent(dynamics="prism", obs_dim=5, action_dim=2, **kw):
-    small = dict(model_size=1, mlp_dim=32, expert_dim=16, enc_dim=32, latent_dim=16, num_samples=32, num_elites=4,
-                 num_pi_trajs=4, iterations=2, batch_size=8)  # fmt: skip
-    return tdmpc.TDMPC2(tdmpc.AgentConfig(dynamics=dynamics, **{**small, **kw}), obs_dim, action_dim)
+def tiny_agent(dynamics="prism", obs_dim=5, action_dim=2, seed=None, **kw):
+    """A tiny agent (seeded first if seed is given) with the TD-MPC2 settings of kw."""
+    if seed is not None:
+        torch.manual_seed(seed)
+    kw = {**SMALL, "num_samples": 32, "num_pi_trajs": 4, "iterations": 2, "batch_size": 8, **kw}
+    return tdmpc.TDMPC2(tdmpc.AgentConfig(dynamics=dynamics, **kw), obs_dim, action_dim)
 
 
 def filled_buffer(obs_dim=5, action_dim=2, horizon=3, episodes=3, length=20, seed=0):
@@ -90,6 +101,20 @@ def filled_buffer(obs_dim=5, action_dim=2, horizon=3, episodes=3, length=20, see
         obs[:, 1] = np.arange(length + 1)
         buffer.add(obs, rng.uniform(-1, 1, (length, action_dim)).astype(np.float32), rng.random(length).astype(np.float32))
     return buffer
+
+
+def perturbed(x, scale=0.2):
+    """x (a module, or an agent's model) with scale x N(0, 1) added to each weight: zero-initialised heads hide too much."""
+    with torch.no_grad():
+        for p in getattr(x, "model", x).parameters():
+            p.add_(scale * torch.randn_like(p))
+    return x
+
+
+def seeded(f, *args, seed=1, **kw):
+    """f(*args, **kw) right after torch.manual_seed(seed): two calls draw the same noise."""
+    torch.manual_seed(seed)
+    return f(*args, **kw)
 
 
 def qr_basis(u):
@@ -123,14 +148,10 @@ def test_gram_schmidt_and_its_coefficient_form_match_qr(K, h):
 
 @pytest.mark.parametrize("orthogonal", [True, False])
 def test_fused_block_matches_the_reference(orthogonal):
-    """PrismBlock.fused (the form compile() switches to) against the reference block: output, diagnostics, gradients."""
+    """PrismBlock.fused (compile()'s form) against the reference: output, diagnostics, gradients; both float32 under bf16."""
     torch.manual_seed(0)
-    block = prism.PrismBlock(10, 7, num_experts=4, expert_dim=12, orthogonal=orthogonal)
-    with torch.no_grad():
-        for p in block.parameters():
-            p.add_(0.1 * torch.randn_like(p))
-    x = torch.randn(2, 9, 10)
-    results = []
+    block = perturbed(prism.PrismBlock(10, 7, num_experts=4, expert_dim=12, orthogonal=orthogonal), 0.1)
+    x, results = torch.randn(2, 9, 10), []
     for fused in (False, True):
         block.fused = fused
         block.zero_grad()
@@ -143,33 +164,27 @@ def test_fused_block_matches_the_reference(orthogonal):
         torch.testing.assert_close(info1[k], info0[k], rtol=1e-5, atol=1e-5, msg=k)
     for g1, g0 in zip(grads1, grads0):
         torch.testing.assert_close(g1, g0, rtol=1e-4, atol=1e-6)
-
-
-@pytest.mark.parametrize("fused", [False, True])
-def test_gram_schmidt_stays_float32_under_bf16_autocast(fused):
-    """Under bf16 autocast the basis (both forms) and the logged V V^T are float32 and orthonormal to float32 rounding."""
-    torch.manual_seed(0)
-    block = prism.PrismBlock(40, 16, num_experts=4, expert_dim=64)
-    block.fused = fused
-    x = torch.randn(256, 40)
-    with torch.autocast("cpu", dtype=torch.bfloat16):
-        y, info = block(x, diagnostics=True)
-        v = prism.gram_schmidt(block.expert2(block.expert1(x)).transpose(0, 1))
-    assert y.dtype == torch.bfloat16 and v.dtype == torch.float32 and info["ortho_error"] < 1e-5
-    torch.testing.assert_close(v @ v.transpose(-1, -2), torch.eye(4).expand(256, 4, 4), rtol=0, atol=1e-5)
+    block, x = prism.PrismBlock(40, 16, num_experts=4, expert_dim=64), torch.randn(256, 40)  # bf16 autocast: basis, V V^T
+    for fused in (False, True):
+        block.fused = fused
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            y, info = block(x, diagnostics=True)
+            v = prism.gram_schmidt(block.expert2(block.expert1(x)).transpose(0, 1))
+        assert y.dtype == torch.bfloat16 and v.dtype == torch.float32 and info["ortho_error"] < 1e-5
+        torch.testing.assert_close(v @ v.transpose(-1, -2), torch.eye(4).expand(256, 4, 4), rtol=0, atol=1e-5)
 
 
 def test_batched_experts_match_a_loop():
     """The block, its moe and unit-mixture forms and its diagnostics against plain per-expert layers and Eq. 5 by hand."""
+    x = torch.linspace(-30, 30, 10001, dtype=torch.float64, requires_grad=True)  # prism.mish against torch's, and its grad
+    torch.testing.assert_close(prism.mish(x), F.mish(x), rtol=1e-6, atol=1e-7)
+    grads = [torch.autograd.grad(mish(x).sum(), x)[0] for mish in (prism.mish, F.mish)]
+    torch.testing.assert_close(*grads, rtol=1e-5, atol=1e-6)
     torch.manual_seed(0)
     K, d_in, h, d_out = 4, 10, 12, 7
-    block = prism.PrismBlock(d_in, d_out, K, h)
-    with torch.no_grad():  # non-trivial LayerNorm affines and gate so the check covers them
-        for p in block.parameters():
-            p.add_(0.1 * torch.randn_like(p))
-        block.tau.fill_(0.7)
-    x = torch.randn(9, d_in)
-    us = []
+    block = perturbed(prism.PrismBlock(d_in, d_out, K, h), 0.1)  # non-trivial LayerNorm affines and gate
+    block.tau.fill_(0.7)
+    x, us = torch.randn(9, d_in), []
     for k in range(K):  # the reference: each expert as plain torch layers, one at a time
         for e in (block.expert1, block.expert2):
             y = F.linear(us[-1] if e is block.expert2 else x, e.weight[k].T, e.bias[k, 0])
@@ -180,8 +195,7 @@ def test_batched_experts_match_a_loop():
         r = u[:, k] - ((v * u[:, k : k + 1]).sum(-1, keepdim=True) * v).sum(1)
         v = torch.cat([v, (r / (r.norm(dim=-1, keepdim=True) + 1e-6)).unsqueeze(1)], 1)
     w = torch.softmax((x @ block.gate.weight.T + block.gate.bias) / 0.7, -1)  # the linear gate on the raw x
-    m = (w.unsqueeze(-1) * v).sum(1)  # (N, h), the mixture; the head reads its LayerNorm (affine included)
-    ln = block.mixture_norm
+    m, ln = (w.unsqueeze(-1) * v).sum(1), block.mixture_norm  # (N, h), the mixture; the head reads its LayerNorm (affine)
     m_normed = (m - m.mean(-1, keepdim=True)) / (m.var(-1, unbiased=False, keepdim=True) + ln.eps).sqrt()
     y, info = block(x, diagnostics=True)
     torch.testing.assert_close(y, block.head(m_normed * ln.weight + ln.bias), rtol=1e-4, atol=1e-5)
@@ -199,14 +213,6 @@ def test_batched_experts_match_a_loop():
         prism.PrismBlock(d_in, d_out, K, h, mixture="sqrt")
     with pytest.raises(ValueError, match="K <= h"):
         prism.PrismBlock(8, 4, num_experts=9, expert_dim=8)
-
-
-def test_mish_matches_torch():
-    x = torch.linspace(-30, 30, 10001, dtype=torch.float64, requires_grad=True)
-    torch.testing.assert_close(prism.mish(x), F.mish(x), rtol=1e-6, atol=1e-7)
-    (g1,) = torch.autograd.grad(prism.mish(x).sum(), x)
-    (g2,) = torch.autograd.grad(F.mish(x).sum(), x)
-    torch.testing.assert_close(g1, g2, rtol=1e-5, atol=1e-6)
 
 
 def test_dynamics_residual_variants():
@@ -233,26 +239,43 @@ def test_dynamics_residual_variants():
     torch.testing.assert_close(mlp_dyn(z, x), torch.softmax(y.view(5, 2, 8), -1).view(5, 16))
 
 
-def test_gate_against_its_formula():
-    """The gate against softmax((W c + b) / tau) computed by hand in float64, and its init (std 0.02, zero bias)."""
+def test_gate_against_its_formula_and_the_simnorm_logits():
+    """The gate against softmax((W c + b) / tau) by hand in float64, its init; gate_input 'logits' reads SimNorm's input."""
     torch.manual_seed(0)
     gate = prism.Gate(300, 4)
+    assert abs(float(gate.weight.detach().std()) - 0.02) < 0.002 and not gate.bias.any()  # init: std 0.02, zero bias
     with torch.no_grad():
         gate.bias.copy_(torch.tensor([0.3, -0.2, 0.0, 0.1]))
     c, tau = torch.randn(7, 300), 0.7
     logits = c.double().numpy() @ gate.weight.detach().double().numpy().T + gate.bias.detach().double().numpy()
     expected = np.exp(logits / tau) / np.exp(logits / tau).sum(-1, keepdims=True)
     np.testing.assert_allclose(gate(c, torch.tensor(tau)).detach().numpy(), expected, rtol=1e-5)
-    assert abs(float(prism.Gate(300, 4).weight.detach().std()) - 0.02) < 0.002
+    # gate_input 'logits': the gate reads SimNorm's input p (centred per simplex) recovered from z, the experts [z, a]
+    head = prism.PrismBlock(19, 16, 4, 8, gate_objective="responsibility")
+    p, a = torch.randn(5, 16) * 2, torch.randn(5, 3)
+    z, groups = prism.SimNorm(8)(p), p.view(5, 2, 8)
+    x, context = torch.cat([z, a], -1), torch.cat([(groups - groups.mean(-1, keepdim=True)).view(5, 16), a], -1)
+    dyn = prism.Dynamics(head, 8, gate_input="logits")
+    torch.testing.assert_close(dyn.gate_context(z, x), context, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(dyn(z, x), dyn.end(z, head(x, context=context)), rtol=1e-5, atol=1e-6)
+    gate_w = dyn(z, x, diagnostics=True)[1]["gate_w"]
+    torch.testing.assert_close(gate_w, head.gate(context, head.tau))
+    assert not torch.allclose(gate_w, head.gate(x, head.tau))
+    agent = tiny_agent("prism", gate_input="logits", gate_objective="responsibility", gate_warmup=0)  # an update trains it
+    gate_before = agent.model.dynamics.head.gate.weight.clone()
+    out = agent.update(*filled_buffer().sample(8, "cpu")[:3])
+    assert torch.isfinite(out["gate_loss"]) and not torch.equal(gate_before, agent.model.dynamics.head.gate.weight)
+    obs, action = torch.randn(6, 5), torch.rand(6, 2) * 2 - 1  # the balance on recent states reads the same context
+    w = agent.model.next(agent.model.encode(obs, None), action, None, diagnostics=True)[1]["w"]
+    torch.testing.assert_close(agent.recent_gate((obs, action, None)).detach(), w)
 
 
 def test_routing_information_against_a_hand_count():
     """routing_information against hand counts; its objective reaches the gate alone; the routing objective adds minus it."""
     K = 4
-    sharp_constant = torch.eye(K)[[1] * 8]  # one expert for every sample: sharp, not state-dependent
-    assert float(prism.routing_information(sharp_constant)) == pytest.approx(0.0, abs=1e-6)
-    balanced_one_hot = torch.eye(K)[[0, 1, 2, 3] * 2]
-    assert float(prism.routing_information(balanced_one_hot)) == pytest.approx(math.log(K), abs=1e-6)
+    sharp_constant, balanced_one_hot = torch.eye(K)[[1] * 8], torch.eye(K)[[0, 1, 2, 3] * 2]  # one expert for all; each alike
+    got = [float(prism.routing_information(w)) for w in (sharp_constant, balanced_one_hot)]
+    assert got == pytest.approx([0.0, math.log(K)], abs=1e-6)  # sharp but not state-dependent: 0; balanced one-hot: log K
     w = torch.tensor([[0.7, 0.1, 0.1, 0.1], [0.1, 0.1, 0.1, 0.7]])
     h = lambda p: -sum(x * math.log(x) for x in p)  # noqa: E731
     expected = h([0.4, 0.1, 0.1, 0.4]) - h([0.7, 0.1, 0.1, 0.1])
@@ -271,23 +294,19 @@ def test_routing_information_against_a_hand_count():
     grads = {n: p.grad for n, p in block.named_parameters()}
     assert grads["gate.weight"].abs().sum() > 0 and all(g is None for n, g in grads.items() if not n.startswith("gate."))
     assert x.grad is None  # the latent cannot be reshaped to make routing easy
-    torch.manual_seed(0)  # in the loss: minus the dynamics gate's routing information, times the warm-up ramp
-    batch, plain = filled_buffer().sample(8, "cpu")[:3], tiny_agent()
-    torch.manual_seed(1)
-    loss0, out0, _ = plain.world_model_loss(*batch)
+    batch, plain = filled_buffer().sample(8, "cpu")[:3], tiny_agent(seed=0)  # in the loss: minus the dynamics gate's, ramped
+    loss0, out0, _ = seeded(plain.world_model_loss, *batch)
     routed = tiny_agent(gate_objective="routing", gate_coef=0.5, gate_warmup=4)
     routed.model.load_state_dict(plain.model.state_dict())
     routed.num_updates = 2
     routed.ramp_gate()
-    torch.manual_seed(1)
-    loss1 = routed.world_model_loss(*batch)[0]  # the reward gate's routing is not in the loss
+    loss1 = seeded(routed.world_model_loss, *batch)[0]  # the reward gate's routing is not in the loss
     assert float((loss0 - loss1).detach()) == pytest.approx(0.25 * float(out0["gate_routing"]), rel=1e-4, abs=1e-7)
     assert train.block_name(routed.cfg) == "prism-k4-routing0.5"
 
 
 def test_responsibilities_against_a_hand_computation():
-    """r_k = w_k exp(-e_k / s) / sum_j w_j exp(-e_j / s), s = T mean_k e_k, by hand; the cross-entropy's gradient in the
-    logits is w - r; in the agent, the errors are those of each expert's own one-hot prediction through the shared head."""
+    """r_k = w_k exp(-e_k / s) / sum_j w_j exp(-e_j / s), s = T mean_k e_k, by hand; its loss's gradient; the agent's loss."""
     w, e, T = torch.tensor([[0.5, 0.3, 0.2], [0.2, 0.2, 0.6]]), torch.tensor([[1.0, 2.0, 3.0], [0.5, 0.5, 0.2]]), 0.5
     hand = []
     for w_row, e_row in zip(w.tolist(), e.tolist()):
@@ -297,29 +316,27 @@ def test_responsibilities_against_a_hand_computation():
     np.testing.assert_allclose(prism.responsibilities(w, e, T).numpy(), hand, rtol=1e-5)
     equal = prism.responsibilities(w, torch.ones(2, 3), T)  # experts that predict alike leave the gate's prior
     np.testing.assert_allclose(equal.numpy(), w.numpy(), rtol=1e-5)
-    logits = torch.randn(2, 3, requires_grad=True)
-    r = torch.tensor(hand)
+    logits, r = torch.randn(2, 3, requires_grad=True), torch.tensor(hand)  # the cross-entropy's gradient in the logits: w - r
     prism.responsibility_loss(torch.softmax(logits, -1), r).backward()
     expected = (torch.softmax(logits, -1) - r).detach() / 2  # the mean over 2 samples
     np.testing.assert_allclose(logits.grad.numpy(), expected.numpy(), atol=1e-6)
     torch.manual_seed(0)  # the block's expert outputs: the forward with the gate replaced by each one-hot in turn
     block = prism.PrismBlock(6, 5, num_experts=3, expert_dim=8, gate_objective="responsibility")
     x = torch.randn(4, 6)
-    _, info = block(x, diagnostics=True)
-    for k in range(3):
+    info = block(x, diagnostics=True)[1]
+    for k in range(3):  # each expert's own one-hot prediction through the shared head
         one_hot = prism.PrismBlock(6, 5, num_experts=3, expert_dim=8)
         one_hot.load_state_dict(block.state_dict())
         one_hot.gate.forward = lambda c, tau, k=k: torch.eye(3)[[k] * len(c)]
         torch.testing.assert_close(info["expert_y"][:, k], one_hot(x), rtol=1e-5, atol=1e-6)
     block.fused = True  # the compiled form's coefficients give the same v_k
     torch.testing.assert_close(block(x, diagnostics=True)[1]["expert_y"], info["expert_y"], rtol=1e-4, atol=1e-5)
-    torch.manual_seed(0)  # the agent's objective, step by step from the dynamics' own expert latents
-    agent, batch = tiny_agent(gate_objective="responsibility", gate_coef=0.5, gate_warmup=1), filled_buffer().sample(8, "cpu")
-    plain = tiny_agent()
+    agent = tiny_agent(gate_objective="responsibility", gate_coef=0.5, gate_warmup=1, seed=0)  # its objective, step by step
+    batch = filled_buffer().sample(8, "cpu")
+    plain, (obs, action) = tiny_agent(), batch[:2]
     plain.model.load_state_dict(agent.model.state_dict())
     agent.num_updates = 1
     agent.ramp_gate()
-    obs, action = batch[0], batch[1]
     with torch.no_grad():
         next_z, z = agent.model.encode(obs[1:]), agent.model.encode(obs[0])
         cross_entropy = balance = 0.0
@@ -331,17 +348,14 @@ def test_responsibilities_against_a_hand_computation():
             load = info["w"].mean(0)
             balance += agent.cfg.rho**t * -(load * torch.log(load)).sum() / agent.cfg.horizon
             z = agent.model.next(z, action[t])
-    torch.manual_seed(1)
-    loss, out, _ = agent.world_model_loss(*batch[:3])
-    torch.manual_seed(1)
+    loss, out, _ = seeded(agent.world_model_loss, *batch[:3])
     assert float(out["gate_loss"]) == pytest.approx(float(cross_entropy), rel=1e-4)
-    expected = 0.5 * (cross_entropy - balance)  # the cross-entropy minus the load entropy, times --gate-coef
-    assert float((loss - plain.world_model_loss(*batch[:3])[0]).detach()) == pytest.approx(float(expected), rel=1e-4, abs=1e-6)
+    added = float((loss - seeded(plain.world_model_loss, *batch[:3])[0]).detach())  # to the plain agent's loss:
+    assert added == pytest.approx(float(0.5 * (cross_entropy - balance)), rel=1e-4, abs=1e-6)  # (CE - load entropy) x coef
 
 
 def test_gate_balance_on_recent_episodes():
-    """ReplayBuffer.recent draws only the newest episodes' states (a resumed buffer too); with --gate-recent the load entropy
-    in the objective is that of the gate on those states, by hand, and the rest of the objective is unchanged."""
+    """ReplayBuffer.recent draws the newest episodes (resumed too); --gate-recent's load entropy: the gate's on them, by hand."""
     buffer = tdmpc.ReplayBuffer(200, 2, 1, horizon=3, max_episode_length=20, seed=0)
     for e in range(5):  # episode e's observations are all e; the fourth is truncated at 7 steps
         length = 7 if e == 3 else 20
@@ -352,23 +366,16 @@ def test_gate_balance_on_recent_episodes():
         obs, action, task = buf.recent(500, "cpu", episodes=2)
         assert set(obs[:, 0].tolist()) == {3.0, 4.0} and torch.equal(obs[:, 0:1], action) and task.shape == (500,)
         assert set(buf.recent(500, "cpu", episodes=9)[0][:, 0].tolist()) == {0.0, 1.0, 2.0, 3.0, 4.0}  # all there are
-    torch.manual_seed(0)
-    agent = tiny_agent(gate_objective="responsibility", gate_coef=1.0, gate_warmup=1, gate_recent=2)
+    agent = tiny_agent(gate_objective="responsibility", gate_coef=1.0, gate_warmup=1, gate_recent=2, seed=0)
     agent.num_updates = 1
     agent.ramp_gate()
     batch, recent = filled_buffer().sample(8, "cpu")[:3], tuple(filled_buffer().recent(16, "cpu", 2)[:2]) + (None,)
-    w = agent.recent_gate(recent).detach()
-    load = w.mean(0)
+    load = agent.recent_gate(recent).detach().mean(0)
     recent_balance = float(-(load * torch.log(load)).sum()) * sum(0.5**t for t in range(3)) / 3
-    torch.manual_seed(1)
-    with_recent, out, _ = agent.world_model_loss(*batch, recent=recent)
-    torch.manual_seed(1)
-    _, plain, _ = agent.world_model_loss(*batch)
+    with_recent, out, _ = seeded(agent.world_model_loss, *batch, recent=recent)
+    without, plain, _ = seeded(agent.world_model_loss, *batch)
     assert float(out["gate_loss"]) == pytest.approx(float(plain["gate_loss"]), rel=1e-6)  # the cross-entropy as before
-    torch.manual_seed(1)
-    without = agent.world_model_loss(*batch)[0]
-    infos_balance = float(without - with_recent)  # = recent balance - batch balance
-    batch_balance = 0.0
+    infos_balance, batch_balance = float((without - with_recent).detach()), 0.0  # = recent balance - batch balance
     with torch.no_grad():
         z = agent.model.encode(batch[0][0])
         for t in range(3):
@@ -382,10 +389,9 @@ def test_gate_balance_on_recent_episodes():
 def test_tau_schedule_against_its_formula():
     """The linear temperature against its formula, in an agent's updates, and after a checkpoint."""
     assert [prism.tau_schedule(n, 1.0, 0.5, 100) for n in (0, 50, 10**6)] == [1.0, 0.75, 0.5]  # linear, then flat
-    torch.manual_seed(0)
-    agent, buffer = tiny_agent(tau_start=2.0, tau_end=1.0, tau_decay_updates=4), filled_buffer()
+    agent, buffer = tiny_agent(tau_start=2.0, tau_end=1.0, tau_decay_updates=4, seed=0), filled_buffer()
     blocks = agent.model.moe_blocks()
-    taus = [float(blocks[0].tau)]
+    taus = [float(blocks[0].tau)]  # before, and after each of 5 updates
     for _ in range(5):
         out = agent.update(*buffer.sample(8, "cpu")[:3])
         taus.append(float(blocks[0].tau))
@@ -416,13 +422,9 @@ def test_two_hot_against_numpy_and_its_inverse():
 
 def test_q_ensemble_members_are_independent_mlps_read_by_the_policy():
     """Each Q member against a plain per-member MLP; pi gets Q's gradient, Q does not move; the TD target is deterministic."""
-    torch.manual_seed(0)
-    agent = tiny_agent()
-    m = agent.model
-    with torch.no_grad():
-        for p in m.qs.parameters():
-            p.add_(0.3 * torch.randn_like(p))
-    z, a = torch.randn(6, 16), torch.randn(6, 2)
+    agent = tiny_agent(seed=0)
+    m, z, a = agent.model, torch.randn(6, 16), torch.randn(6, 2)
+    perturbed(m.qs, 0.3)
     logits = m.q(z, a)  # (num_q, 6, bins)
     for i in range(m.num_q):
         x = torch.cat([z, a], -1)
@@ -433,22 +435,17 @@ def test_q_ensemble_members_are_independent_mlps_read_by_the_policy():
         torch.testing.assert_close(logits[i], x, rtol=1e-4, atol=1e-5)
     zs = prism.SimNorm(8)(torch.randn(4, 8, 16))  # the policy receives Q's gradient, and Q does not move
     q_before = [p.clone() for p in agent.model.qs.parameters()]
-    action, _, _ = agent.model.policy(zs)
-    q = agent.model.q(zs, action, kind="avg", detach=True)
+    q = agent.model.q(zs, agent.model.policy(zs)[0], kind="avg", detach=True)
     grads = torch.autograd.grad(q.sum(), list(agent.model.pi.parameters()))
     assert sum(g.abs().sum() for g in grads) > 0  # the Q gradient reaches the policy
     agent.update_pi(zs, None)
-    assert all(torch.equal(a, b) for a, b in zip(q_before, agent.model.qs.parameters()))
-    assert all(p.grad is None for p in agent.model.qs.parameters())
+    assert all(torch.equal(a, b) and b.grad is None for a, b in zip(q_before, agent.model.qs.parameters()))
     agent = tiny_agent()  # the TD target draws no dropout mask in train mode
-    with torch.no_grad():  # zero-initialised last layers would hide dropout: give the target Qs real weights
-        for p in agent.model.target_qs.parameters():
-            p.add_(torch.randn_like(p) * 0.5)
+    perturbed(agent.model.target_qs, 0.5)  # zero-initialised last layers would hide dropout
     z, reward, targets = prism.SimNorm(8)(torch.randn(3, 6, 16)), torch.rand(3, 6, 1), []
     for train_mode in (True, False):
         agent.model.train(train_mode)
-        torch.manual_seed(1)  # the same policy sample and the same 2 members
-        targets.append(agent.td_target(z, reward, None))
+        targets.append(seeded(agent.td_target, z, reward, None))  # the same policy sample and the same 2 members
     agent.model.train()
     assert agent.model.qs[0].training and not agent.model.target_qs[0].training
     torch.testing.assert_close(targets[0], targets[1], rtol=0, atol=0)  # no dropout mask drawn in train mode
@@ -456,8 +453,7 @@ def test_q_ensemble_members_are_independent_mlps_read_by_the_policy():
 
 @pytest.mark.parametrize("dynamics", prism.FAMILIES)
 def test_update_and_plan(dynamics):
-    torch.manual_seed(0)
-    agent, buffer = tiny_agent(dynamics), filled_buffer()
+    agent, buffer = tiny_agent(dynamics, seed=0), filled_buffer()
     enc_before = agent.model.encoder[0][0].weight.clone()
     for _ in range(3):
         out = agent.update(*buffer.sample(8, "cpu")[:3])
@@ -465,11 +461,8 @@ def test_update_and_plan(dynamics):
     assert not torch.equal(enc_before, agent.model.encoder[0][0].weight)
     a = agent.act(np.zeros(5, np.float32), t0=True)
     assert a.shape == (2,) and np.isfinite(a).all()
-    plans = []
-    for _ in range(2):  # the planner's noise is torch's: the same seed gives the same plan
-        torch.manual_seed(1)
-        plans.append(agent.act(np.ones(5, np.float32), t0=True, eval_mode=True))
-    np.testing.assert_array_equal(*plans)
+    plans = [seeded(agent.act, np.ones(5, np.float32), t0=True, eval_mode=True) for _ in range(2)]  # torch's noise
+    np.testing.assert_array_equal(*plans)  # the same seed gives the same plan
 
 
 @pytest.mark.slow
@@ -477,8 +470,7 @@ def test_compiled_agent_matches_eager():
     """compile() (fullgraph, no recompiles) against eager on a fixed seed: 3 updates' metrics and weights, 4 plans, to 1e-4."""
     results = []
     for compiled in (False, True):
-        torch.manual_seed(0)
-        agent = tiny_agent(policy_update="imagined", horizon=2, iterations=1, num_samples=16, num_pi_trajs=2)
+        agent = tiny_agent(policy_update="imagined", horizon=2, iterations=1, num_samples=16, num_pi_trajs=2, seed=0)
         buffer = filled_buffer(horizon=2)
         if compiled:
             agent.compile()
@@ -502,34 +494,26 @@ def test_compiled_agent_matches_eager():
     np.testing.assert_allclose(np.stack(plans), np.stack(eager_plans), rtol=1e-4, atol=1e-4)
 
 
-def test_bf16_precision_runs_matmuls_in_bf16_and_the_rest_in_fp32(monkeypatch):
+def test_bf16_precision_runs_matmuls_in_bf16_and_the_rest_in_fp32():
     """--precision bf16 against fp32: Linear outputs bf16, norms and weights float32, values and losses within 2%; warning."""
     seen, agents = {}, {}
-
-    def record(name):
-        return lambda module, args, out: seen.setdefault(name, set()).add(out.dtype)
-
+    record = lambda name: lambda module, args, out: seen.setdefault(name, set()).add(out.dtype)  # noqa: E731
     for precision in ("fp32", "bf16"):
         torch.manual_seed(0)
-        cfg = tdmpc.AgentConfig(model_size=1, mlp_dim=32, enc_dim=32, latent_dim=16, num_samples=16, num_elites=4,
-                                num_pi_trajs=2, batch_size=8)  # fmt: skip
-        agents[precision] = agent = tdmpc.TDMPC2(cfg, 5, 2, precision=precision)
-        with torch.no_grad():  # the same perturbation of both: reward and Q heads start at zero
-            for p in agent.model.parameters():
-                p.add_(0.05 * torch.randn_like(p))
+        cfg = tdmpc.AgentConfig(
+            model_size=1, mlp_dim=32, enc_dim=32, latent_dim=16, num_samples=16, num_elites=4, num_pi_trajs=2, batch_size=8
+        )
+        agents[precision] = agent = perturbed(tdmpc.TDMPC2(cfg, 5, 2, precision=precision), 0.05)  # the same for both
         if precision == "bf16":
             for module in agent.model.modules():
                 kind = {torch.nn.Linear: "linear", prism.LayerNorm: "layernorm", prism.SimNorm: "simnorm"}.get(type(module))
                 if kind:
                     module.register_forward_hook(record(kind))
-    buffer, outs, values = filled_buffer(), {}, {}
-    batch = buffer.sample(8, "cpu")[:3]
-    z = prism.SimNorm(8)(torch.randn(32, 16))
+    batch, outs, values, z = filled_buffer().sample(8, "cpu")[:3], {}, {}, prism.SimNorm(8)(torch.randn(32, 16))
     actions = torch.rand(agents["fp32"].cfg.horizon, 32, 2) * 2 - 1
     for precision, agent in agents.items():
         with torch.no_grad(), agent.autocast():  # the planner's return estimate, on the same (initial) weights
-            torch.manual_seed(3)
-            values[precision] = agent.value(z, actions, None)
+            values[precision] = seeded(agent.value, z, actions, None, seed=3)
         outs[precision] = agent.update(*batch)
         assert np.isfinite(agent.act(np.ones(5, np.float32), t0=True)).all()
     assert seen == {"linear": {torch.bfloat16}, "layernorm": {torch.float32}, "simnorm": {torch.float32}}, seen
@@ -556,8 +540,7 @@ def test_cuda_agent_matches_cpu_and_compiles():
     """After 20 CPU updates (non-zero heads), CUDA eager, compiled and bf16 agents with those weights match the CPU's
     encoder, dynamics, reward, Q and policy mean (1e-3, bf16 3%); then each updates and plans, finite, with CUDA graphs on
     the compiled one; a CUDA checkpoint loads on the CPU; the RNG state round trip includes CUDA's."""
-    torch.manual_seed(0)
-    cpu, buffer = tiny_agent(), filled_buffer()
+    cpu, buffer = tiny_agent(seed=0), filled_buffer()
     for _ in range(20):
         cpu.update(*buffer.sample(8, "cpu")[:3])
     obs, action = buffer.sample(8, "cpu")[:2]
@@ -583,24 +566,15 @@ def test_cuda_agent_matches_cpu_and_compiles():
             action_taken = agent.act(np.ones(5, np.float32), t0=False)
             assert action_taken.shape == (2,) and np.isfinite(action_taken).all()
             assert all(torch.isfinite(v).all() for v in out.values())
-    state = {k: v for k, v in agent.state_dict().items()}
+    torch.save(agent.state_dict(), saved := io.BytesIO())
+    saved.seek(0)
     back = tiny_agent()
-    back.load_state_dict(torch.load(io_round_trip(state), map_location="cpu", weights_only=True))
+    back.load_state_dict(torch.load(saved, map_location="cpu", weights_only=True))
     assert np.isfinite(back.act(np.ones(5, np.float32), t0=True)).all()
     rng = torch.cuda.get_rng_state()
     first = torch.rand(3, device="cuda")
     torch.cuda.set_rng_state(rng)
     torch.testing.assert_close(torch.rand(3, device="cuda"), first)
-
-
-def io_round_trip(state):
-    """torch.save into memory, rewound: what a checkpoint file holds."""
-    import io
-
-    buffer = io.BytesIO()
-    torch.save(state, buffer)
-    buffer.seek(0)
-    return buffer
 
 
 def test_policy_entropy_encoder_depth_and_task_embeddings():
@@ -632,7 +606,7 @@ def test_policy_entropy_encoder_depth_and_task_embeddings():
 def test_update_holds_no_graph_and_applies_no_nonfinite_step():
     """Metrics kept until the next log row hold no graph (a multi-task run once leaked ~500 MB); a NaN loss steps nothing."""
     torch.manual_seed(0)
-    cfg = tdmpc.AgentConfig(model_size=1, mlp_dim=32, expert_dim=16, enc_dim=32, latent_dim=16, batch_size=8, task_dim=4)
+    cfg = tdmpc.AgentConfig(**SMALL, batch_size=8, task_dim=4)
     agent = tdmpc.TDMPC2(cfg, 5, 2, num_tasks=2, episode_lengths=(20, 20))
     obs, action, reward, *_ = filled_buffer().sample(8, "cpu")
     with torch.no_grad():  # the latents kept for the rank at log time: the batch's encoded first observations
@@ -651,16 +625,12 @@ def test_update_holds_no_graph_and_applies_no_nonfinite_step():
     with pytest.raises(tdmpc.NonFiniteError, match=r"non-finite consistency loss.*at update 2.*dynamics"):
         agent.update(*buffer.sample(8, "cpu")[:3])
     after = agent.model.state_dict()
-    assert all(torch.equal(before[k], after[k]) or k.endswith("expert1.weight") for k in before)  # nothing stepped
-    assert agent.num_updates == 1
+    assert all(torch.equal(before[k], after[k]) or k.endswith("expert1.weight") for k in before) and agent.num_updates == 1
 
 
 def test_deferred_checks_skip_a_nonfinite_step_on_the_device():
-    """CUDA's finiteness checks, run on the CPU: a NaN batch raises nothing, steps no weight and no Adam state (found_inf)
-    and moves no target Q; it is counted, saved with the agent, and train.py stops on it at log time unless
-    --skip-nonfinite. The eager check raises."""
-    torch.manual_seed(0)
-    agent, buffer = tiny_agent(), filled_buffer()
+    """CUDA's deferred checks on the CPU: a NaN batch steps nothing, is counted and saved; nothing is read back on the host."""
+    agent, buffer = tiny_agent(seed=0), filled_buffer()  # a NaN batch steps no weight, no Adam state (found_inf), no target Q
     agent.defer_checks = True
     agent.update(*buffer.sample(8, "cpu")[:3])
     obs, action, reward = buffer.sample(8, "cpu")[:3]
@@ -683,30 +653,21 @@ def test_deferred_checks_skip_a_nonfinite_step_on_the_device():
     with pytest.raises(tdmpc.NonFiniteError, match="non-finite consistency loss"):
         other.update(obs, action, reward)  # eager: raises at once
 
-
-def test_update_and_plan_read_nothing_back_with_deferred_checks():
-    """With deferred checks an update and a plan never read a tensor on the host (.item(), bool() and float() dispatch to
-    _local_scalar_dense; the eager checks read 2 per update), and create no tensor without a device: under a meta default
-    device, one would fail to meet the agent's."""
-    from torch.utils._python_dispatch import TorchDispatchMode
-
-    class Reads(TorchDispatchMode):
+    class Reads(TorchDispatchMode):  # host reads: .item(), bool() and float(); the eager checks make 2 per update
         count = 0
 
         def __torch_dispatch__(self, func, types, args=(), kwargs=None):
             self.count += func.overloadpacket.__name__ in ("_local_scalar_dense", "is_nonzero")
             return func(*args, **(kwargs or {}))
 
-    torch.manual_seed(0)
-    agent, buffer = tiny_agent(gate_objective="responsibility", gate_recent=2), filled_buffer()
-    batch = buffer.sample(8, "cpu")[:3]
-    recent = buffer.recent(8, "cpu", 2)
+    agent = tiny_agent(gate_objective="responsibility", gate_recent=2)
+    batch, recent = buffer.sample(8, "cpu")[:3], buffer.recent(8, "cpu", 2)
     for deferred, expected in ((False, 2), (True, 0)):
         agent.defer_checks = deferred
         with Reads() as reads:
             agent.update(*batch, recent=recent)
         assert reads.count == expected
-    with Reads() as reads, torch.device("meta"):
+    with Reads() as reads, torch.device("meta"):  # a tensor made without the agent's device would fail to meet it
         agent.update(*batch, recent=recent)
         for t0 in (True, False):
             agent.act(np.zeros(5, np.float32), t0=t0)
@@ -716,8 +677,7 @@ def test_update_and_plan_read_nothing_back_with_deferred_checks():
 def test_latent_health_against_hand_computation():
     torch.manual_seed(0)
     z, next_z, rho = torch.randn(32, 8), torch.randn(3, 32, 8), 0.5 ** torch.arange(3.0)
-    identity = F.mse_loss(next_z[0], z) + 0.5 * F.mse_loss(next_z[1], next_z[0]) + 0.25 * F.mse_loss(next_z[2], next_z[1])
-    identity = identity / 3
+    identity = (F.mse_loss(next_z[0], z) + 0.5 * F.mse_loss(next_z[1], next_z[0]) + 0.25 * F.mse_loss(next_z[2], next_z[1])) / 3
     health = tdmpc.latent_health(z, next_z, torch.tensor(0.7), rho)
     torch.testing.assert_close(health["identity_ratio"], 0.7 / identity)
     torch.testing.assert_close(health["latent_var"], z.var(0).mean())
@@ -736,9 +696,6 @@ def test_latent_health_against_hand_computation():
 def test_world_model_blocks_learn_as_fast_as_the_mlp():
     """200 updates on the same walker batches: PRISM keeps the latent variance and learns the reward as fast as the mlp."""
     torch.set_num_threads(1)
-    sys.path.insert(0, str(ROOT / "bench"))
-    import probe  # bench/probe.py
-
     episodes, settings = probe.random_episodes("walker-run", 3, seed=0), probe.Probe(updates=200, every=100)
     small, final = dict(model_size=1, mlp_dim=64, enc_dim=64, latent_dim=32, batch_size=32), {}
     for name, kw in {"mlp": {"dynamics": "mlp"}, "prism": {}, "earlier": {"mixture": "unit", "residual": "log"}}.items():
@@ -749,29 +706,18 @@ def test_world_model_blocks_learn_as_fast_as_the_mlp():
     assert old["latent_var"] < 0.5 * mlp["latent_var"] and old["reward_loss"] > 1.5 * mlp["reward_loss"], (old, mlp)
 
 
-def perturbed(agent):
-    with torch.no_grad():
-        for p in agent.model.parameters():
-            p.add_(0.2 * torch.randn_like(p))
-    return agent
-
-
 def policy_grads(agent, zs):
-    torch.manual_seed(3)
-    loss, _ = agent.policy_loss(zs, None)
+    loss, _ = seeded(agent.policy_loss, zs, None, seed=3)
     return torch.cat([g.flatten() for g in torch.autograd.grad(loss, list(agent.model.pi.parameters()))])
 
 
 @pytest.mark.parametrize("policy_update", tdmpc.POLICY_UPDATES)
 def test_policy_gradient_crosses_the_dynamics_only_when_imagined(policy_update):
     """New dynamics weights change the policy gradient under Algorithm 1 (imagined), not TD-MPC2's; a step moves pi only."""
-    torch.manual_seed(0)
-    agent = perturbed(tiny_agent(policy_update=policy_update))
+    agent = perturbed(tiny_agent(policy_update=policy_update, seed=0))
     zs = prism.SimNorm(8)(torch.randn(4, 8, 16))
     before = policy_grads(agent, zs)
-    with torch.no_grad():
-        for p in agent.model.dynamics.parameters():
-            p.add_(0.5 * torch.randn_like(p))
+    perturbed(agent.model.dynamics, 0.5)
     changed = not torch.allclose(before, policy_grads(agent, zs))
     assert changed == (policy_update != "tdmpc2")
     before = {n: p.clone() for n, p in agent.model.named_parameters()}
@@ -782,8 +728,7 @@ def test_policy_gradient_crosses_the_dynamics_only_when_imagined(policy_update):
 
 def test_imagined_loss_matches_a_hand_rollout():
     """The imagined policy loss and the PWM-style return against a hand rollout of the policy; RunningScale by hand."""
-    torch.manual_seed(0)
-    agent = perturbed(tiny_agent(policy_update="imagined"))
+    agent = perturbed(tiny_agent(policy_update="imagined", seed=0))
     m, z0 = agent.model, prism.SimNorm(8)(torch.randn(4, 8, 16))[0]
     torch.manual_seed(5)
     q, entropy, ret, z = [], [], 0.0, z0
@@ -796,11 +741,8 @@ def test_imagined_loss_matches_a_hand_rollout():
     lo, hi = torch.quantile(q[0].detach().flatten(), torch.tensor([0.05, 0.95]))
     scale = 1 + 0.01 * ((hi - lo).clamp(min=1) - 1)  # the running scale, updated with Q at j = 0 first
     want = -torch.stack([qj / scale + 1e-4 * ej for qj, ej in zip(q, entropy)]).mean()
-    torch.manual_seed(5)
-    loss, _ = agent.policy_loss(z0.unsqueeze(0), None)
-    torch.testing.assert_close(loss, want)
-    torch.manual_seed(5)
-    torch.testing.assert_close(agent.imagine(z0, None)[2], ret)
+    torch.testing.assert_close(seeded(agent.policy_loss, z0.unsqueeze(0), None, seed=5)[0], want)
+    torch.testing.assert_close(seeded(agent.imagine, z0, None, seed=5)[2], ret)
     scale = tdmpc.RunningScale()  # the floor applies to the new range, before the Polyak step
     scale.value.fill_(5.0)
     scale.update(torch.zeros(100))  # range 0, floored to 1, then 5 + 0.01 * (1 - 5)
@@ -811,16 +753,13 @@ def test_imagined_loss_matches_a_hand_rollout():
 
 def test_planner_and_policy_prior_actions():
     """--no-mpc acts with the policy's mean (eval) or a sample of it; MPPI on a reward of +a[0] picks a[0] near +1."""
-    torch.manual_seed(0)
-    agent = perturbed(tiny_agent(mpc=False))
+    agent = perturbed(tiny_agent(mpc=False, seed=0))
     obs = np.ones(5, np.float32)
     with torch.no_grad():
         mean = agent.model.policy(agent.model.encode(torch.as_tensor(obs)[None]))[1][0].numpy()
     np.testing.assert_allclose(agent.act(obs, t0=True, eval_mode=True), mean, rtol=1e-6)
-    assert not np.allclose(agent.act(obs, t0=True), mean)  # training: a sample of the prior
-    assert not agent.prev_mean.any()  # MPPI never ran
-    torch.manual_seed(0)  # with a world model whose reward is +a[0], MPPI must pick a[0] near +1
-    agent = tiny_agent("mlp", num_pi_trajs=0)
+    assert not np.allclose(agent.act(obs, t0=True), mean) and not agent.prev_mean.any()  # training: a sample; no MPPI ran
+    agent = tiny_agent("mlp", num_pi_trajs=0, seed=0)  # with a world model whose reward is +a[0], MPPI picks a[0] near +1
     agent.model.reward_logits = lambda z, a, task=None: torch.log(tdmpc.two_hot(a[..., :1], -10, 10, 101) + 1e-9)
     agent.model.q = lambda z, a, task=None, kind="avg", **kw: torch.zeros(*z.shape[:-1], 1)
     actions = np.stack([agent.act(np.zeros(5, np.float32), t0=True, eval_mode=True) for _ in range(5)])
@@ -832,22 +771,18 @@ def test_replay_buffer_and_checkpoint_round_trips(tmp_path):
     buffer = filled_buffer(horizon=3, episodes=4, length=10)
     obs, action, reward, task, _ = buffer.sample(500, "cpu")
     assert obs.shape == (4, 500, 5) and action.shape == (3, 500, 2) and reward.shape == (3, 500, 1)
-    assert (obs[:, :, 0] == obs[:1, :, 0]).all()  # same episode id along each slice
-    assert (obs[1:, :, 1] - obs[:-1, :, 1] == 1).all()  # consecutive steps
+    assert (obs[:, :, 0] == obs[:1, :, 0]).all() and (obs[1:, :, 1] - obs[:-1, :, 1] == 1).all()  # one episode, consecutive
     assert buffer.num_starts == 4 * (10 + 1 - 3) and buffer.num_steps == 40
     copy = tdmpc.ReplayBuffer(40, 5, 2, 3, 10)
     copy.load_state_dict(buffer.state_dict())
-    for a, b in zip(copy.sample(64, "cpu"), buffer.sample(64, "cpu")):
-        assert torch.equal(a, b)
-    torch.manual_seed(0)
-    agent, buffer = tiny_agent(), filled_buffer()
+    assert all(torch.equal(a, b) for a, b in zip(copy.sample(64, "cpu"), buffer.sample(64, "cpu")))
+    agent, buffer = tiny_agent(seed=0), filled_buffer()
     for _ in range(2):
         agent.update(*buffer.sample(8, "cpu")[:3])
     path = tmp_path / "checkpoint.pt"
     train.save_checkpoint({"config": {"task": "x", "agent": {}}, "agent": agent.state_dict()}, path)
-    state = torch.load(path, weights_only=True)  # plain tensors and data only
     other = tiny_agent()
-    other.load_state_dict(state["agent"])
+    other.load_state_dict(torch.load(path, weights_only=True)["agent"])  # plain tensors and data only
     z, a = prism.SimNorm(8)(torch.randn(3, 16)), torch.rand(3, 2)
     torch.testing.assert_close(other.model.next(z, a), agent.model.next(z, a))
     assert other.num_updates == 2 and other.optim.state_dict()["state"].keys() == agent.optim.state_dict()["state"].keys()
@@ -889,24 +824,21 @@ MT_TASKS = ["cartpole-swingup", "reacher-easy", "walker-stand"]  # obs 5 / 6 / 2
         (["--tasks", "walker", "walker-run"], "--tasks lists walker-run more than once"),
         (["--tasks", "walker-walk"], "--tasks needs at least 2 tasks"),
         (["--task", "walker-walk", "--tasks", "cartpole"], "not both"),
+        (["--resume", "{tmp}/single", "--tasks", "cartpole"], "holds a single-task run"),
+        (["--resume", "{tmp}/multi", "--task", "walker-run"], "holds a multi-task run on mt3"),
     ],
 )
-def test_train_cli_errors(args, message, capsys):
-    code, err = in_process(train, *args, capsys=capsys)
+def test_train_cli_errors(args, message, tmp_path, capsys):
+    for name, config in (("single", {"task": "cartpole-swingup"}), ("multi", {"task": None, "tasks": MT_TASKS})):
+        (tmp_path / name).mkdir()  # runs of either kind, for --resume with the other kind's flags
+        (tmp_path / name / "config.json").write_text(json.dumps({**config, "agent": {}}))
+        (tmp_path / name / "checkpoint.pt").write_bytes(b"")
+    code, err = in_process(train, *(a.format(tmp=tmp_path) for a in args), capsys=capsys)
     assert code == 2 and message in err and err.startswith("error: ") and err.strip().count("\n") == 0, err
 
 
 def test_run_directories_of_another_kind_are_refused(tmp_path, capsys):
-    """--resume of another kind of run, or a new run in a finished one's directory: one-line errors, files untouched."""
-    for name, config, args, message in [
-        ("single", {"task": "cartpole-swingup", "agent": {}}, ["--tasks", "cartpole"], "holds a single-task run"),
-        ("multi", {"task": None, "tasks": MT_TASKS, "agent": {}}, ["--task", "walker-run"], "holds a multi-task run on mt3"),
-    ]:
-        (tmp_path / name).mkdir()
-        (tmp_path / name / "config.json").write_text(json.dumps(config))
-        (tmp_path / name / "checkpoint.pt").write_bytes(b"")
-        code, err = in_process(train, "--resume", tmp_path / name, *args, capsys=capsys)
-        assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    """A new run in a finished run's directory (logs, no checkpoint.pt): a one-line error, files untouched."""
     run_dir = copied(ROOT / "runs/walker-run__mlp__small-v2__s1", tmp_path)  # logs but no checkpoint.pt: a committed run
     before = {p.name: p.read_bytes() for p in run_dir.iterdir()}
     code, err = in_process(train, "--run-dir", run_dir, "--preset", "small", "--dynamics", "mlp", capsys=capsys)
@@ -915,8 +847,8 @@ def test_run_directories_of_another_kind_are_refused(tmp_path, capsys):
 
 
 # 6 episodes of 200 env steps: 2 random, then learning (200 pretraining updates, then one per agent step)
-TINY_RUN = ["--task", "cartpole-swingup", "--steps", 1200, "--seed-steps", 400, "--eval-freq", 400, "--checkpoint-freq", 400,
-            "--log-freq", 400, *TINY]  # fmt: skip
+TINY_RUN = ["--task", "cartpole-swingup", *"--steps 1200 --seed-steps 400 --eval-freq 400 --checkpoint-freq 400".split()]
+TINY_RUN += ["--log-freq", "400", *TINY]
 
 
 def read_csv(path):
@@ -948,8 +880,8 @@ def test_train_outputs_and_eval_returns(tiny_run, tmp_path):
     assert [r["step"] for r in rows] == ["400", "800", "1200"]
     # the last row averages updates 401-600, each logging the temperature it ran at: 1 - 0.5 x (updates before) / 100k
     assert float(rows[-1]["tau"]) == pytest.approx(np.mean(1 - 0.5 * np.arange(400, 600) / 100_000), abs=1e-5)
-    for name in "gate_entropy latent_var latent_rank identity_ratio reward_gate_entropy reward_expert_load_max".split():
-        assert math.isfinite(float(rows[-1][name])), name
+    logged = "gate_entropy latent_var latent_rank identity_ratio reward_gate_entropy reward_expert_load_max".split()
+    assert all(math.isfinite(float(rows[-1][name])) for name in logged), rows[-1]
     state = torch.load(ckpt, weights_only=True)
     assert state["step"] == 600 and state["buffer"]["counts"][2] == 600 and state["agent"]["num_updates"] == 600
     weights = torch.load(tiny_run / "model.pt", weights_only=True)
@@ -959,29 +891,29 @@ def test_train_outputs_and_eval_returns(tiny_run, tmp_path):
     exported = torch.load(tmp_path / "exported.pt", weights_only=True)
     assert exported["step"] == weights["step"] and set(exported["agent"]) == set(weights["agent"])
     from_weights, (from_checkpoint, _, task_envs) = ev.load_agent(tiny_run / "model.pt")[0], ev.load_agent(ckpt)
-    for (name, a), b in zip(from_weights.model.state_dict().items(), from_checkpoint.model.state_dict().values()):
-        assert torch.equal(a, b), name
+    pairs = zip(from_weights.model.state_dict().values(), from_checkpoint.model.state_dict().values())
+    assert all(torch.equal(a, b) for a, b in pairs)
     out, video = tmp_path / "returns.json", tmp_path / "ep.mp4"  # eval.py returns against train.evaluate here, same seed
     run("eval.py", "returns", "--checkpoint", ckpt, "--episodes", 1, "--video", video, "--out", out)
-    result = json.loads(out.read_text())
-    torch.manual_seed(0)
-    returns = train.evaluate(from_checkpoint, task_envs[0], 1)
+    result, returns = json.loads(out.read_text()), seeded(train.evaluate, from_checkpoint, task_envs[0], 1, seed=0)
     assert result["episodes"] == 1 and result["returns"] == pytest.approx(returns, abs=0.01)
     assert result["mean"] == pytest.approx(np.mean(returns), abs=0.01) and video.stat().st_size > 1000
 
 
 @pytest.mark.slow
 def test_resume_continues_the_run(tiny_run, tmp_path, capsys):
-    """--resume with another config is a one-line error; without one, the run goes on to the new --steps."""
+    """--resume with another config is a one-line error; without one, past a half-written .tmp, it goes on to the new --steps."""
     code, err = in_process(train, "--resume", tiny_run, "--dynamics", "mlp", capsys=capsys)
     assert code == 2 and "--dynamics prism" in err and len(err.strip().splitlines()) == 1
     run_dir = copied(tiny_run, tmp_path)
+    good = (run_dir / "checkpoint.pt").read_bytes()
+    (run_dir / "checkpoint.pt.tmp").write_bytes(good[: len(good) // 2])  # what a kill during the write leaves: ignored
+    assert train.load_checkpoint(run_dir / "checkpoint.pt")["step"] == 600
     proc = run("train.py", "--resume", run_dir, "--steps", 1600)
     assert "resumed at env step 1200" in proc.stdout
     state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
     assert state["step"] == 800 and state["buffer"]["counts"][2] == 800 and state["agent"]["num_updates"] == 800
-    steps = [ln.split(",")[0] for ln in (run_dir / "eval.csv").read_text().splitlines()[1:]]
-    assert steps == ["0", "400", "800", "1200", "1600"]
+    assert [ln.split(",")[0] for ln in (run_dir / "eval.csv").read_text().splitlines()[1:]] == ["0", "400", "800", "1200", "1600"]
 
 
 def test_small_preset_and_run_names(tmp_path):
@@ -993,21 +925,18 @@ def test_small_preset_and_run_names(tmp_path):
     assert (args.agent.mlp_dim, args.agent.latent_dim, args.agent.num_samples, args.agent.iterations) == (128, 64, 128, 2)
     assert (args.agent.batch_size, args.eval_episodes, args.steps) == (256, 10, 100_000)  # typed 256 and 10: the defaults
     assert train.apply_preset(train.Args(preset="paper"), set()).agent == tdmpc.AgentConfig()  # TD-MPC2's own
-    cuda = torch.cuda.is_available()
-    assert train.apply_preset(train.Args(), set()).preset == ("paper" if cuda else "small")  # auto, recorded resolved
-    run_dir = tmp_path / "small-run"  # a resumed run keeps a typed --eval-episodes, the default's value included
-    run_dir.mkdir()
+    auto = "paper" if torch.cuda.is_available() else "small"
+    assert train.apply_preset(train.Args(), set()).preset == auto  # auto, recorded resolved
+    (run_dir := tmp_path / "small-run").mkdir()  # a resumed run keeps a typed --eval-episodes, the default's value included
     (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(train.apply_preset(train.Args(preset="small"), set()))))
     (run_dir / "checkpoint.pt").write_bytes(b"")
-    resumed = [train.resolve_resume(train.Args(resume=str(run_dir), eval_episodes=10), flags) for flags in
-               ({"resume"}, {"resume", "eval_episodes"})]  # fmt: skip
+    typed_10 = train.Args(resume=str(run_dir), eval_episodes=10)
+    resumed = [train.resolve_resume(typed_10, flags) for flags in ({"resume"}, {"resume", "eval_episodes"})]
     assert [r.eval_episodes for r in resumed] == [3, 10] and resumed[1].agent.batch_size == 64
     options = (("routing", "task", 0, 0), ("routing", "batch", 0, 0), ("responsibility", "batch", 0.1, 10))
     cfgs = [tdmpc.AgentConfig(gate_objective=o, gate_within=w, expert_compete=c, gate_recent=n) for o, w, c, n in options]
-    assert [train.block_name(c) for c in cfgs] == [
-        "prism-k4-routing0.01", "prism-k4-routing0.01-batchwide", "prism-k4-responsibility0.01-recent10-compete0.1"
-    ]  # fmt: skip
-    assert "balanced on the newest 10 episodes" in train.describe_block(cfgs[2])
+    names = ["prism-k4-routing0.01", "prism-k4-routing0.01-batchwide", "prism-k4-responsibility0.01-recent10-compete0.1"]
+    assert [train.block_name(c) for c in cfgs] == names and "balanced on the newest 10 episodes" in train.describe_block(cfgs[2])
     assert train.block_name(tdmpc.AgentConfig(gate_within="batch")) == "prism-k4"  # no objective: nothing to take within
     with pytest.raises(ValueError, match="gate=layernorm, gate_top_k=2, removed after commit 71cc956"):
         tdmpc.agent_config({"dynamics": "prism", "gate": "layernorm", "gate_top_k": 2})
@@ -1016,19 +945,17 @@ def test_small_preset_and_run_names(tmp_path):
 
 
 def test_product_files_are_black_formatted():
-    """black --check passes on the product files (pyproject.toml's line length), with `# fmt: skip` on at most 10 tables."""
+    """black --check passes on the product files and this one (pyproject.toml's line length); `# fmt: skip` on <= 10 tables."""
     files = ["prism.py", "tdmpc.py", "envs.py", "train.py", "eval.py"]
-    proc = subprocess.run([sys.executable, "-m", "black", "--check", *files], cwd=ROOT, capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stderr
-    assert sum((ROOT / f).read_text().count("# fmt: skip") for f in files) <= 10
+    proc = subprocess.run([sys.executable, "-m", "black", "--check", *files, __file__], cwd=ROOT, capture_output=True, text=True)
+    assert proc.returncode == 0 and sum((ROOT / f).read_text().count("# fmt: skip") for f in files) <= 10, proc.stderr
 
 
 def killed_and_resumed(args, marker, delay, run_dir):
     """train.py with args, SIGKILLed `delay` s after it prints marker, then resumed to its end: the resume's stdout."""
-    proc = start_train(args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    proc = popen("train.py", *args, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     signal_after(proc, marker, signal.SIGKILL, delay)
-    proc.wait()
-    assert proc.returncode == -signal.SIGKILL
+    assert proc.wait() == -signal.SIGKILL
     return run("train.py", "--resume", run_dir).stdout
 
 
@@ -1037,8 +964,7 @@ def test_kill_and_resume_matches_uninterrupted(tiny_run, tmp_path):
     """kill -9 in the middle of episode 5, resume: the uninterrupted run's buffer, step count and curves, to the bit."""
     killed = tmp_path / "killed"
     killed_and_resumed([*TINY_RUN, "--run-dir", killed], "(agent 400)", 0.3, killed)  # episode 4 checkpointed
-    full = torch.load(tiny_run / "checkpoint.pt", weights_only=True)
-    resumed = torch.load(killed / "checkpoint.pt", weights_only=True)
+    full, resumed = (torch.load(run_dir / "checkpoint.pt", weights_only=True) for run_dir in (tiny_run, killed))
     assert resumed["step"] == full["step"] == 600 and resumed["buffer"]["counts"] == full["buffer"]["counts"]
     assert torch.equal(resumed["buffer"]["obs"], full["buffer"]["obs"])  # identical data: RNG states came back too
     untimed = lambda path: [{k: v for k, v in r.items() if k != "sps"} for r in read_csv(path)]  # noqa: E731
@@ -1084,25 +1010,25 @@ def test_curves_group_seeds_and_published_curves(tmp_path, figures):
     """--group-seeds: a line per family, the mean over seeds and Student-t band by hand, in the CSV; published/ ships."""
     run = "walker-run__prism-k4__small-v3__s1"  # the default block's settings
     config = json.loads((ROOT / "runs" / run / "config.json").read_text())
-    curves = {("prism", 1): [(0, 10.0), (10_000, 100.0), (20_000, 300.0)], ("prism", 2): [(0, 20.0), (10_000, 140.0)],
-              ("mlp", 1): [(0, 5.0), (10_000, 50.0)]}  # fmt: skip
-    runs = [fake_run(tmp_path / f"{family}{seed}", config | {"seed": seed, "agent": config["agent"] | {"dynamics": family}},
-                     "step,reward,seed\n" + "".join(f"{s},{r},{seed}\n" for s, r in rows))
-            for (family, seed), rows in curves.items()]  # fmt: skip
+    runs, curves = [], {("prism", 1): [10.0, 100.0, 300.0], ("prism", 2): [20.0, 140.0], ("mlp", 1): [5.0, 50.0]}
+    for (family, seed), rewards in curves.items():  # evaluations every 10k steps
+        evals = "step,reward,seed\n" + "".join(f"{10_000 * i},{r},{seed}\n" for i, r in enumerate(rewards))
+        agent = config["agent"] | {"dynamics": family}
+        runs.append(fake_run(tmp_path / f"{family}{seed}", config | {"seed": seed, "agent": agent}, evals))
     ev.run_curves(ev.Curves(runs=runs, out=tmp_path / "c.png", group_seeds=True))
     lines = {ln.get_label(): ln for ln in figures[0].axes[0].get_lines() if "published" not in ln.get_label()}
     assert sorted(lines) == ["mlp (size 1, mlp_dim 128), 1 seed", "prism K=4, h=64 (size 1, mlp_dim 128), 2 seeds"]
     prism_line = lines["prism K=4, h=64 (size 1, mlp_dim 128), 2 seeds"]
     assert list(prism_line.get_xdata()) == [0, 10_000] and list(prism_line.get_ydata()) == [15.0, 120.0]
     rows = [r for r in read_csv(tmp_path / "c.csv") if r["run"].startswith("prism")]
-    half = 12.7062 * np.std([100.0, 140.0], ddof=1) / np.sqrt(2)
-    assert [float(rows[1]["lo"]), float(rows[1]["hi"])] == pytest.approx([120 - half, 120 + half], rel=1e-4)
-    assert rows[1]["seeds"] == "2"
+    half, band = 12.7062 * np.std([100.0, 140.0], ddof=1) / np.sqrt(2), [float(rows[1][k]) for k in ("lo", "hi")]
+    assert rows[1]["seeds"] == "2" and band == pytest.approx([120 - half, 120 + half], rel=1e-4)
     config = json.loads((ROOT / "runs/walker__prism-k4__small-v2__s1/config.json").read_text())  # multi-task runs
     runs = []
     for seed, scores in ((1, [0.1, 0.5]), (2, [0.2, 0.7])):
-        evals = "step,reward,seed,task\n" + "".join(f"{s},{100 * x},{seed},{t}\n" for s, x in zip((0, 3000), scores)
-                                                    for t in config["tasks"])  # fmt: skip
+        evals = "step,reward,seed,task\n" + "".join(
+            f"{s},{100 * x},{seed},{t}\n" for s, x in zip((0, 3000), scores) for t in config["tasks"]
+        )
         summary = "step,score\n" + "".join(f"{s},{x}\n" for s, x in zip((0, 3000), scores))
         runs.append(fake_run(tmp_path / f"mt{seed}", config | {"seed": seed}, evals, summary))
     ev.run_curves(ev.Curves(runs=runs, out=tmp_path / "mt.png", group_seeds=True))
@@ -1117,9 +1043,8 @@ def test_curves_group_seeds_and_published_curves(tmp_path, figures):
             assert len(ev.read_curve(ev.PUBLISHED / algo / f"{task}.csv")) >= 10, (algo, task)
         success = ev.read_curve(ev.PUBLISHED / algo / "myo-hand-reach.csv", column="success")  # MyoSuite: success rates
         assert len(success) >= 5 and all(0 <= v <= 1 for values in success.values() for v in values)
-    tdmpc2 = {task: np.mean(ev.read_curve(ev.PUBLISHED / "tdmpc2" / f"{task}.csv")[100_000]) for task in
-              ("walker-run", "quadruped-walk")}  # the published README's numbers  # fmt: skip
-    assert tdmpc2 == pytest.approx({"walker-run": 723, "quadruped-walk": 487}, abs=1)
+    tdmpc2 = [np.mean(ev.read_curve(ev.PUBLISHED / "tdmpc2" / f"{t}.csv")[100_000]) for t in ("walker-run", "quadruped-walk")]
+    assert tdmpc2 == pytest.approx([723, 487], abs=1)  # the published README's numbers at 100k
 
 
 # -------------------------------------------------------------------- robustness: crashes, signals, faults, disk
@@ -1133,7 +1058,7 @@ def test_random_kills_never_break_the_checkpoint(tmp_path):
     ckpt = run_dir / "checkpoint.pt"
     for i in range(3):
         args = [*ROBUST, "--steps", 1000, "--run-dir", run_dir] if i == 0 else ["--resume", run_dir]
-        proc = start_train(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        proc = popen("train.py", *args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         end = time.time() + 120
         while not ckpt.exists():
             assert time.time() < end, "no checkpoint in 120 s"
@@ -1148,30 +1073,32 @@ def test_random_kills_never_break_the_checkpoint(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_interrupt_saves_a_checkpoint(tmp_path, sig):
-    """SIGINT / SIGTERM in episode 4: exit 130 with a --resume hint, the partial episode kept; the resume finishes."""
+@pytest.mark.parametrize("sig,burst", [(signal.SIGINT, False), (signal.SIGTERM, False), (signal.SIGINT, True)])
+def test_interrupt_saves_a_checkpoint(tmp_path, sig, burst):
+    """SIGINT / SIGTERM in episode 4, or Ctrl-C in the pretraining burst: exit 130 with a --resume hint; the resume ends."""
     run_dir = tmp_path / "r"
-    proc = start_train([*ROBUST, "--steps", 1000, "--run-dir", run_dir], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    signal_after(proc, "(agent 300)", sig, 0.3)  # episode 3 (the first with learning) saved; interrupt during episode 4
+    flags = ["--seed-steps", 2000, "--batch-size", 64, "--steps", 2400] if burst else ["--steps", 1000]
+    proc = popen("train.py", *ROBUST, *flags, "--run-dir", run_dir, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    # burst: the last seed episode (steps 900-1000) is a moment away; else episode 3 (the first with learning) is saved
+    signal_after(proc, "(agent 900)" if burst else "(agent 300)", sig, 0.5 if burst else 0.3)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130 and "--resume" in err, err
     state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
-    assert 300 < state["step"] < 400 and state["buffer"]["counts"][2] == state["step"]
+    if burst:  # stopped within an update, the seed episodes kept
+        assert state["step"] == 1000 and 0 < state["agent"]["num_updates"] < 1000, state["agent"]["num_updates"]
+    else:  # the partial episode kept
+        assert 300 < state["step"] < 400 and state["buffer"]["counts"][2] == state["step"]
     run("train.py", "--resume", run_dir)
-    assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["step"] == 500
+    state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    assert state["step"] == (1200 if burst else 500) and (not burst or state["agent"]["num_updates"] == 1200)  # 1 per step
 
 
 @pytest.mark.slow
 def test_a_second_train_py_on_a_run_directory_is_refused(tmp_path, capsys):
     """One writer per run directory: a flock that the kernel drops when its holder dies, kill -9 included."""
-    run_dir = tmp_path / "r"
-    run_dir.mkdir()
-    holder = subprocess.Popen(
-        [sys.executable, "-c", f"import time, pathlib, train; f = train.lock_run_dir(pathlib.Path({str(run_dir)!r})); "
-         "print('locked', flush=True); time.sleep(120)"],
-        stdout=subprocess.PIPE, text=True, env=ENV, cwd=ROOT,
-    )  # fmt: skip
+    (run_dir := tmp_path / "r").mkdir()
+    lock = f"import time, pathlib, train; f = train.lock_run_dir(pathlib.Path({str(run_dir)!r})); print('locked', flush=True)"
+    holder = popen("-c", lock + "; time.sleep(120)", stdout=subprocess.PIPE)
     try:
         assert holder.stdout.readline().strip() == "locked"
         code, err = in_process(train, *TINY_RUN, "--run-dir", run_dir, capsys=capsys)
@@ -1183,26 +1110,9 @@ def test_a_second_train_py_on_a_run_directory_is_refused(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_interrupt_during_the_pretraining_burst(tmp_path):
-    """Ctrl-C in the pretraining burst stops within an update; the resume ends with one update per agent step."""
-    run_dir = tmp_path / "r"
-    args = [*ROBUST, "--seed-steps", 2000, "--batch-size", 64, "--steps", 2400, "--run-dir", run_dir]
-    proc = start_train(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    signal_after(proc, "(agent 900)", signal.SIGINT, 0.5)  # the last seed episode (steps 900-1000) is a moment away
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 130, err
-    state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
-    assert state["step"] == 1000 and 0 < state["agent"]["num_updates"] < 1000, state["agent"]["num_updates"]
-    run("train.py", "--resume", run_dir)
-    state = torch.load(run_dir / "checkpoint.pt", weights_only=True)
-    assert state["step"] == 1200 and state["agent"]["num_updates"] == 1200
-
-
-@pytest.mark.slow
 def test_command_line_errors_exit_2_with_one_line(tmp_path):
     """Through the real command line: a full disk on the first save, and a misspelt task."""
-    run_dir = tmp_path / "r"
-    run_dir.mkdir()
+    (run_dir := tmp_path / "r").mkdir()
     (run_dir / "checkpoint.pt.tmp").symlink_to("/dev/full")  # every write there fails with ENOSPC
     proc = run("train.py", *ROBUST, "--steps", 800, "--run-dir", run_dir, check=False)
     assert proc.returncode == 2 and "disk full" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
@@ -1221,13 +1131,7 @@ def corrupted(tiny_run, run_dir, edit):
 
 @pytest.mark.slow
 def test_faults_found_on_resume(tmp_path, tiny_run):
-    """A half-written .tmp is ignored; a NaN weight stops the run, checkpoint kept; a NaN batch is skipped on request."""
-    run_dir = corrupted(tiny_run, tmp_path / "tmp", lambda state: None)
-    good = (run_dir / "checkpoint.pt").read_bytes()
-    (run_dir / "checkpoint.pt.tmp").write_bytes(good[: len(good) // 2])  # what a kill during the write leaves
-    assert train.load_checkpoint(run_dir / "checkpoint.pt")["step"] == 600
-    run("train.py", "--resume", run_dir, "--steps", 1600)
-    assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["step"] == 800
+    """A NaN weight stops the run, its checkpoint kept; a NaN batch is skipped on request (a half-written .tmp: see resume)."""
     nan_weight = lambda s: s["agent"]["model"]["dynamics.head.expert1.weight"].view(-1)[0].fill_(float("nan"))  # noqa: E731
     run_dir = corrupted(tiny_run, tmp_path / "weight", nan_weight)
     before = (run_dir / "checkpoint.pt").read_bytes()
@@ -1243,21 +1147,15 @@ def test_faults_found_on_resume(tmp_path, tiny_run):
 
 def test_sweep_dry_run_grid(tmp_path, capsys):
     """2 K x 2 H x (prism, mlp) x 2 seeds: 8 prism and 4 mlp cells (no K), named, with the flags after -- and threads."""
-    args = ["--num-experts", "2", "4", "--horizon", "3", "5", "--dynamics", "prism", "mlp", "--seed", "1", "2",
-            "--task", "cartpole-swingup", "--sweep-dir", str(tmp_path), "--workers", "2", "--dry-run",
-            "--", "--steps", "20000", "--model-size", "1"]  # fmt: skip
-    sys.path.insert(0, str(ROOT / "bench"))
-    import sweep
-
+    args = "--num-experts 2 4 --horizon 3 5 --dynamics prism mlp --seed 1 2 --task cartpole-swingup --workers 2 --dry-run".split()
+    args += ["--sweep-dir", str(tmp_path), "--", "--steps", "20000", "--model-size", "1"]
     assert sweep.sweep_main(tyro.cli(sweep.Sweep, args=args)) == 0
     lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("python train.py")]
-    assert len(lines) == 12
     names = sorted(ln.split("--run-dir ")[1].split()[0].rsplit("/", 1)[1] for ln in lines)
     assert names[0] == "cartpole-swingup__mlp__h3__s1" and "cartpole-swingup__prism-k4__h5__s2" in names
-    assert len(set(names)) == 12 and sum("__mlp__" in n for n in names) == 4
-    assert all(ln.endswith("--steps 20000 --model-size 1") for ln in lines)
+    assert len(lines) == len(set(names)) == 12 and sum("__mlp__" in n for n in names) == 4
     threads = max(1, len(os.sched_getaffinity(0)) // 2)
-    assert all(f"--threads {threads}" in ln for ln in lines)
+    assert all(ln.endswith("--steps 20000 --model-size 1") and f"--threads {threads}" in ln for ln in lines)
     assert not any("--num-experts" in ln for ln in lines if "--dynamics mlp" in ln)
 
 
@@ -1267,10 +1165,8 @@ def checkpoints(tmp_path_factory):
     """Untrained tiny walker-walk agents saved as train.py saves them: the analyses need a checkpoint, not a good one."""
     env, paths = envs.make_env("walker-walk", 0), {}
     for dynamics in ("prism", "mlp"):
-        cfg = tdmpc.AgentConfig(dynamics=dynamics, model_size=1, mlp_dim=32, expert_dim=16, enc_dim=32, latent_dim=16,
-                                num_samples=16, iterations=1, num_elites=4, num_pi_trajs=2, batch_size=16)  # fmt: skip
-        torch.manual_seed(0)
-        agent = tdmpc.TDMPC2(cfg, env.obs_dim, env.action_dim)
+        cfg = tdmpc.AgentConfig(dynamics=dynamics, **TINY_AGENT)
+        agent = seeded(tdmpc.TDMPC2, cfg, env.obs_dim, env.action_dim, seed=0)
         paths[dynamics] = tmp_path_factory.mktemp("runs") / f"{dynamics}.pt"
         config = dataclasses.asdict(train.Args(task="walker-walk", steps=1000, episode_length=100, agent=cfg))
         train.save_checkpoint({"config": config, "agent": agent.state_dict()}, paths[dynamics])
@@ -1279,16 +1175,13 @@ def checkpoints(tmp_path_factory):
 
 def own_episode(checkpoint):
     """The agent of a checkpoint and the evaluation episode that the analyses collect with it (seed 0)."""
-    agent, _, agent_envs = ev.load_agent(checkpoint)
-    torch.manual_seed(0)
-    record = []
-    train.evaluate(agent, agent_envs[0], 1, record=record)
+    (agent, _, agent_envs), record = ev.load_agent(checkpoint), []
+    seeded(train.evaluate, agent, agent_envs[0], 1, record=record, seed=0)
     return agent, record[0]
 
 
 def test_dynamics_jacobians_match_autograd():
-    torch.manual_seed(0)
-    agent = perturbed(tiny_agent())
+    agent = perturbed(tiny_agent(seed=0))
     z = prism.SimNorm(8)(torch.randn(3, 16))
     jac = ev.dynamics_jacobians(agent, z, horizon=2, task=None)  # (2, 3, 16, 16)
     a = agent.model.policy(z)[1].detach()
@@ -1371,8 +1264,8 @@ def hand_mutual_information(x, y):
 @pytest.mark.slow
 def test_gating_push_and_mutual_information(checkpoints, tmp_path):
     """gating.json's summaries against numpy, a plain loop and a plain count on its own per-step record."""
-    proc = run("eval.py", "gating", "--checkpoints", checkpoints["prism"], checkpoints["mlp"], "--push-at", 20, "--push-steps",
-               5, "--window", 10, "--permutations", 20, "--out", tmp_path)  # fmt: skip
+    flags = "--push-at 20 --push-steps 5 --window 10 --permutations 20".split()
+    proc = run("eval.py", "gating", "--checkpoints", checkpoints["prism"], checkpoints["mlp"], *flags, "--out", tmp_path)
     assert "mlp dynamics have no gate; skipped" in proc.stdout
     (result,) = json.loads((tmp_path / "gating.json").read_text())  # the mlp checkpoint is skipped
     hand_entropy = lambda w: -(w * np.log(w + 1e-12)).sum(-1)  # noqa: E731
@@ -1402,8 +1295,8 @@ def test_gating_push_and_mutual_information(checkpoints, tmp_path):
 @pytest.mark.slow
 def test_transfer(checkpoints, tmp_path):
     """transfer.csv against evaluate() here on envs built with the same seeds (one at half the friction)."""
-    run("eval.py", "transfer", "--checkpoints", checkpoints["mlp"], "--episodes", 2, "--friction-scale", 0.5, "--mass-scale",
-        "--solref", "None", "--out", tmp_path)  # fmt: skip
+    flags = "--episodes 2 --friction-scale 0.5 --mass-scale --solref None".split()
+    run("eval.py", "transfer", "--checkpoints", checkpoints["mlp"], *flags, "--out", tmp_path)
     rows = {r["shift"]: r for r in read_csv(tmp_path / "transfer.csv")}
     assert set(rows) == {"source", "friction x0.5"}
     agent, config, _ = ev.load_agent(checkpoints["mlp"])
@@ -1427,22 +1320,15 @@ def test_bench_gflop_and_matched_mlp_against_hand_counts():
     n, d, k, h, out = 7, 10, 3, 8, 5
     block = prism.PrismBlock(d, out, num_experts=k, expert_dim=h)
     x = torch.randn(n, d, requires_grad=True)
-    forward = 2 * n * (k * d * h + k * h * h + d * k + h * out)  # experts, gate, head; Eq. 5's loop has no matmul
-    sys.path.insert(0, str(ROOT / "bench"))
-    from speed import BenchSpeed, gflop, matched_mlp_dim  # bench/speed.py
-
-    assert gflop(lambda: block(x)) * 1e9 == forward
-    assert gflop(lambda: block(x).sum().backward()) * 1e9 == 3 * forward  # grad of input and weight per matmul
+    forward = 2 * n * (k * d * h + k * h * h + d * k + h * out)  # experts, gate, head (Eq. 5's loop: no matmul); backward 2x
+    assert gflop(lambda: block(x)) * 1e9 == forward and gflop(lambda: block(x).sum().backward()) * 1e9 == 3 * forward
     model = tdmpc.WorldModel(tdmpc.AgentConfig(dynamics="mlp", model_size=1, mlp_dim=24, latent_dim=16), 9, 2)
     z, a = torch.randn(n, 16), torch.randn(n, 2)
     assert gflop(lambda: model.next(z, a)) * 1e9 == 2 * n * (18 * 24 + 24 * 24 + 24 * 16)
     width = matched_mlp_dim(BenchSpeed(mlp_dim=32), 1, 24, 6)
-
-    def count(family, w):  # an independent count: dynamics + reward of a model built at that width
-        model = tdmpc.WorldModel(tdmpc.AgentConfig(dynamics=family, model_size=1, mlp_dim=w), 24, 6)
-        return sum(p.numel() for net in (model.dynamics, model.reward) for p in net.parameters())
-
-    target, counts = count("prism", 32), [count("mlp", width + i) for i in (-1, 0, 1)]
+    built = [("prism", 32)] + [("mlp", width + i) for i in (-1, 0, 1)]  # an independent count: dynamics + reward, built
+    models = [tdmpc.WorldModel(tdmpc.AgentConfig(dynamics=f, model_size=1, mlp_dim=w), 24, 6) for f, w in built]
+    target, *counts = [sum(p.numel() for net in (m.dynamics, m.reward) for p in net.parameters()) for m in models]
     assert width > 32 and counts[0] < target <= counts[2]
     assert abs(counts[1] - target) <= min(abs(counts[0] - target), abs(counts[2] - target))
 
@@ -1451,13 +1337,14 @@ def test_bench_gflop_and_matched_mlp_against_hand_counts():
 def test_speed_table_ii(tmp_path):
     """speed.csv's parameter counts against models built here; rel_speed and vs_mlp of the prism row from both rows."""
     out = tmp_path / "speed.csv"
-    run("eval.py", "speed", "--sizes", 1, "--dynamics", "mlp", "prism", "--num-experts", 2, "--num-samples", 16,
-        "--iterations", 1, "--repeats", 2, "--threads", 1, "--out", out)  # fmt: skip
+    flags = "--sizes 1 --dynamics mlp prism --num-experts 2 --num-samples 16 --iterations 1 --repeats 2 --threads 1".split()
+    run("eval.py", "speed", *flags, "--out", out)
     rows = {r["model"]: r for r in read_csv(out)}
     assert list(rows) == ["mlp", "prism K=2"]
     env, count = envs.make_env("walker-run", 0), lambda *nets: sum(p.numel() for net in nets for p in net.parameters())
     for name, r in rows.items():  # the parameters counted here, on a model built from the row's own settings
-        model = tdmpc.WorldModel(tdmpc.AgentConfig(dynamics=name.split()[0], num_experts=2, model_size=1), env.obs_dim, env.action_dim)
+        cfg = tdmpc.AgentConfig(dynamics=name.split()[0], num_experts=2, model_size=1)
+        model = tdmpc.WorldModel(cfg, env.obs_dim, env.action_dim)
         assert int(r["params"]) == count(model) - count(model.target_qs)
         assert int(r["dyn_reward_params"]) == count(model.dynamics, model.reward)
     mlp, moe = rows["mlp"], rows["prism K=2"]
@@ -1467,7 +1354,7 @@ def test_speed_table_ii(tmp_path):
 
 
 def test_analysis_helpers():
-    """embed_2d, MI, bootstrap_ci and recovery_steps against known or hand-computed values."""
+    """embed_2d, MI, CMI, posture strata, bootstrap_ci, recovery_steps and bench/gate_age.py's episodes, by hand."""
     rng = np.random.default_rng(0)
     centres = np.array([[0.85, 0.05, 0.05, 0.05], [0.05, 0.85, 0.05, 0.05], [0.05, 0.05, 0.05, 0.85]])
     w = np.concatenate([c + rng.normal(0, 0.01, (40, 4)) for c in centres])
@@ -1490,17 +1377,12 @@ def test_analysis_helpers():
     np.testing.assert_allclose((lo + hi) / 2, data.mean(0), atol=0.02)
     trace = np.r_[np.zeros(50), np.full(5, 10.0), np.full(7, 5.0), np.zeros(50)] + rng.normal(0, 0.1, 112)
     assert ev.recovery_steps(trace, 50, 55, window=30, tolerance=3.0, settle=5) == 7
-
-
-def test_posture_strata_conditional_mi_and_buffer_episodes():
-    """k-means strata recover separated clusters; I(x; y | s) by a hand sum per stratum, 0 for an expert that follows the
-    stratum alone; bench/gate_age.py's episodes of a buffer with a truncated episode, against the episodes added."""
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(0)  # k-means strata recover separated clusters
     truth = np.repeat([0, 1, 2], 60)
     obs = np.array([[0, 0, 5], [8, 0, 0], [0, -8, 0]])[truth] + rng.normal(0, 0.3, (180, 3))
     strata = ev.posture_strata(obs, k=3)
     assert len({(t, s) for t, s in zip(truth, strata)}) == 3 and len(set(strata)) == 3  # one cluster per blob
-    s = rng.integers(0, 2, 3000)  # posture
+    s = rng.integers(0, 2, 3000)  # posture; I(x; y | s) by a hand sum per stratum, 0 for an expert following s alone
     contacts = np.where(rng.random(3000) < 0.8, s, 1 - s)  # contacts that follow posture, mostly
     posture_expert = s.copy()  # a gate that splits by posture: MI with contacts, none within posture
     assert ev.mutual_information(posture_expert, contacts) > 0.2
@@ -1509,10 +1391,7 @@ def test_posture_strata_conditional_mi_and_buffer_episodes():
     got = ev.conditional_mi_test(contact_expert, contacts, s, 20, 0)
     hand = sum((s == v).mean() * hand_mutual_information(contact_expert[s == v], contacts[s == v]) for v in (0, 1))
     assert got["cmi_bits"] == pytest.approx(hand, abs=1e-9) and got["cmi_bits"] > got["cmi_shuffled_p95"]
-    sys.path.insert(0, str(ROOT / "bench"))
-    from gate_age import buffer_episodes  # bench/gate_age.py
-
-    buffer = tdmpc.ReplayBuffer(100, 2, 1, horizon=3, max_episode_length=20)
+    buffer = tdmpc.ReplayBuffer(100, 2, 1, horizon=3, max_episode_length=20)  # bench/gate_age.py's episodes of it, by hand
     for length in (20, 7, 20):  # the middle one truncated (an interrupted episode, then a resume)
         buffer.add(np.zeros((length + 1, 2)), np.zeros((length, 1)), np.zeros(length))
     rows, episode = buffer_episodes(buffer.state_dict())
@@ -1541,8 +1420,8 @@ def qvel_of(env, **named):
     return qvel
 
 
-def reset_envs(*tasks):
-    made = [envs.make_env(task, 0) for task in tasks]
+def reset_envs(*tasks, seed=0, **kw):
+    made = [envs.make_env(task, seed, **kw) for task in tasks]
     for env in made:
         env.reset()
     return made
@@ -1567,13 +1446,10 @@ def test_every_task_builds_and_steps(task):
 def test_seeding_time_limit_actions_and_helpers():
     """Seeding, the time limit, action checks, pad, render, the unknown-task message and the task tables."""
     first, second, other = (envs.make_env("walker-walk-backwards", seed).reset() for seed in (3, 3, 4))
-    np.testing.assert_array_equal(first, second)
-    assert not np.array_equal(first, other)
-    env = envs.make_env("cartpole-balance", seed=0, action_repeat=4)
-    env.reset()
+    assert np.array_equal(first, second) and not np.array_equal(first, other)
+    (env,) = reset_envs("cartpole-balance", action_repeat=4)
     dones = [env.step(np.zeros(1, np.float32))[2] for _ in range(env.episode_length)]
-    assert env.episode_length == 250 and dones[-1] and not any(dones[:-1])
-    assert env._env._step_count == 1000  # the DMC time limit ended on the same env step
+    assert env.episode_length == 250 and dones[-1] and not any(dones[:-1]) and env._env._step_count == 1000  # DMC's limit too
     (env,) = reset_envs("walker-walk")
     with pytest.raises(AssertionError):
         env.step(np.zeros(5, np.float32))
@@ -1593,10 +1469,10 @@ def test_seeding_time_limit_actions_and_helpers():
     assert all(set(tasks) <= set(envs.TASKS) for tasks in envs.TASK_SETS.values())
 
 
-def test_cheetah_and_backwards_custom_rewards():
-    """The custom cheetah tasks and walker/hopper backwards against their stock parents on states set by hand."""
-    plain, backwards, front, back, jump = reset_envs("cheetah-run", "cheetah-run-backwards", "cheetah-run-front",
-                                                    "cheetah-run-back", "cheetah-jump")  # fmt: skip
+def test_custom_task_rewards():
+    """The custom cheetah, backwards, pendulum, cup and reacher tasks against their stock parents on states set by hand."""
+    cheetahs = [f"cheetah-{t}" for t in "run run-backwards run-front run-back jump".split()]
+    plain, backwards, front, back, jump = reset_envs(*cheetahs)
     q0, fast = np.zeros(plain.physics.model.nq), qvel_of(plain, rootx=6)
     assert reward_at(backwards, q0, qvel_of(plain, rootx=-10)) == pytest.approx(1.0)
     assert reward_at(plain, q0, qvel_of(plain, rootx=-10)) == 0.0 and reward_at(backwards, q0, qvel_of(plain, rootx=10)) == 0.0
@@ -1604,21 +1480,17 @@ def test_cheetah_and_backwards_custom_rewards():
     assert reward_at(front, q0, fast, rooty=0.4) > 0.9 and reward_at(front, q0, fast, rooty=-0.4) < 0.2
     assert reward_at(back, q0, fast, rooty=-0.4) > 0.9 and reward_at(back, q0, fast, rooty=0.4) < 0.2
     assert reward_at(plain, q0, fast, rooty=0.4) == pytest.approx(reward_at(plain, q0, fast, rooty=-0.4)) == pytest.approx(0.6)
-    assert reward_at(front, q0, fast) < 0.2 and reward_at(back, q0, fast) < 0.2  # running on both feet
-    assert reward_at(front, q0, fast, rootz=0.5) < 0.2  # jumping with both feet up is not balancing on one
+    # running on both feet, or jumping with both feet up, is not balancing on one
+    assert reward_at(front, q0, fast) < 0.2 and reward_at(back, q0, fast) < 0.2 and reward_at(front, q0, fast, rootz=0.5) < 0.2
     # Jump: torso 1.2 m up and level; standing (0.7 m) and rearing (torso vertical) get nothing.
     assert reward_at(jump, q0, rootz=0.5) == pytest.approx(1.0)
     assert reward_at(jump, q0) < 0.3 and reward_at(jump, q0, rootz=0.5, rooty=-np.pi / 2) < 1e-9
     assert reward_at(plain, q0, rootz=0.5) == 0.0
-    for task, stock, speed in (("walker-run-backwards", "walker-run", 8), ("walker-walk-backwards", "walker-walk", 1),
-                               ("hopper-hop-backwards", "hopper-hop", 2)):  # fmt: skip
-        custom, parent = reset_envs(task, stock)
+    for stock, speed in (("walker-run", 8), ("walker-walk", 1), ("hopper-hop", 2)):
+        custom, parent = reset_envs(f"{stock}-backwards", stock)
         bwd, fwd, upright = qvel_of(custom, rootx=-speed), qvel_of(custom, rootx=speed), np.zeros(custom.physics.model.nq)
         assert reward_at(custom, upright, bwd) > 0.9 and reward_at(parent, upright, bwd) < 0.5
         assert reward_at(parent, upright, fwd) > 0.9 and reward_at(custom, upright, fwd) < 0.5
-
-
-def test_pendulum_cup_and_reacher_custom_tasks():
     spin, swingup, cup_spin, catch = reset_envs("pendulum-spin", "pendulum-swingup", "cup-spin", "cup-catch")
     assert reward_at(spin, [0.0], [0.0]) == 0.0 and reward_at(swingup, [0.0], [0.0]) == 1.0  # still upright
     assert reward_at(spin, [np.pi], [-8.0]) == 1.0 and reward_at(swingup, [np.pi], [-8.0]) == 0.0  # spinning, at the bottom
@@ -1645,9 +1517,7 @@ def test_pendulum_cup_and_reacher_custom_tasks():
 
 def test_push_contacts_and_physics_shifts():
     """A push moves the torso until a zero push or reset; feet touch the floor, not in the air; shifted physics by hand."""
-    pushed, free = envs.make_env("walker-walk", 1), envs.make_env("walker-walk", 1)
-    for env in (pushed, free):
-        env.reset()
+    pushed, free = reset_envs("walker-walk", "walker-walk", seed=1)
     pushed.push(np.array([100.0, 0, 0]))
     for _ in range(10):
         pushed.step(np.zeros(6, np.float32))
@@ -1681,8 +1551,7 @@ def test_push_contacts_and_physics_shifts():
         envs.make_env("cheetah-run", 0, solref=(0.02,))
     rollouts = []  # a slippery floor changes the rollout of the same actions
     for friction in (1.0, 0.1):
-        env, rng = envs.make_env("cheetah-run", 0, friction_scale=friction), np.random.default_rng(0)
-        env.reset()
+        (env,), rng = reset_envs("cheetah-run", friction_scale=friction), np.random.default_rng(0)
         rollouts.append([env.step(rng.uniform(-1, 1, 6).astype(np.float32))[0] for _ in range(50)][-1])
     assert not np.allclose(*rollouts)
 
@@ -1692,7 +1561,6 @@ def test_push_contacts_and_physics_shifts():
 CHAIN_MODULE = '''"""A hand-made Gymnasium task with a known terminal state: x' = x + a, reward 1 a step, terminal at x >= 1.5."""
 import gymnasium as gym
 import numpy as np
-
 
 class Chain(gym.Env):
     def __init__(self, low=-1.0):
@@ -1707,7 +1575,6 @@ class Chain(gym.Env):
     def step(self, action):
         self.x += float(action[0])
         return np.array([self.x, 1.0]), 1.0, self.x >= 1.5, False, {}
-
 
 gym.register("Chain-v0", entry_point=Chain, max_episode_steps=10)
 gym.register("Unbounded-v0", entry_point=Chain, kwargs={"low": -np.inf}, max_episode_steps=10)
@@ -1724,8 +1591,7 @@ def chain(tmp_path, monkeypatch):
 
 
 def test_gymnasium_adapter_and_terminations(chain):
-    """GymEnv on a task whose terminal state and return are known; bounds, dtype, seeding and RNG state; the errors; and
-    the episodic agent: terminal flags in the buffer, the masked TD target, MPPI's continuation, the termination loss."""
+    """GymEnv on a task of known terminal state and return (bounds, seeding, errors); the episodic agent's terminations."""
     env = envs.make_env("chain:Chain-v0", seed=3)
     assert (env.obs_dim, env.action_dim, env.episode_length, env.action_repeat, env.can_terminate) == (2, 1, 10, 1, True)
     first = env.reset()
@@ -1742,14 +1608,14 @@ def test_gymnasium_adapter_and_terminations(chain):
     obs = env.step(np.array([-1.0], np.float32))[0]  # the agent's -1 is the env's lower bound; 0 its midpoint
     assert obs[0] == pytest.approx(env._env.unwrapped.x) and env._env.unwrapped.x < -0.8
     assert envs.is_gym("Hopper-v5") and not envs.is_gym("walker-run") and envs.default_action_repeat("Hopper-v5") == 1
-    for task, message in (("Hoper-v5", "did you mean: Hopper-v5"), ("chain:Unbounded-v0", "infinite bounds"),
-                          ("CartPole-v1", "only flat Box spaces"), ("myo-reach", envs.MYOSUITE_INSTALL)):  # fmt: skip
-        if task == "myo-reach" and importlib.util.find_spec("myosuite") is not None:
-            continue
+    errors = {"Hoper-v5": "did you mean: Hopper-v5", "chain:Unbounded-v0": "infinite bounds"}
+    errors["CartPole-v1"] = "only flat Box spaces"
+    if importlib.util.find_spec("myosuite") is None:
+        errors["myo-reach"] = envs.MYOSUITE_INSTALL
+    for task, message in errors.items():
         with pytest.raises(ValueError, match=re.escape(message)):
             envs.make_env(task, 0)
-    torch.manual_seed(0)  # the episodic agent
-    agent = tiny_agent(obs_dim=2, action_dim=1, episodic=True)
+    agent = tiny_agent(obs_dim=2, action_dim=1, episodic=True, seed=0)  # episodic: terminal flags, TD target, MPPI, loss
     buffer = tdmpc.ReplayBuffer(100, 2, 1, horizon=3, max_episode_length=10)
     for terminated, length in ((True, 3), (False, 10)):
         buffer.add(np.zeros((length + 1, 2)), np.ones((length, 1)), np.ones(length), terminated=terminated)
@@ -1758,12 +1624,9 @@ def test_gymnasium_adapter_and_terminations(chain):
     assert terminal.shape == (3, 64, 1) and set(terminal.flatten().tolist()) <= {0.0, 1.0}
     with torch.no_grad():
         next_z = agent.model.encode(obs[1:])
-        torch.manual_seed(5)
-        masked = agent.td_target(next_z, reward, None, torch.ones_like(reward))
-        torch.manual_seed(5)
-        kept = agent.td_target(next_z, reward, None, torch.zeros_like(reward))
-        torch.manual_seed(5)
-        plain = agent.td_target(next_z, reward, None)
+        masked = seeded(agent.td_target, next_z, reward, None, torch.ones_like(reward), seed=5)
+        kept = seeded(agent.td_target, next_z, reward, None, torch.zeros_like(reward), seed=5)
+        plain = seeded(agent.td_target, next_z, reward, None, seed=5)
     torch.testing.assert_close(masked, reward)  # r + gamma (1 - 1) Q = r
     torch.testing.assert_close(kept, plain)
     z, actions = agent.model.encode(torch.zeros(4, 2)), torch.rand(3, 4, 1) * 2 - 1
@@ -1774,14 +1637,11 @@ def test_gymnasium_adapter_and_terminations(chain):
         first_reward = tdmpc.two_hot_inv(agent.model.reward_logits(z, actions[0]), *agent.model.bins)
         torch.testing.assert_close(agent.value(z, actions, None), first_reward)
         torch.nn.init.constant_(nn_head.bias, -10.0)  # none terminal: the plain sum and terminal Q
-        torch.manual_seed(2)
-        alive = agent.value(z, actions, None)
+        alive = seeded(agent.value, z, actions, None, seed=2)
         agent.cfg = dataclasses.replace(agent.cfg, episodic=False)
-        torch.manual_seed(2)
-        torch.testing.assert_close(alive, agent.value(z, actions, None))
+        torch.testing.assert_close(alive, seeded(agent.value, z, actions, None, seed=2))
         agent.cfg = dataclasses.replace(agent.cfg, episodic=True)
-    torch.manual_seed(1)
-    _, out, zs = agent.world_model_loss(obs, action, reward, None, terminal)
+    _, out, zs = seeded(agent.world_model_loss, obs, action, reward, None, terminal)
     logits = agent.model.termination(zs[1:]).detach()
     hand = -(terminal * F.logsigmoid(logits) + (1 - terminal) * F.logsigmoid(-logits)).mean()
     assert float(out["termination_loss"]) == pytest.approx(float(hand), rel=1e-5)
@@ -1789,11 +1649,10 @@ def test_gymnasium_adapter_and_terminations(chain):
 
 @pytest.mark.slow
 def test_gymnasium_run_switches_episodic_mode_on(chain, tmp_path):
-    """train.py on a Gymnasium id: episodic mode, action repeat 1 and the episode length from the spec, in config.json;
-    terminated episodes in the buffer; a resume continues; eval.py reads the model."""
+    """train.py on a Gymnasium id: episodic, action repeat 1, the spec's episode length; terminations kept; resume; eval.py."""
     run_dir = tmp_path / "chain-run"
-    args = ["--task", "chain:Chain-v0", "--steps", 300, "--seed-steps", 100, "--eval-freq", 150, "--checkpoint-freq", 100,
-            "--log-freq", 100, *[a for a in TINY if a not in ("--episode-length", "100")], "--run-dir", run_dir]  # fmt: skip
+    flags = "--steps 300 --seed-steps 100 --eval-freq 150 --checkpoint-freq 100 --log-freq 100".split()
+    args = ["--task", "chain:Chain-v0", *flags, *TINY[2:], "--run-dir", run_dir]  # TINY but the episode length: the spec's
     run("train.py", *args)
     config = json.loads((run_dir / "config.json").read_text())
     assert (config["agent"]["episodic"], config["action_repeat"], config["episode_length"]) == (True, 1, 10)
@@ -1803,8 +1662,7 @@ def test_gymnasium_run_switches_episodic_mode_on(chain, tmp_path):
     assert len(steps) == 3 and steps[0] == 0 and 150 <= steps[1] < 160 and steps[2] == 300
     run("train.py", "--resume", run_dir, "--steps", 400)
     assert read_csv(run_dir / "eval.csv")[-1]["step"] == "400"
-    proc = run("eval.py", "returns", "--checkpoint", run_dir / "model.pt", "--episodes", 2)
-    assert "return" in proc.stdout
+    assert "return" in run("eval.py", "returns", "--checkpoint", run_dir / "model.pt", "--episodes", 2).stdout
 
 
 # -------------------------------------------------------------------- multi-task
@@ -1838,8 +1696,7 @@ def test_multitask_outputs_and_analyses(mt_run, tmp_path):
     assert [h for h in header if h.startswith("gate_entropy/")] == [f"gate_entropy/{t}" for t in MT_TASKS]
     assert "mt3 (cartpole-swingup, reacher-easy, walker-stand), obs 24, action 6" in stdout
     assert "replay buffer:" in stdout and "| score " in stdout
-    for episode, task in enumerate(MT_TASKS + MT_TASKS[:1], 1):
-        assert f"| episode {episode} ({task}) |" in stdout
+    assert all(f"| episode {episode} ({task}) |" in stdout for episode, task in enumerate(MT_TASKS + MT_TASKS[:1], 1))
     buffer = torch.load(run_dir / "checkpoint.pt", weights_only=True)["buffer"]
     assert buffer["counts"][3] == 4
     # 100 steps + the final observation per episode, in collection order
@@ -1860,8 +1717,8 @@ def test_multitask_outputs_and_analyses(mt_run, tmp_path):
     result = json.loads((tmp_path / "returns.json").read_text())
     agent, config, task_envs = ev.load_agent(ckpt)
     assert agent.model.action_masks.tolist() == [[1.0] * d + [0.0] * (6 - d) for d in (1, 2, 6)]  # from the checkpoint
-    torch.manual_seed(0)
-    assert result["task"] == "walker-stand" and result["returns"] == train.evaluate(agent, task_envs[2], 1, task=2)
+    returns = seeded(train.evaluate, agent, task_envs[2], 1, task=2, seed=0)
+    assert result["task"] == "walker-stand" and result["returns"] == returns
     ev.run_gating(ev.Gating(checkpoints=[ckpt], task="walker-stand", push_at=20, window=10, permutations=5, out=tmp_path))
     (gating,) = json.loads((tmp_path / "gating.json").read_text())
     assert gating["task"] == "walker-stand" and gating["contact_names"] == ["left_foot", "right_foot"]
@@ -1876,9 +1733,8 @@ def test_curves_of_multitask_and_single_task_runs(mt_run, tiny_run, tmp_path, fi
     ev.run_curves(ev.Curves(runs=[mt_dir, tiny_run]))
     axes = [ax for ax in figures[0].axes if ax.get_title()]
     assert [ax.get_title() for ax in axes] == [*MT_TASKS, "mean normalised score"]
-    ours = [line for line in axes[0].get_lines() if "published" not in line.get_label()]
-    assert len(ours) == 2  # cartpole-swingup: the multi-task run and the single-task tiny run
-    assert list(ours[0].get_xdata()) == [0, 800 // 3] and list(ours[1].get_xdata()) == [0, 400, 800, 1200]
+    ours = [line for line in axes[0].get_lines() if "published" not in line.get_label()]  # cartpole: the mt and the tiny run
+    assert len(ours) == 2 and list(ours[0].get_xdata()) == [0, 800 // 3] and list(ours[1].get_xdata()) == [0, 400, 800, 1200]
     walker = [float(r["reward"]) for r in read_csv(mt_dir / "eval.csv") if r["task"] == "walker-stand"]
     assert list(axes[2].get_lines()[0].get_ydata()) == walker
     (score,) = axes[3].get_lines()
@@ -1904,8 +1760,7 @@ def test_multitask_agent_on_mt30():
     own = [e.env.action_dim for e in task_envs]
     assert len(task_envs) == 30 and (obs_dim, action_dim) == (24, 6)
     masks = [[1.0] * d + [0.0] * (action_dim - d) for d in own]
-    small = dict(model_size=1, mlp_dim=32, expert_dim=16, enc_dim=32, latent_dim=16, num_samples=16, num_elites=4)
-    cfg = tdmpc.AgentConfig(**small, num_pi_trajs=2, iterations=1, task_dim=8)
+    cfg = tdmpc.AgentConfig(**SMALL, num_samples=16, num_pi_trajs=2, iterations=1, task_dim=8)
     agent = tdmpc.TDMPC2(cfg, obs_dim, action_dim, 30, masks, [e.episode_length for e in task_envs])
     buffer = tdmpc.ReplayBuffer(30 * 8, obs_dim, action_dim, cfg.horizon, 8, seed=0)
     rng = np.random.default_rng(0)
@@ -1935,11 +1790,8 @@ def test_multitask_kill_and_resume_matches_uninterrupted(mt_run, tmp_path):
     full, killed = mt_run[0], tmp_path / "killed"
     stdout = killed_and_resumed(["--tasks", *MT_TASKS, *MT_ARGS, "--run-dir", killed], "(agent 200)", 0.0, killed)
     assert "resumed at env step" in stdout
-    reference = torch.load(full / "checkpoint.pt", weights_only=True)
-    resumed = torch.load(killed / "checkpoint.pt", weights_only=True)
+    reference, resumed = (torch.load(run_dir / "checkpoint.pt", weights_only=True) for run_dir in (full, killed))
     assert resumed["step"] == reference["step"] == 400 and resumed["episode"] == 4
-    for key in ("obs", "action", "reward", "task"):
-        assert torch.equal(resumed["buffer"][key], reference["buffer"][key])  # RNG states of every task's env came back
-    assert resumed["rng"]["env"] == reference["rng"]["env"] and len(resumed["rng"]["env"]) == 6  # 3 train + 3 eval envs
-    for name in ("eval.csv", "eval_summary.csv"):
-        assert (killed / name).read_text() == (full / name).read_text()
+    assert all(torch.equal(resumed["buffer"][k], reference["buffer"][k]) for k in ("obs", "action", "reward", "task"))
+    assert resumed["rng"]["env"] == reference["rng"]["env"] and len(resumed["rng"]["env"]) == 6  # 3 train, 3 eval envs, all back
+    assert all((killed / name).read_text() == (full / name).read_text() for name in ("eval.csv", "eval_summary.csv"))

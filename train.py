@@ -1,19 +1,15 @@
 """Online training of TD-MPC2 with a PRISM world model on DMC, Gymnasium and MyoSuite tasks (paper §IV; TD-MPC2's loop).
 
     python train.py --task walker-run --num-experts 4
-    python train.py --task cartpole-swingup --model-size 1 --steps 100000
-    python train.py --tasks walker --model-size 1 --steps 300000   # multi-task: walker-stand, -walk, -run
+    python train.py --tasks walker --steps 300000   # multi-task: walker-stand, -walk, -run
     python train.py --resume runs/walker-run__prism-k4__s1
 
-Writes runs/{run_name}/: config.json, eval.csv (step,reward,seed; env steps), train.csv, checkpoint.pt (resume; not for
-git: mostly the replay buffer) and, at the end, model.pt (weights only). Every step flag counts environment steps.
-Reading order: Args, the flags; main(), one loop over agent steps; the loop's parts (learn(), evaluate(), the one
-evaluation loop, which eval.py uses too, Ctrl-C); prepare() (the effective config, the run directory); Run (what is
-built, its checkpoint) and Logs; the command line (one-line errors, run names).
-
-Multi-task (--tasks, TD-MPC2's recipe): one agent and one buffer; episode e collects task e % num_tasks; observations are
-zero-padded to the largest task's, actions masked to each task's own. eval.csv gains a task column; eval_summary.csv
-holds step,score,seed and each task's return (score: the mean return / 1000, the paper's 0-1 scale).
+Writes runs/{run_name}/: config.json, eval.csv (step,reward,seed; env steps), train.csv, checkpoint.pt (to resume; mostly
+the replay buffer, not for git) and, at the end, model.pt (weights only). Every step flag counts environment steps.
+Multi-task (TD-MPC2's recipe): one agent and one buffer, episode e collects task e % num_tasks, observations zero-padded
+to the largest task's and actions masked to each task's own; eval.csv gains a task column, eval_summary.csv the score
+(mean return / 1000, the paper's 0-1 scale). Reading order: Args; main(), the loop; its parts; prepare(), the effective
+config; Run (what is built, its checkpoint) and Logs; checkpoint files; the command line.
 """
 
 from __future__ import annotations
@@ -50,47 +46,34 @@ class Args:
     """DMC task by TD-MPC2's name (walker-run, the default; cup-catch, ...), Gymnasium id (Hopper-v5) or MyoSuite's (myo-reach)"""
     tasks: list[str] | None = None
     """multi-task training on 2 or more tasks instead of --task: names and/or named sets (mt30, walker, cheetah, cartpole)"""
-    steps: int = 1_000_000
-    """total environment steps"""
-    seed: int = 1
-    """random seed (torch, numpy, environment)"""
+    steps: int = 1_000_000  # total environment steps
+    seed: int = 1  # random seed (torch, numpy, environment)
     run_dir: str | None = None
-    """output directory (default runs/{task}__{dynamics}-k{K}__s{seed}; multi-task: the set's name or mt{N} for task)"""
+    """output directory (default runs/{task}__{block}__s{seed}, e.g. runs/walker-run__prism-k4__s1; multi-task: the set's name)"""
     resume: str | None = None
     """continue the run in this directory from its checkpoint (flags not given are taken from its config.json)"""
-    device: str = "auto"
-    """torch device: auto (CUDA if present), cpu, cuda, cuda:1, ..."""
-    threads: int = 0
-    """torch CPU threads (0: torch's default); use 1 for runs that share the machine"""
+    device: str = "auto"  # torch device: auto (CUDA if present), cpu, cuda, cuda:1, ...
+    threads: int = 0  # torch CPU threads (0: torch's default); use 1 for runs that share the machine
     compile: bool = False
     """torch.compile the planner, the world-model loss and the policy loss (TDMPC2.compile; opt-in, eager is the reference)"""
     precision: tdmpc.Precision = "fp32"
     """bf16: matmuls in bfloat16 under torch.autocast, the rest float32 (fast only with bf16 units: recent GPUs, AMX CPUs)"""
-    track: bool = False
-    """log to Weights & Biases (needs `pip install wandb`)"""
-    wandb_project: str = "prism-wm"
-    """W&B project when --track"""
-    save_video: bool = False
-    """write an MP4 of the first evaluation episode at each evaluation"""
-    eval_freq: int = 10_000
-    """evaluate every this many environment steps"""
-    eval_episodes: int = 10
-    """episodes per evaluation"""
-    checkpoint_freq: int = 10_000
-    """save checkpoint.pt every this many environment steps (at episode ends) and at the end"""
-    log_freq: int = 1000
-    """write a train.csv row every this many environment steps"""
+    track: bool = False  # log to Weights & Biases (needs `pip install wandb`)
+    wandb_project: str = "prism-wm"  # W&B project when --track
+    save_video: bool = False  # write an MP4 of the first evaluation episode at each evaluation
+    eval_freq: int = 10_000  # evaluate every this many environment steps
+    eval_episodes: int = 10  # episodes per evaluation
+    checkpoint_freq: int = 10_000  # save checkpoint.pt every this many environment steps (at episode ends) and at the end
+    log_freq: int = 1000  # write a train.csv row every this many environment steps
     seed_steps: int | None = None
     """env steps of random actions before learning (default 2 x max(1000, 5 x episode length); multi-task: whole rounds)"""
     episode_length: int | None = None
-    """agent steps per episode (default: the task's: DMC's 1000 env steps, a Gymnasium env's time limit, MyoSuite's 100,
-    over the action repeat; DMC's 500 at action repeat 2 is every published curve's)"""
-    action_repeat: int | None = None
-    """env steps per agent step (default TD-MPC2's: 2 on DMC, 1 on Gymnasium and MyoSuite)"""
+    """agent steps per episode (default the task's: DMC's 1000 env steps, a Gymnasium time limit, MyoSuite's 100; over the
+    action repeat: DMC's 500 at action repeat 2 is every published curve's)"""
+    action_repeat: int | None = None  # env steps per agent step (default TD-MPC2's: 2 on DMC, 1 on Gymnasium and MyoSuite)
     skip_nonfinite: bool = False
     """skip an update whose loss, gradient or gate weights are NaN/inf (and count it) instead of stopping the run"""
-    buffer_size: int | None = None
-    """replay capacity in environment steps (default: --steps, so nothing is overwritten)"""
+    buffer_size: int | None = None  # replay capacity in environment steps (default: --steps, so nothing is overwritten)
     preset: Literal["auto", "small", "paper"] = "auto"
     """small: the committed runs' CPU settings (width 128, latent 64, MPPI 64 x 2, batch 64, 100k env steps, 3 episodes);
     paper: TD-MPC2's defaults (model size 5, 1M env steps); auto: paper on CUDA, else small. Typed flags always win"""
@@ -118,31 +101,28 @@ def main(args: Args, typed: set[str]) -> None:
     agent, buffer, AR = run.agent, run.buffer, args.action_repeat
     step, episode, skipped = run.restore() if args.resume else (0, 0, 0)  # agent steps, episodes, skipped updates
     (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
-    logs = Logs(run, run_name, step * AR if args.resume else None)
+    logs = Logs(run, run_name, step)
     stop = Stop()
-    saved = False
-    bar = progress_bar(args.steps, step * AR)
-    last_log_step, last_time = step, time.time()
-    next_eval, next_checkpoint = run.next_eval, (step * AR // args.checkpoint_freq + 1) * args.checkpoint_freq  # env steps
+    next_checkpoint = next_multiple(step * AR, args.checkpoint_freq)  # env steps, as run.next_eval
     try:
         while step < run.total_steps and not stop.requested:
-            if step * AR >= next_eval:  # at the first episode start at or past each multiple of --eval-freq
+            if step * AR >= run.next_eval:  # at the first episode start at or past each multiple of --eval-freq
                 evaluate_tasks(run, step, logs, stop)
-                next_eval = run.next_eval = (step * AR // args.eval_freq + 1) * args.eval_freq
+                run.next_eval = next_multiple(step * AR, args.eval_freq)
             i = episode % len(run.task_names)  # round-robin over the tasks, episode by episode
             env, task = run.train_envs[i], (i if run.multitask else None)
-            obs, done, t0 = env.reset(), False, True
+            obs, done = env.reset(), False
             seen = {"obs": [obs], "action": [], "reward": []}
             while not done and not stop.requested and step < run.total_steps:  # the last episode may be cut at --steps
                 if step < run.seed_steps:  # random in the task's own dimensions, 0 in the padded ones
                     action = envs.pad(run.np_rng.uniform(-1, 1, run.task_action_dims[i]).astype(np.float32), env.action_dim)
                 else:
-                    action = agent.act(obs, t0=t0, task=task)  # masked by the planner
+                    action = agent.act(obs, t0=len(seen["action"]) == 0, task=task)  # masked by the planner
                 obs, reward, done, info = env.step(action)
                 for key, value in (("obs", obs), ("action", action), ("reward", reward)):
                     seen[key].append(value)
-                step, t0 = step + 1, False
-                bar.update(AR)
+                step += 1
+                logs.bar.update(AR)
                 if done:  # store the episode before this step's updates (pretraining then sees every seed episode)
                     store(buffer, seen, i, info["terminated"])
                 if step >= run.seed_steps and buffer.num_starts > 0:
@@ -150,27 +130,12 @@ def main(args: Args, typed: set[str]) -> None:
             if not done and seen["action"]:  # interrupted or cut at --steps: kept as a truncated episode (like a time limit)
                 store(buffer, seen, i)
             episode += 1
-            now = time.time()  # logging and checkpoints, at episode ends; the ETA at the SPS since the last row, once
-            sps = (step - last_log_step) * AR / max(now - last_time, 1e-9)  # past the seed phase (it runs far faster)
-            eta = f"{(args.steps - step * AR) / sps / 3600:5.2f} h" if sps and step > run.seed_steps else "after pretraining"
-            ep_return = sum(seen["reward"])
-            if (step - last_log_step) * AR >= args.log_freq or step >= run.total_steps:
-                row = {"step": step * AR, "agent_step": step, "episode": episode, "episode_reward": f"{ep_return:.2f}"}
-                if agent.latents is not None:  # the latest update's batch: an eigensolve per row, not per update
-                    row["latent_rank"] = f"{float(tdmpc.effective_rank(agent.latents)):.6g}"
-                row["skipped_updates"] = skipped + skipped_on_device(run, step * AR)
-                logs.write_train(row | {"sps": f"{sps:.2f}"})
-                last_log_step, last_time = step, now
+            logs.episode_end(step, episode, i, sum(seen["reward"]), skipped)
             if step * AR >= next_checkpoint or step >= run.total_steps:
                 run.save(step, episode, skipped)
-                next_checkpoint = (step * AR // args.checkpoint_freq + 1) * args.checkpoint_freq
-            bar.set_postfix_str(f"SPS {sps:.1f}, ETA {eta}", refresh=False)
-            task_name = f" ({run.task_names[i]})" if run.multitask else ""
-            progress = f"train step {step * AR:>8}/{args.steps} (agent {step}) | episode {episode}{task_name}"
-            say(f"{progress} | return {ep_return:7.1f} | SPS {sps:5.1f} | ETA {eta}")
+                next_checkpoint = next_multiple(step * AR, args.checkpoint_freq)
         if stop.requested:
             run.save(step, episode, skipped)
-            saved = True
             raise KeyboardInterrupt
         evaluate_tasks(run, step, logs, stop, final=True)
         weights = {"config": dataclasses.asdict(args), "agent": agent.weights(), "step": step}
@@ -178,14 +143,11 @@ def main(args: Args, typed: set[str]) -> None:
     except KeyboardInterrupt:
         if stop.in_eval and not stop.requested:  # abandoned evaluation: the agent is as at the last episode end
             run.save(step, episode, skipped)
-            saved = True
-        bar.close()  # before the message, which the bar's redraw would overwrite
-        interrupted(run, step, saved)
+        logs.close()  # the bar first: its redraw would overwrite the message
+        interrupted(run, step)
         sys.exit(130)
     finally:
-        bar.close()
-        if logs.wandb:
-            logs.wandb.finish()
+        logs.close()
 
 
 # ---------------------------------------------------------------- the loop's parts
@@ -219,36 +181,27 @@ def store(buffer: tdmpc.ReplayBuffer, episode: dict, task: int, terminated: bool
     buffer.add(obs, actions, rewards, task, terminated)
 
 
+def next_multiple(env_step: int, every: int) -> int:
+    """The first multiple of `every` after env_step: when the next evaluation or checkpoint is due."""
+    return (env_step // every + 1) * every
+
+
 def evaluate_tasks(run: Run, step: int, logs: Logs, stop: Stop, final: bool = False) -> None:
     """--eval-episodes episodes of every task with the planner in eval mode, each printed as it ends, under a bar of env
     steps on a terminal (an evaluation of the paper's model on a CPU takes minutes). Ctrl-C stops it at once."""
-    args, env_step, means = run.args, step * run.args.action_repeat, []
+    args, env_step, returns, successes = run.args, step * run.args.action_repeat, [], []
     total = args.eval_episodes * sum(e.episode_length for e in run.eval_envs) * args.action_repeat
     stop.in_eval = True
     with tqdm(total=total, desc=f"eval at env step {env_step}", unit="env step", leave=False, disable=None, position=1) as bar:
         for i, (name, env) in enumerate(zip(run.task_names, run.eval_envs)):
             video = run.run_dir / "videos" / (f"step{env_step}_{name}.mp4" if run.multitask else f"step{env_step}.mp4")
-            video = video if args.save_video and not final else None
-            task, successes = i if run.multitask else None, []
+            video, task = video if args.save_video and not final else None, i if run.multitask else None
             on_step = lambda: bar.update(args.action_repeat)  # noqa: E731
-            returns = evaluate(run.agent, env, args.eval_episodes, task, video, log=say, on_step=on_step, successes=successes)
-            means.append(float(np.mean(returns)))
+            solved = []  # MyoSuite's success of each episode
+            returns.append(evaluate(run.agent, env, args.eval_episodes, task, video, log=say, on_step=on_step, successes=solved))
+            successes.append(solved)
     stop.in_eval = False
-    for name, mean in zip(run.task_names, means):  # eval.csv rows (one per task), eval_summary.csv (multi-task), W&B
-        row = {"step": env_step, "reward": f"{mean:.2f}", "seed": args.seed, "task": name}
-        logs.eval.write(row | {"success": f"{np.mean(successes):.3f}"})  # MyoSuite runs only have the column
-    score, end = float(np.mean(means)) / envs.EPISODE_ENV_STEPS, " (final)" if final else ""  # DMC returns <= 1000
-    if run.multitask:
-        per_task = {t: f"{r:.2f}" for t, r in zip(run.task_names, means)}
-        logs.summary.write({"step": env_step, "score": f"{score:.4f}", "seed": args.seed, **per_task})
-        shown = ", ".join(f"{t} {r:.0f}" for t, r in zip(run.task_names, means))
-        say(f"eval  step {env_step:>8} | score {score:.3f}" + (f" | {shown}" if len(means) <= 8 else "") + end)
-    else:
-        success = f" | success {np.mean(successes):.2f}" if run.myosuite else ""
-        say(f"eval  step {env_step:>8} | return {means[0]:7.1f} +- {np.std(returns):5.1f}{success}{end}")
-    if logs.wandb:
-        per_task = {f"eval/episode_reward/{t}": r for t, r in zip(run.task_names, means)} if run.multitask else {}
-        logs.wandb.log({"eval/episode_reward": np.mean(means), "eval/score": score, **per_task}, step=env_step)
+    logs.evaluation(env_step, returns, successes, final)
 
 
 def evaluate(
@@ -323,17 +276,11 @@ class Stop:
         self.requested = True
 
 
-def interrupted(run: Run, step: int, saved: bool) -> None:
+def interrupted(run: Run, step: int) -> None:
     """The message of a stopped run, and how to continue it."""
-    kept = "checkpoint saved" if saved else "stopped at once, the last checkpoint is kept"
+    kept = "checkpoint saved" if run.saved_step == step else "stopped at once, the last checkpoint is kept"
     resume = f"continue with: python train.py --resume {run.run_dir}"
     print(f"interrupted at env step {step * run.args.action_repeat}, {kept}; {resume}", file=sys.stderr)
-
-
-def progress_bar(total: int, initial: int) -> tqdm:
-    """The bar over env steps, on a terminal only (disable=None: off when stdout is a pipe or a file)."""
-    bar_format = "{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]"
-    return tqdm(total=total, initial=initial, unit="env step", disable=None, dynamic_ncols=True, bar_format=bar_format)
 
 
 def say(line: str) -> None:
@@ -476,8 +423,7 @@ def lock_run_dir(run_dir: Path):
         f.seek(0)
         owner = f.read().strip() or "another process"
         raise UsageError(f"{run_dir} is in use by a running train.py ({owner}): wait for it to end or stop it") from None
-    f.seek(0)
-    f.truncate()
+    f.truncate(0)  # the owner, for the message above (appended: the file is opened a+)
     f.write(f"pid {os.getpid()} on {socket.gethostname()}")
     f.flush()
     return f
@@ -490,7 +436,7 @@ class Run:
 
     def __init__(self, args: Args, run_dir: Path):
         self.args, self.run_dir, self.np_rng = args, run_dir, np.random.default_rng(args.seed)
-        self.next_eval = 0  # env step of the next evaluation (saved in checkpoints)
+        self.next_eval, self.saved_step = 0, None  # env step of the next evaluation (saved); agent step of the last save
         torch.manual_seed(args.seed)
         torch.set_num_threads(args.threads or torch.get_num_threads())
         device = resolve_device(args.device)
@@ -508,7 +454,7 @@ class Run:
         self.myosuite = getattr(self.eval_envs[0], "myosuite", False)  # eval.csv gains a success column
         masks = [[1.0] * d + [0.0] * (action_dim - d) for d in self.task_action_dims]  # (num_tasks, action_dim)
         lengths = [e.episode_length for e in self.train_envs]  # per-task discounts
-        self.episode_length, self.total_steps = max(lengths), args.steps // args.action_repeat
+        self.total_steps = args.steps // args.action_repeat
         self.seed_steps = max(1000, 5 * max(lengths)) if args.seed_steps is None else args.seed_steps // args.action_repeat
         if args.seed_steps is None and args.tasks:  # whole rounds of the task cycle: as many random episodes of each task
             self.seed_steps = -(-self.seed_steps // sum(lengths)) * sum(lengths)
@@ -536,6 +482,7 @@ class Run:
         state = {"config": dataclasses.asdict(self.args), "agent": self.agent.state_dict(), "buffer": self.buffer.state_dict()}
         state |= {"rng": rng, "step": step, "next_eval": self.next_eval, "episode": episode, "skipped_updates": skipped}
         save_checkpoint(state, self.run_dir / "checkpoint.pt")
+        self.saved_step = step
 
     def restore(self) -> tuple[int, int, int]:
         """Load checkpoint.pt (it must match the config): the counters (agent step, episode = the task cycle's position,
@@ -551,45 +498,91 @@ class Run:
             env.set_rng_state(state)
         buffered = f"{self.buffer.num_steps} transitions in the buffer"
         print(f"resumed at env step {ckpt['step'] * self.args.action_repeat} (episode {ckpt['episode']}, {buffered})")
-        env_step, every = ckpt["step"] * self.args.action_repeat, self.args.eval_freq  # before next_eval: the old rule
-        legacy = env_step - env_step % every if env_step % every < self.episode_length * self.args.action_repeat else None
-        self.next_eval = ckpt.get("next_eval", legacy if legacy is not None else (env_step // every + 1) * every)
+        self.next_eval = ckpt["next_eval"]
         return ckpt["step"], ckpt["episode"], ckpt["skipped_updates"]
 
 
 class Logs:
-    """The run's outputs: eval.csv, eval_summary.csv (multi-task), train.csv and W&B; and the sums of the update metrics
-    since the last train.csv row (detached tensors: read once per row, not once per update)."""
+    """The run's outputs: the progress bar, the console, eval.csv, eval_summary.csv (multi-task), train.csv and W&B; and
+    the sums of the update metrics since the last train.csv row (detached tensors: read once per row, not per update)."""
 
-    def __init__(self, run: Run, run_name: str, resumed_at: int | None):
-        args, self.task_names, multitask, d = run.args, run.task_names, run.multitask, run.run_dir
+    def __init__(self, run: Run, run_name: str, step: int):
+        args, self.run, d = run.args, run, run.run_dir
+        resumed_at = step * args.action_repeat if args.resume else None  # rows after it are written again
         before = None if resumed_at is None else resumed_at - 1  # the evaluation at the checkpoint's step comes after it
-        columns = ["step", "reward", "seed"] + ["task"] * multitask + ["success"] * run.myosuite
+        columns = ["step", "reward", "seed"] + ["task"] * run.multitask + ["success"] * run.myosuite
         self.eval = CSVLog(d / "eval.csv", columns, before)
-        if multitask:
-            self.summary = CSVLog(d / "eval_summary.csv", ["step", "score", "seed", *self.task_names], before)
-        gate_fields = [f"gate_entropy/{t}" for t in self.task_names] if multitask and args.agent.dynamics != "mlp" else []
-        self.train = CSVLog(d / "train.csv", TRAIN_FIELDS + gate_fields, resumed_at)
-        self.wandb, self.sums, self.count = None, {}, 0
+        if run.multitask:
+            self.summary = CSVLog(d / "eval_summary.csv", ["step", "score", "seed", *run.task_names], before)
+        gates = [f"gate_entropy/{t}" for t in run.task_names] if run.multitask and args.agent.dynamics != "mlp" else []
+        self.train = CSVLog(d / "train.csv", TRAIN_FIELDS + gates, resumed_at)
+        self.wandb, self.sums, self.count, self.last_step, self.last_time = None, {}, 0, step, time.time()
         if args.track:
             import wandb  # an optional dependency
 
             self.wandb = wandb
             wandb.init(project=args.wandb_project, name=run_name, config=dataclasses.asdict(args), resume="allow", id=run_name)
+        bar_format = "{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]"  # on a terminal only (disable=None)
+        self.bar = tqdm(
+            total=args.steps, initial=resumed_at or 0, unit="env step", disable=None, dynamic_ncols=True, bar_format=bar_format
+        )
 
     def add(self, metrics: dict) -> None:
-        self.sums, self.count = {k: self.sums.get(k, 0.0) + v for k, v in metrics.items()}, self.count + 1
+        self.sums = {k: self.sums.get(k, 0.0) + v for k, v in metrics.items()}
+        self.count += 1
+
+    def episode_end(self, step: int, episode: int, i: int, ep_return: float, skipped: int) -> None:
+        """The console line of an episode of task i, the bar's SPS and ETA (at the SPS since the last row, past the seed
+        phase, which runs far faster) and, every --log-freq env steps, a train.csv row."""
+        run, AR, now = self.run, self.run.args.action_repeat, time.time()
+        sps = (step - self.last_step) * AR / max(now - self.last_time, 1e-9)
+        eta = f"{(run.args.steps - step * AR) / sps / 3600:5.2f} h" if sps and step > run.seed_steps else "after pretraining"
+        if (step - self.last_step) * AR >= run.args.log_freq or step >= run.total_steps:
+            row = {"step": step * AR, "agent_step": step, "episode": episode, "episode_reward": f"{ep_return:.2f}"}
+            if run.agent.latents is not None:  # the latest update's batch: an eigensolve per row, not per update
+                row["latent_rank"] = f"{float(tdmpc.effective_rank(run.agent.latents)):.6g}"
+            self.write_train(row | {"skipped_updates": skipped + skipped_on_device(run, step * AR), "sps": f"{sps:.2f}"})
+            self.last_step, self.last_time = step, now
+        self.bar.set_postfix_str(f"SPS {sps:.1f}, ETA {eta}", refresh=False)
+        progress = f"train step {step * AR:>8}/{run.args.steps} (agent {step}) | episode {episode}"
+        task = f" ({run.task_names[i]})" if run.multitask else ""
+        say(f"{progress}{task} | return {ep_return:7.1f} | SPS {sps:5.1f} | ETA {eta}")
 
     def write_train(self, row: dict) -> None:
         """One train.csv row: the given fields, the metric means since the last row, the per-task gate entropies."""
         if "task_samples" in self.sums:  # per-task gate entropy: mean over that task's samples in the logged updates
             samples, entropy = self.sums["task_samples"].tolist(), self.sums["task_gate_entropy_sum"].tolist()
-            row |= {f"gate_entropy/{t}": f"{h / n:.6g}" for t, h, n in zip(self.task_names, entropy, samples) if n}
+            row |= {f"gate_entropy/{t}": f"{h / n:.6g}" for t, h, n in zip(self.run.task_names, entropy, samples) if n}
         row |= {k: f"{float(v) / max(self.count, 1):.6g}" for k, v in self.sums.items() if not k.startswith("task_")}
         self.train.write(row)
         if self.wandb:
             self.wandb.log({f"train/{k}": float(v) for k, v in row.items() if k != "step"}, step=row["step"])
         self.sums, self.count = {}, 0
+
+    def evaluation(self, env_step: int, returns: list[list[float]], successes: list[list[float]], final: bool) -> None:
+        """An evaluation's rows (eval.csv: one per task; eval_summary.csv, multi-task), console line and W&B point."""
+        run, means, end = self.run, [float(np.mean(r)) for r in returns], " (final)" if final else ""
+        for name, mean, solved in zip(run.task_names, means, successes):
+            row = {"step": env_step, "reward": f"{mean:.2f}", "seed": run.args.seed, "task": name}
+            self.eval.write(row | {"success": f"{np.mean(solved):.3f}"})  # MyoSuite runs only have the column
+        score = float(np.mean(means)) / envs.EPISODE_ENV_STEPS  # DMC returns are <= 1000
+        if run.multitask:
+            per_task = {t: f"{r:.2f}" for t, r in zip(run.task_names, means)}
+            self.summary.write({"step": env_step, "score": f"{score:.4f}", "seed": run.args.seed, **per_task})
+            shown = ", ".join(f"{t} {r:.0f}" for t, r in zip(run.task_names, means))
+            say(f"eval  step {env_step:>8} | score {score:.3f}" + (f" | {shown}" if len(means) <= 8 else "") + end)
+        else:
+            success = f" | success {np.mean(successes[0]):.2f}" if run.myosuite else ""
+            say(f"eval  step {env_step:>8} | return {means[0]:7.1f} +- {np.std(returns[0]):5.1f}{success}{end}")
+        if self.wandb:
+            per_task = {f"eval/episode_reward/{t}": r for t, r in zip(run.task_names, means)} if run.multitask else {}
+            self.wandb.log({"eval/episode_reward": np.mean(means), "eval/score": score, **per_task}, step=env_step)
+
+    def close(self) -> None:
+        self.bar.close()
+        if self.wandb:
+            self.wandb.finish()
+            self.wandb = None
 
 
 class CSVLog:
@@ -693,10 +686,7 @@ def resolve_device(device: str) -> str:
 
 def cpu_has_bf16_units() -> bool:
     """Whether oneDNN finds bf16 arithmetic on this CPU (x86: AVX512-BF16 or AMX; Arm: the BF16 extension)."""
-    try:
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    except (AttributeError, RuntimeError):  # a torch build without oneDNN
-        return torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+    return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
 
 
 def bf16_warning(device: str, precision: str) -> str | None:
@@ -716,6 +706,7 @@ def block_options(cfg: tdmpc.AgentConfig) -> list[tuple[str, str]]:
         (cfg.mixture != d["mixture"].default, f"{cfg.mixture}-mixture", f"{cfg.mixture} mixture"),
         (objective, f"{cfg.gate_objective}{coef}", f"{cfg.gate_objective} objective x{coef}"),
         (objective and cfg.gate_objective == "routing" and cfg.gate_within != "task", "batchwide", "over the batch"),
+        (cfg.gate_input != d["gate_input"].default, f"{cfg.gate_input}-gate", f"gate on the {cfg.gate_input}"),
         (objective and cfg.gate_recent > 0, f"recent{cfg.gate_recent}", f"balanced on the newest {cfg.gate_recent} episodes"),
         (cfg.expert_compete > 0, f"compete{cfg.expert_compete:g}", f"competing experts x{cfg.expert_compete:g}"),
     ]

@@ -58,7 +58,8 @@ def buffer_gates(run: Path) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
     if not isinstance(head, prism.PrismBlock):
         raise SystemExit(f"{run}: the dynamics of this run has no gate (family {config['agent']['dynamics']})")
     with torch.no_grad():
-        w = head.gate(m.with_task(torch.cat([m.encode(obs, task), action], -1), task), head.tau)
+        z = m.encode(obs, task)
+        w = head.gate(m.dynamics.gate_context(z, m.with_task(torch.cat([z, action], -1), task)), head.tau)
     return w, episode, obs.numpy()
 
 

@@ -50,6 +50,8 @@ def main(cmd: PresetSpeed) -> None:
         cfg = tdmpc.AgentConfig(**settings | probe.PROBE_VARIANTS[name])
         agents[name] = tdmpc.TDMPC2(cfg, env.obs_dim, env.action_dim)
         batches[name] = ev.random_batch(agents[name], env.obs_dim)
+        if cfg.gate_recent:  # a second batch of single states, as train.py draws from the newest episodes
+            batches[name] += (None, None, (batches[name][0][0], batches[name][1][0], None))
         if cmd.compile:
             agents[name].compile()
         for _ in range(20 if cmd.compile else 5):  # warm-up

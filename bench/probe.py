@@ -44,6 +44,10 @@ DEFAULT_VARIANTS = {  # --variants' default: name -> AgentConfig overrides of PR
     "prism-responsibility1": RESPONSIBILITY | {"gate_coef": 1.0},
     "prism-responsibility0.1-T0.3": RESPONSIBILITY | {"gate_coef": 0.1, "gate_temperature": 0.3},
     "prism-responsibility-compete": RESPONSIBILITY | {"expert_compete": 0.1},
+    "prism-routing-logits": {"gate_objective": "routing", "gate_warmup": 1000, "gate_input": "logits"},
+    "prism-responsibility0.1-logits": RESPONSIBILITY | {"gate_coef": 0.1, "gate_input": "logits"},
+    "prism-responsibility0.1-recent10": RESPONSIBILITY | {"gate_coef": 0.1, "gate_recent": 10},
+    "prism-responsibility0.1-recent10-logits": RESPONSIBILITY | {"gate_coef": 0.1, "gate_recent": 10, "gate_input": "logits"},
 }
 LAB_VARIANTS = {  # named by --variants only
     "prism-tau0.25": {"tau_start": 0.25, "tau_end": 0.25},  # a sharp gate from the start
@@ -190,7 +194,8 @@ def probe_variant(cfg: tdmpc.AgentConfig, episodes: list, modes: list | None, cm
     held_obs = torch.as_tensor(np.concatenate([obs for obs, *_ in held]))
     rows, window = [], []
     for i in range(1, cmd.updates + 1):
-        metrics = agent.update(*buffer.sample(cfg.batch_size, agent.device)[:3])
+        recent = buffer.recent(cfg.batch_size, agent.device, cfg.gate_recent) if cfg.gate_recent else None  # the last episodes
+        metrics = agent.update(*buffer.sample(cfg.batch_size, agent.device)[:3], recent=recent)
         window.append({k: float(v) for k, v in metrics.items() if v.numel() == 1})  # the losses and gate statistics
         if i % cmd.every == 0:
             with torch.no_grad():
