@@ -304,8 +304,10 @@ class Dynamics(nn.Module):
 
     def __init__(self, head: nn.Module, simplex_dim: int = 8, residual: str = "none", gate_input: str = "latent"):
         super().__init__()
-        if residual not in RESIDUALS or gate_input not in GATE_INPUTS:
-            raise ValueError(f"unknown residual {residual!r} or gate input {gate_input!r}")
+        if residual not in RESIDUALS:
+            raise ValueError(f"unknown residual {residual!r}; choose one of {', '.join(RESIDUALS)}")
+        if gate_input not in GATE_INPUTS:
+            raise ValueError(f"unknown gate input {gate_input!r}; choose one of {', '.join(GATE_INPUTS)}")
         self.head, self.simnorm = head, SimNorm(simplex_dim)
         self.moe = isinstance(head, PrismBlock)
         self.residual, self.gate_input = (residual, gate_input) if self.moe else ("none", "latent")

@@ -54,12 +54,10 @@ def buffer_gates(run: Path) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
     buf = torch.load(run / "checkpoint.pt", map_location="cpu", weights_only=True)["buffer"]
     rows, episode = buffer_episodes(buf)
     obs, action, task = buf["obs"][rows], buf["action"][rows], buf["task"][rows]
-    head, m = agent.model.dynamics.head, agent.model
-    if not isinstance(head, prism.PrismBlock):
+    if not isinstance(agent.model.dynamics.head, prism.PrismBlock):
         raise SystemExit(f"{run}: the dynamics of this run has no gate (family {config['agent']['dynamics']})")
     with torch.no_grad():
-        z = m.encode(obs, task)
-        w = head.gate(m.dynamics.gate_context(z, m.with_task(torch.cat([z, action], -1), task)), head.tau)
+        w = agent.recent_gate((obs, action, task))  # the gate at any stored states, as the recent balance reads it
     return w, episode, obs.numpy()
 
 
