@@ -50,8 +50,12 @@ def load_agent(checkpoint: Path, device: str = "cpu", seed: int = 0) -> tuple[td
     """The agent a checkpoint was trained with (built from the config inside it, its weights loaded), config, eval envs."""
     state = load_checkpoint(checkpoint)
     config = state["config"]
+    try:
+        cfg = tdmpc.agent_config(config["agent"])
+    except ValueError as e:  # a run of a gate option that has since been removed
+        raise CheckpointError(f"{checkpoint}: {e}") from None
     task_envs = make_eval_envs(config, seed)
-    cfg, env, lengths = tdmpc.agent_config(config["agent"]), task_envs[0], [e.episode_length for e in task_envs]
+    env, lengths = task_envs[0], [e.episode_length for e in task_envs]
     agent = tdmpc.TDMPC2(cfg, env.obs_dim, env.action_dim, len(task_envs), episode_lengths=lengths, device=device)
     agent.load_state_dict(state["agent"])  # with the multi-task action masks (a buffer of the model)
     return agent, config, task_envs
@@ -64,7 +68,11 @@ def label(config: dict, seed: bool = True) -> str:
     update = f", {a['policy_update']} policy" if a.get("policy_update", "tdmpc2") != "tdmpc2" else ""
     update += ", no mpc" if not a.get("mpc", True) else ""
     run = f", s{config['seed']}" if seed else ""
-    return f"{describe_block(tdmpc.agent_config(a))} (size {a['model_size']}{width}{update}{run})"
+    try:
+        block = describe_block(tdmpc.agent_config(a))
+    except ValueError as e:  # a run of a gate option that has since been removed
+        raise UsageError(str(e)) from None
+    return f"{block} (size {a['model_size']}{width}{update}{run})"
 
 
 @dataclass

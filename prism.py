@@ -16,8 +16,7 @@ The LayerNorm gives the head an input of a TD-MPC2 hidden layer's scale (||m|| <
 `Dynamics` wraps a head into TD-MPC2's latent transition, by default z' = SimNorm(LayerNorm(y)) as TD-MPC2 ends; the
 paper's residual form z_{t+1} = z_t + sum_k w_k v_k is an option, because one that is an identity at initialisation
 lets the consistency loss be met by an encoder that stops moving. Three families share one interface: `prism`
-(orthogonal MoE), `moe` (the same without Gram-Schmidt) and `mlp` (TD-MPC2's monolithic net). The gate can also be
-trained toward each expert's responsibility for a transition (`responsibilities`, `responsibility_loss`).
+(orthogonal MoE), `moe` (the same without Gram-Schmidt) and `mlp` (TD-MPC2's monolithic net).
 
     python -c "import torch, prism; print(prism.PrismBlock(10, 3, num_experts=4, expert_dim=16)(torch.randn(5, 10)).shape)"
 """
@@ -29,15 +28,13 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 # what an agent that copies this file uses
-__all__ = ["PrismBlock", "Dynamics", "make_head", "gram_schmidt", "responsibilities", "responsibility_loss", "gate_entropy"]
+__all__ = ["PrismBlock", "Dynamics", "make_head", "gram_schmidt", "gate_entropy"]
 
 Family = Literal["prism", "moe", "mlp"]  # orthogonal MoE, the same without Gram-Schmidt, TD-MPC2's monolithic net
 FAMILIES = get_args(Family)
 Residual = Literal["none", "log", "linear"]
 Mixture = Literal["layernorm", "unit"]
-GateObjective = Literal["none", "routing", "responsibility"]  # what trains the gate besides the world-model loss
-GateInput = Literal["latent", "logits"]  # the dynamics gate's context: [z, a], or [SimNorm's input up to a shift, a]
-RESIDUALS, MIXTURES, GATE_OBJECTIVES, GATE_INPUTS = (get_args(t) for t in (Residual, Mixture, GateObjective, GateInput))
+RESIDUALS, MIXTURES = get_args(Residual), get_args(Mixture)
 
 
 def mish(x: torch.Tensor) -> torch.Tensor:
@@ -178,11 +175,9 @@ class PrismBlock(nn.Module):
     """The PRISM block: K experts, Gram-Schmidt (Eq. 5), a softmax gate with temperature, a shared head. With
     orthogonal=False it is the `moe` family, the paper's vanilla-MoE ablation: the same block without Gram-Schmidt.
 
-    forward(x, diagnostics=True) also returns moe_diagnostics' detached statistics and, with `gate_objective` set, the
-    weights `gate_w` with a graph to the gate only (from a detached x: a gate objective cannot move its input), and for
-    "responsibility" `expert_y` (N, K, out), each expert's own output through the shared head, the mixture being that
-    expert's v_k alone (a one-hot gate). The learner sets `tau`; `fused` computes the mixture as (w^T C) u with
-    gram_schmidt_coefficients (the compiled form); Eq. 5 as written is the reference."""
+    forward(x, diagnostics=True) also returns moe_diagnostics' detached statistics. The learner sets `tau`; `fused`
+    computes the mixture as (w^T C) u with gram_schmidt_coefficients (the compiled form); Eq. 5 as written is the
+    reference."""
 
     def __init__(
         self,
@@ -193,7 +188,6 @@ class PrismBlock(nn.Module):
         orthogonal: bool = True,
         eps: float = 1e-6,
         mixture: str = "layernorm",
-        gate_objective: str = "none",
     ):
         super().__init__()
         if mixture not in MIXTURES:
@@ -210,17 +204,14 @@ class PrismBlock(nn.Module):
         self.mixture_norm = LayerNorm(expert_dim) if mixture == "layernorm" else nn.Identity()
         self.head = nn.Linear(expert_dim, out_dim)
         self.register_buffer("tau", torch.ones(()))
-        if gate_objective not in GATE_OBJECTIVES:
-            raise ValueError(f"unknown gate objective {gate_objective!r}; choose one of {', '.join(GATE_OBJECTIVES)}")
-        self.fused, self.gate_objective = False, gate_objective
+        self.fused = False
 
-    def forward(self, x: torch.Tensor, diagnostics: bool = False, context: torch.Tensor | None = None):
-        """y (..., out) of inputs x (..., in); the gate reads `context` (..., in) when given, else x."""
+    def forward(self, x: torch.Tensor, diagnostics: bool = False):
+        """y (..., out) of inputs x (..., in), which the experts and the gate both read."""
         lead = x.shape[:-1]
         x = x.reshape(-1, x.shape[-1])  # (N, in)
-        c = x if context is None else context.reshape(-1, context.shape[-1])
         u = self.expert2(self.expert1(x)).transpose(0, 1)  # (N, K, h)
-        w = self.gate(c, self.tau)  # (N, K)
+        w = self.gate(x, self.tau)  # (N, K)
         fused = self.fused and self.orthogonal  # the moe family has no Gram-Schmidt to fuse
         if fused:  # its products are matmuls, which bf16 autocast would run in bfloat16: Eq. 5 stays float32
             with torch.autocast(x.device.type, enabled=False):
@@ -234,15 +225,7 @@ class PrismBlock(nn.Module):
             return y
         with torch.no_grad(), torch.autocast(x.device.type, enabled=False):  # V V^T (N, K, K) in float32
             gram = coef @ gram_u @ coef.transpose(-1, -2) if fused else v @ v.transpose(-1, -2)
-        info = moe_diagnostics(w, gram)
-        if self.gate_objective != "none":  # the objective trains the gate alone: from a detached c, it cannot move the latent
-            info["gate_w"] = self.gate(c.detach(), self.tau)
-        if self.gate_objective == "responsibility":  # y_k = head(LayerNorm(v_k)), (N, K, out)
-            if fused:
-                with torch.autocast(x.device.type, enabled=False):
-                    v = coef @ u  # (N, K, h), v_k = sum_j C_kj u_j
-            info["expert_y"] = self.head(self.mixture_norm(v))
-        return y, info
+        return y, moe_diagnostics(w, gram)
 
 
 def gate_entropy(w: torch.Tensor) -> torch.Tensor:
@@ -250,30 +233,10 @@ def gate_entropy(w: torch.Tensor) -> torch.Tensor:
     return -(w * torch.log(w + 1e-12)).sum(-1)
 
 
-def routing_information(w: torch.Tensor, groups: torch.Tensor | None = None, num_groups: int = 1) -> torch.Tensor:
+def routing_information(w: torch.Tensor) -> torch.Tensor:
     """H(mean_N w) - mean_N H(w) of gate weights w (N, K), I(sample; expert) under the gate: 0 for a gate giving every
-    sample the same weights, however sharp; log K for a one-hot gate using every expert equally. With groups (N,) in
-    [0, num_groups) (tasks): I(sample; expert | group), which a gate giving each task its own experts does not raise."""
-    if groups is None:
-        return gate_entropy(w.mean(0)) - gate_entropy(w).mean()
-    counts = w.new_zeros(num_groups).index_add(0, groups, w.new_ones(len(w)))  # (G,)
-    means = w.new_zeros(num_groups, w.shape[-1]).index_add(0, groups, w) / counts.clamp_min(1).unsqueeze(-1)  # (G, K)
-    return (counts * gate_entropy(means)).sum() / len(w) - gate_entropy(w).mean()
-
-
-@torch.no_grad()
-def responsibilities(w: torch.Tensor, errors: torch.Tensor, temperature: float) -> torch.Tensor:
-    """Each expert's posterior responsibility for each sample, detached: r_k proportional to w_k exp(-e_k / s) for gate
-    weights w (N, K) and each expert's own prediction error e (N, K) >= 0, with s = temperature x mean_k e_k per sample,
-    so that r depends on how much better one expert predicts a sample than the others, not on how hard the sample is."""
-    scale = temperature * errors.mean(-1, keepdim=True) + 1e-12
-    return F.softmax(torch.log(w + 1e-12) - errors / scale, dim=-1)
-
-
-def responsibility_loss(w: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
-    """Cross-entropy -mean_N sum_k r_k log w_k of gate weights w (N, K) toward responsibilities r (N, K): its gradient in
-    the gate's logits is (w - r) / tau, so each sample's weight moves to the expert that predicts it best (Jacobs et al.)."""
-    return -(r * torch.log(w + 1e-12)).sum(-1).mean()
+    sample the same weights, however sharp; log K for a one-hot gate using every expert equally."""
+    return gate_entropy(w.mean(0)) - gate_entropy(w).mean()
 
 
 @torch.no_grad()
@@ -299,18 +262,15 @@ class Dynamics(nn.Module):
     """Latent transition z' = f(z, x). MoE families, by `residual`: 'none' SimNorm(LayerNorm(head(x))), the default:
     TD-MPC2's ending, and the authors' structure; 'log' SimNorm(log z + head(x)) (a zero update returns z exactly, so
     an encoder that stops moving meets the consistency loss); 'linear' SimNorm(z + head(x)), the paper's residual as
-    printed (z_{t+1} = z_t + y). mlp: SimNorm(LayerNorm(head(x))), TD-MPC2's own. The gate reads x = [z, a, ...]
-    (gate_input 'latent') or gate_context's [log z centred within each simplex, a, ...] ('logits')."""
+    printed (z_{t+1} = z_t + y). mlp: SimNorm(LayerNorm(head(x))), TD-MPC2's own. x = [z, a] (or [z, a, e_task])."""
 
-    def __init__(self, head: nn.Module, simplex_dim: int = 8, residual: str = "none", gate_input: str = "latent"):
+    def __init__(self, head: nn.Module, simplex_dim: int = 8, residual: str = "none"):
         super().__init__()
         if residual not in RESIDUALS:
             raise ValueError(f"unknown residual {residual!r}; choose one of {', '.join(RESIDUALS)}")
-        if gate_input not in GATE_INPUTS:
-            raise ValueError(f"unknown gate input {gate_input!r}; choose one of {', '.join(GATE_INPUTS)}")
         self.head, self.simnorm = head, SimNorm(simplex_dim)
         self.moe = isinstance(head, PrismBlock)
-        self.residual, self.gate_input = (residual, gate_input) if self.moe else ("none", "latent")
+        self.residual = residual if self.moe else "none"
         self.out_norm = nn.Identity()  # TD-MPC2 ends its dynamics with LayerNorm before SimNorm
         if not self.moe:
             last = self.head[-1]
@@ -319,23 +279,10 @@ class Dynamics(nn.Module):
             self.out_norm = LayerNorm(head.head.out_features)
 
     def forward(self, z: torch.Tensor, x: torch.Tensor, diagnostics: bool = False):
-        """z' (..., L); with diagnostics also the block's info, where `expert_y` becomes `expert_z` (N, K, L): each
-        expert's own next latent, for the responsibility objective."""
-        kwargs = {"context": self.gate_context(z, x)} if self.moe else {}
-        y, info = self.head(x, diagnostics=True, **kwargs) if diagnostics and self.moe else (self.head(x, **kwargs), {})
+        """z' (..., L); with diagnostics also the block's info ({} for the mlp)."""
+        y, info = self.head(x, diagnostics=True) if diagnostics and self.moe else (self.head(x), {})
         z_next = self.end(z, y)
-        if "expert_y" in info:
-            info["expert_z"] = self.end(z.reshape(-1, 1, z.shape[-1]), info.pop("expert_y"))
         return (z_next, info) if diagnostics else z_next
-
-    def gate_context(self, z: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-        """The gate's input: x ('latent'), or x with z = SimNorm(p) replaced by p - mean(p) within each simplex ('logits'):
-        SimNorm's input up to the shift it drops, of unit scale where z's features are ~1/simplex_dim, and a function of
-        z alone (no extra state in a rollout)."""
-        if self.gate_input == "latent":
-            return x
-        log_z = torch.log(z.clamp_min(1e-6)).unflatten(-1, (-1, self.simnorm.simplex_dim))
-        return torch.cat([(log_z - log_z.mean(-1, keepdim=True)).flatten(-2), x[..., z.shape[-1] :]], -1)
 
     def end(self, z: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """The transition's ending: SimNorm of the head's output y, normalised or added to z by `residual`."""

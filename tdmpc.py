@@ -77,23 +77,6 @@ class AgentConfig:
     """prism/moe dynamics ending: none (SimNorm(LayerNorm(y)), TD-MPC2's), log (SimNorm(log z + y)), linear (SimNorm(z + y))"""
     mixture: prism.Mixture = "layernorm"
     """what the prism/moe output head reads: layernorm (LayerNorm(m), norm ~sqrt(h)) or unit (m itself, ||m|| <= 1)"""
-    gate_objective: prism.GateObjective = "none"
-    """what trains the dynamics gate besides the world-model loss: none; routing (maximise H(mean_B w) - mean_B H(w));
-    responsibility (cross-entropy toward r_k ~ w_k exp(-e_k / s), e_k expert k's own error on the next latent, and the
-    load balance H(mean_B w))"""
-    gate_coef: float = 0.01  # weight of the gate objective in the world-model loss
-    gate_warmup: int = 10_000
-    """updates over which the gate objective's weight ramps linearly from 0 (experts first, then the gate)"""
-    gate_within: Literal["task", "batch"] = "task"
-    """multi-task routing objective: I(sample; expert | task) within each task, or over the batch"""
-    gate_temperature: float = 0.1  # responsibility: s = this x the sample's mean expert error (smaller: sharper responsibilities)
-    gate_input: prism.GateInput = "latent"  # the dynamics gate reads [z, a] or [SimNorm's input (up to a shift), a]
-    gate_recent: int = 0
-    """balance the gate on recent data: the load entropy (responsibility) or the routing information (routing) of a second
-    batch of single states from the newest N episodes, the current policy's (0: of the training batch)"""
-    expert_compete: float = 0.0
-    """responsibility: weight, relative to the consistency loss, of sum_k r_k e_k: each expert trained on the transitions it
-    is responsible for (the mixture likelihood's gradient), so that the experts compete rather than only blend"""
     tau_start: float = 1.0  # gate temperature at the first update
     tau_end: float = 0.5  # gate temperature after --tau-decay-updates updates
     tau_decay_updates: int = 100_000  # number of gradient updates over which the gate temperature anneals linearly
@@ -151,17 +134,18 @@ class RunningScale(nn.Module):
         self.value.copy_(torch.where(torch.isfinite(new), new, self.value))  # a NaN batch (a skipped step) leaves it
 
 
-LOST_OPTIONS = {"gate": "linear", "gate_top_k": 0, "tau_schedule": "linear"}  # gate options removed after commit 71cc956
+# gate options that lost their experiments (RESULTS.md section 3): their default, and the last commit that has them
+LOST_OPTIONS = {"gate": ("linear", "71cc956"), "gate_top_k": (0, "71cc956"), "tau_schedule": ("linear", "71cc956")}
+LOST_OPTIONS |= {"gate_objective": ("none", "fa16d36"), "gate_input": ("latent", "fa16d36")}
 
 
 def agent_config(saved: dict) -> AgentConfig:
     """The AgentConfig of a saved run (config.json's "agent"): missing fields take their default, unknown keys are dropped.
     A gated run that used an option which lost its experiments (RESULTS.md section 3) is a ValueError naming the commit."""
-    lost = [f"{k}={saved[k]}" for k, default in LOST_OPTIONS.items() if saved.get(k, default) != default]
+    lost = {k: commit for k, (default, commit) in LOST_OPTIONS.items() if saved.get(k, default) != default}
     if lost and saved.get("dynamics") != "mlp":
-        raise ValueError(
-            f"this run used {', '.join(lost)}, removed after commit 71cc956: analyse it there (git checkout 71cc956)"
-        )
+        used, commit = ", ".join(f"{k}={saved[k]}" for k in lost), list(lost.values())[-1]  # the later commit has all
+        raise ValueError(f"this run used {used}, removed after commit {commit}: analyse it there (git checkout {commit})")
     fields = {f.name for f in dataclasses.fields(AgentConfig)}
     return AgentConfig(**{k: v for k, v in saved.items() if k in fields})
 
@@ -187,8 +171,8 @@ class WorldModel(nn.Module):
         self.encoder = prism.mlp(obs_dim + task_dim, enc_hidden, latent_dim, act=prism.SimNorm(cfg.simnorm_dim))
         xa_dim = latent_dim + action_dim + task_dim
         block = dict(mlp_dim=mlp_dim, num_experts=cfg.num_experts, expert_dim=expert_dim, eps=cfg.gs_eps, mixture=cfg.mixture)
-        head = prism.make_head(cfg.dynamics, xa_dim, latent_dim, gate_objective=cfg.gate_objective, **block)
-        self.dynamics = prism.Dynamics(head, cfg.simnorm_dim, cfg.residual, cfg.gate_input)
+        head = prism.make_head(cfg.dynamics, xa_dim, latent_dim, **block)
+        self.dynamics = prism.Dynamics(head, cfg.simnorm_dim, cfg.residual)
         self.reward = prism.make_head(cfg.dynamics, xa_dim, cfg.num_bins, **block)
         self.pi = prism.mlp(latent_dim + task_dim, [mlp_dim, mlp_dim], 2 * action_dim)
         if cfg.episodic:  # the logit of "z is a terminal state" (TD-MPC2's termination head)
@@ -335,9 +319,7 @@ class TDMPC2:
         self.defer_checks, self.skipped_steps = self.device.type == "cuda", torch.zeros((), dtype=torch.int64, device=self.device)
         self.task_ids = torch.arange(num_tasks, device=self.device)  # act()'s task index, without an upload per step
         self.prev_mean = torch.zeros(cfg.horizon, action_dim, device=self.device)
-        self.gate_ramp = torch.zeros((), device=self.device)  # the gate objective's warm-up, 0 to 1 (a tensor: no recompiles)
         self.set_tau()
-        self.ramp_gate()
 
     def compile(self) -> None:
         """torch.compile the MPPI planner and the world-model and policy losses (with backward), one graph each; optimiser
@@ -366,10 +348,6 @@ class TDMPC2:
         tau = prism.tau_schedule(self.num_updates, self.cfg.tau_start, self.cfg.tau_end, self.cfg.tau_decay_updates)
         for block in self.model.moe_blocks():
             block.tau.fill_(tau)
-
-    def ramp_gate(self) -> None:
-        """The gate objective's warm-up after num_updates: linear from 0 to 1 over cfg.gate_warmup updates."""
-        self.gate_ramp.fill_(min(self.num_updates / max(self.cfg.gate_warmup, 1), 1.0))
 
     # ---------------------------------------------------------------- planning
     @torch.no_grad()
@@ -447,10 +425,9 @@ class TDMPC2:
             discount = discount * (1 - terminal)
         return reward + discount * self.model.q(next_z, action, task, kind="min", target=True)
 
-    def update(self, obs, action, reward, task=None, terminal=None, recent=None) -> dict[str, torch.Tensor]:
+    def update(self, obs, action, reward, task=None, terminal=None) -> dict[str, torch.Tensor]:
         """One gradient step on (obs (H+1, B, O), action (H, B, A), reward (H, B, 1), task (B,) or None, terminal (H, B, 1)
-        or None: 1 where the transition ended its episode in a terminal state, episodic only), recent: ReplayBuffer.recent's
-        states for cfg.gate_recent, or None.
+        or None: 1 where the transition ended its episode in a terminal state, episodic only).
         Returns detached tensors, without a host sync: the losses, each MoE block's gate statistics, latent_health (which
         shows a collapse as it happens) and, with a task and a gated dynamics, (num_tasks,) per-task gate-entropy sums."""
         cfg, m = self.cfg, self.model
@@ -458,7 +435,7 @@ class TDMPC2:
         m.train()
         self.mark_step()
         with self.autocast():  # the forward pass only; backward runs each op in its forward's dtype
-            loss, out, zs = self.world_model_loss(obs, action, reward, task, terminal, recent)
+            loss, out, zs = self.world_model_loss(obs, action, reward, task, terminal)
         if self.cuda_graphs:  # the policy loss's graph replays into these outputs' memory: keep copies
             out, zs = {k: v.clone() for k, v in out.items()}, zs.clone()
         self.optim.zero_grad(set_to_none=True)
@@ -475,7 +452,6 @@ class TDMPC2:
         m.eval()
         self.num_updates += 1
         self.set_tau()  # planning between updates, and a resumed run, see the same temperature
-        self.ramp_gate()
         q_scale = self.scale.value.clone()
         policy = {"pi_loss": pi_loss, "pi_entropy": pi_entropy, "grad_norm": grad_norm.detach(), "q_scale": q_scale}
         return out | policy | {"tau": tau}
@@ -490,7 +466,7 @@ class TDMPC2:
         weight = self.cfg.polyak * (~skipped).float()  # a device tensor (lerp would read it on the host)
         torch._foreach_add_(targets, torch._foreach_mul(torch._foreach_sub(online, targets), weight))
 
-    def world_model_loss(self, obs, action, reward, task=None, terminal=None, recent=None):
+    def world_model_loss(self, obs, action, reward, task=None, terminal=None):
         """TD-MPC2's world-model objective: the latent rolled along the data's actions, consistency with the encoded next
         observations, two-hot reward and value losses, rho-weighted over H. Returns (loss, metrics, latents (H+1, B, L))."""
         cfg, m, H = self.cfg, self.model, self.cfg.horizon
@@ -522,10 +498,6 @@ class TDMPC2:
         out.update(latent_health(zs[0].detach(), next_z, consistency.detach(), rho))
         if infos[0]:
             mean = lambda key: torch.stack([i[key] for i in infos]).mean(0)  # noqa: E731  the dynamics', over the H steps
-            if cfg.gate_objective != "none":
-                objective, compete, gate_out = self.gate_loss(infos, next_z, rho, task, self.recent_gate(recent))
-                loss = loss + self.gate_ramp * (cfg.gate_coef * objective + cfg.consistency_coef * cfg.expert_compete * compete)
-                out |= gate_out
             out |= {"gate_entropy": mean("entropy"), "gate_routing": mean("routing"), "ortho_error": mean("ortho_error")}
             out["expert_load_max"] = mean("load").max()
             out |= {"reward_gate_entropy": reward_info["entropy"], "reward_gate_routing": reward_info["routing"]}
@@ -537,47 +509,6 @@ class TDMPC2:
                 out["task_gate_entropy_sum"] = zeros.index_add(0, task, entropy)
                 out["task_samples"] = zeros.index_add(0, task, torch.ones_like(entropy))
         return loss, out, zs.detach()
-
-    def gate_loss(self, infos: list[dict], next_z: torch.Tensor, rho: torch.Tensor, task, recent_w=None) -> tuple:
-        """The dynamics gate's objective over the H steps (infos: the block's, with `gate_w` (B, K) and, for responsibility,
-        `expert_z` (B, K, L)): minus the routing information; or the cross-entropy toward the responsibilities of the
-        experts' own predictions of next_z (H, B, L) minus the batch's load entropy H(mean_B w) (without it, the gate
-        collapses onto the expert that is best on average), rho-weighted as the consistency loss. recent_w (B', K): the gate
-        on recent states (cfg.gate_recent), whose load entropy, or routing information, replaces the batch's. Returns
-        (objective, the experts' responsibility-weighted error sum_k r_k e_k (0 for routing), metrics)."""
-        cfg, H = self.cfg, self.cfg.horizon
-        if cfg.gate_objective == "routing" and recent_w is not None:  # recent states carry no task grouping here
-            objective = prism.routing_information(recent_w)
-            return -objective, 0.0, {"gate_loss": -objective.detach()}
-        if cfg.gate_objective == "routing":
-            groups = task if cfg.gate_within == "task" else None  # None: single-task, or over the batch
-            route = lambda w: prism.routing_information(w, groups, len(self.model.action_masks))  # noqa: E731
-            objective = torch.stack([route(i["gate_w"]) for i in infos]).mean()
-            return -objective, 0.0, {"gate_loss": -objective.detach()}
-        gate_loss, balance, compete, best = 0.0, 0.0, 0.0, 0.0
-        for t, info in enumerate(infos):
-            errors = (info["expert_z"] - next_z[t].unsqueeze(-2)).pow(2).mean(-1)  # (B, K), each expert's own MSE
-            r = prism.responsibilities(info["w"], errors.detach(), cfg.gate_temperature)
-            gate_loss = gate_loss + rho[t] * prism.responsibility_loss(info["gate_w"], r)
-            balance = balance + rho[t] * prism.gate_entropy(info["gate_w"].mean(0))  # H(mean_B w): against a collapse
-            compete = compete + rho[t] * (r * errors).sum(-1).mean()
-            best = best + errors.detach().min(-1).values.mean() / H
-        metrics = {"gate_loss": gate_loss.detach() / H, "expert_best_error": best}
-        if recent_w is not None:
-            balance = rho.sum() * prism.gate_entropy(recent_w.mean(0))  # the same weight, on the current policy's states
-            metrics["recent_load_max"] = recent_w.detach().mean(0).max()
-        return (gate_loss - balance) / H, compete / H, metrics
-
-    def recent_gate(self, recent):
-        """The dynamics gate's weights (B', K) at recent (obs (B', O), action (B', A), task (B',) or None), a graph to the
-        gate only; None without recent states."""
-        if recent is None:
-            return None
-        obs, action, task = recent
-        m, block = self.model, self.model.dynamics.head
-        with torch.no_grad():
-            z = m.encode(obs, task)
-        return block.gate(m.dynamics.gate_context(z, m.with_task(torch.cat([z, action], -1), task)), block.tau)
 
     def update_pi(self, zs, task, skipped: torch.Tensor | None = None):
         """One policy-prior step on the world-model update's detached latents zs (H+1, B, L); returns (loss, mean entropy,
@@ -678,7 +609,6 @@ class TDMPC2:
         self.num_updates = int(state["num_updates"])
         self.skipped_steps.fill_(state.get("skipped_steps", 0))
         self.set_tau()
-        self.ramp_gate()
 
 
 class ReplayBuffer:
@@ -698,7 +628,6 @@ class ReplayBuffer:
         self.terminal = torch.zeros(rows, **store)  # 1 at the action that ended an episode in a terminal state
         self.starts = np.zeros(rows, np.int64)  # valid slice starts
         self.horizon, self.num_rows, self.num_starts, self.num_steps, self.num_episodes = horizon, 0, 0, 0, 0
-        self.episode_starts: list[int] = []  # each episode's first index into starts (its slices start there)
         self.rng = np.random.default_rng(seed)
 
     @property
@@ -718,7 +647,6 @@ class ReplayBuffer:
         self.terminal[r.start + length - 1] = float(terminated)
         new_starts = np.arange(self.num_rows, self.num_rows + length + 1 - self.horizon)
         self.starts[self.num_starts : self.num_starts + len(new_starts)] = new_starts
-        self.episode_starts.append(self.num_starts)
         self.num_rows, self.num_starts = self.num_rows + length + 1, self.num_starts + len(new_starts)
         self.num_steps, self.num_episodes = self.num_steps + length, self.num_episodes + 1
 
@@ -729,12 +657,6 @@ class ReplayBuffer:
         acted = rows[:-1]  # (H, B): the rows whose action, reward and terminal flag the sub-trajectory uses
         batch = (self.obs[rows], self.action[acted], self.reward[acted, None], self.task[rows[0]], self.terminal[acted, None])
         return tuple(x.to(device, non_blocking=True) for x in batch)
-
-    def recent(self, batch_size: int, device, episodes: int) -> tuple[torch.Tensor, ...]:
-        """Single states of the newest `episodes` episodes: obs (B, O), action (B, A), task (B,) on device."""
-        first = self.episode_starts[-min(episodes, len(self.episode_starts))]
-        rows = torch.from_numpy(self.starts[self.rng.integers(first, self.num_starts, batch_size)]).to(self.obs.device)
-        return tuple(x[rows].to(device, non_blocking=True) for x in (self.obs, self.action, self.task))
 
     def state_dict(self) -> dict:
         n = self.num_rows
@@ -753,5 +675,3 @@ class ReplayBuffer:
         self.starts[:s] = state["starts"].numpy()
         self.num_rows, self.num_starts, self.num_steps, self.num_episodes = state["counts"]
         self.rng.bit_generator.state = state["rng"]
-        starts = self.starts[: self.num_starts]  # consecutive within an episode, a jump at each episode's end
-        self.episode_starts = np.flatnonzero(np.r_[True, np.diff(starts) != 1]).tolist() if len(starts) else []

@@ -239,8 +239,8 @@ def test_dynamics_residual_variants():
     torch.testing.assert_close(mlp_dyn(z, x), torch.softmax(y.view(5, 2, 8), -1).view(5, 16))
 
 
-def test_gate_against_its_formula_and_the_simnorm_logits():
-    """The gate against softmax((W c + b) / tau) by hand in float64, its init; gate_input 'logits' reads SimNorm's input."""
+def test_gate_against_its_formula():
+    """The gate against softmax((W c + b) / tau) by hand in float64, its init; the dynamics' gate reads [z, a]."""
     torch.manual_seed(0)
     gate = prism.Gate(300, 4)
     assert abs(float(gate.weight.detach().std()) - 0.02) < 0.002 and not gate.bias.any()  # init: std 0.02, zero bias
@@ -250,28 +250,13 @@ def test_gate_against_its_formula_and_the_simnorm_logits():
     logits = c.double().numpy() @ gate.weight.detach().double().numpy().T + gate.bias.detach().double().numpy()
     expected = np.exp(logits / tau) / np.exp(logits / tau).sum(-1, keepdims=True)
     np.testing.assert_allclose(gate(c, torch.tensor(tau)).detach().numpy(), expected, rtol=1e-5)
-    # gate_input 'logits': the gate reads SimNorm's input p (centred per simplex) recovered from z, the experts [z, a]
-    head = prism.PrismBlock(19, 16, 4, 8, gate_objective="responsibility")
-    p, a = torch.randn(5, 16) * 2, torch.randn(5, 3)
-    z, groups = prism.SimNorm(8)(p), p.view(5, 2, 8)
-    x, context = torch.cat([z, a], -1), torch.cat([(groups - groups.mean(-1, keepdim=True)).view(5, 16), a], -1)
-    dyn = prism.Dynamics(head, 8, gate_input="logits")
-    torch.testing.assert_close(dyn.gate_context(z, x), context, rtol=1e-5, atol=1e-5)
-    torch.testing.assert_close(dyn(z, x), dyn.end(z, head(x, context=context)), rtol=1e-5, atol=1e-6)
-    gate_w = dyn(z, x, diagnostics=True)[1]["gate_w"]
-    torch.testing.assert_close(gate_w, head.gate(context, head.tau))
-    assert not torch.allclose(gate_w, head.gate(x, head.tau))
-    agent = tiny_agent("prism", gate_input="logits", gate_objective="responsibility", gate_warmup=0)  # an update trains it
-    gate_before = agent.model.dynamics.head.gate.weight.clone()
-    out = agent.update(*filled_buffer().sample(8, "cpu")[:3])
-    assert torch.isfinite(out["gate_loss"]) and not torch.equal(gate_before, agent.model.dynamics.head.gate.weight)
-    obs, action = torch.randn(6, 5), torch.rand(6, 2) * 2 - 1  # the balance on recent states reads the same context
-    w = agent.model.next(agent.model.encode(obs, None), action, None, diagnostics=True)[1]["w"]
-    torch.testing.assert_close(agent.recent_gate((obs, action, None)).detach(), w)
+    head, z, a = prism.PrismBlock(19, 16, 4, 8), prism.SimNorm(8)(torch.randn(5, 16)), torch.randn(5, 3)
+    x = torch.cat([z, a], -1)  # the dynamics' gate reads its experts' input [z, a]
+    torch.testing.assert_close(prism.Dynamics(head, 8)(z, x, diagnostics=True)[1]["w"], head.gate(x, head.tau))
 
 
 def test_routing_information_against_a_hand_count():
-    """routing_information against hand counts; its objective reaches the gate alone; the routing objective adds minus it."""
+    """routing_information, I(sample; expert) under the gate, against hand counts."""
     K = 4
     sharp_constant, balanced_one_hot = torch.eye(K)[[1] * 8], torch.eye(K)[[0, 1, 2, 3] * 2]  # one expert for all; each alike
     got = [float(prism.routing_information(w)) for w in (sharp_constant, balanced_one_hot)]
@@ -280,110 +265,6 @@ def test_routing_information_against_a_hand_count():
     h = lambda p: -sum(x * math.log(x) for x in p)  # noqa: E731
     expected = h([0.4, 0.1, 0.1, 0.4]) - h([0.7, 0.1, 0.1, 0.1])
     assert float(prism.routing_information(w)) == pytest.approx(expected, rel=1e-5)
-    per_task, tasks = torch.eye(K)[[0, 1, 2, 0, 1, 2]], torch.tensor([0, 1, 2, 0, 1, 2])  # each task its own expert:
-    got = [float(prism.routing_information(per_task, *groups)) for groups in ((), (tasks, 4))]  # routed over the batch,
-    assert got == pytest.approx([math.log(3), 0.0], abs=1e-6)  # not within a task
-    w, tasks = torch.softmax(torch.randn(9, K), -1), torch.tensor([2, 0, 2, 2, 0, 3, 3, 0, 2])  # task 1 absent
-    hand = sum((tasks == t).sum() / 9 * prism.routing_information(w[tasks == t]) for t in (0, 2, 3))  # share x I within
-    assert float(prism.routing_information(w, tasks, 4)) == pytest.approx(float(hand), rel=1e-5)
-    torch.manual_seed(0)  # the gate objective trains the gate alone
-    block = prism.PrismBlock(6, 3, num_experts=4, expert_dim=8, gate_objective="routing")
-    x = torch.randn(10, 6, requires_grad=True)
-    _, info = block(x, diagnostics=True)
-    prism.routing_information(info["gate_w"]).backward()
-    grads = {n: p.grad for n, p in block.named_parameters()}
-    assert grads["gate.weight"].abs().sum() > 0 and all(g is None for n, g in grads.items() if not n.startswith("gate."))
-    assert x.grad is None  # the latent cannot be reshaped to make routing easy
-    batch, plain = filled_buffer().sample(8, "cpu")[:3], tiny_agent(seed=0)  # in the loss: minus the dynamics gate's, ramped
-    loss0, out0, _ = seeded(plain.world_model_loss, *batch)
-    routed = tiny_agent(gate_objective="routing", gate_coef=0.5, gate_warmup=4)
-    routed.model.load_state_dict(plain.model.state_dict())
-    routed.num_updates = 2
-    routed.ramp_gate()
-    loss1 = seeded(routed.world_model_loss, *batch)[0]  # the reward gate's routing is not in the loss
-    assert float((loss0 - loss1).detach()) == pytest.approx(0.25 * float(out0["gate_routing"]), rel=1e-4, abs=1e-7)
-    assert train.block_name(routed.cfg) == "prism-k4-routing0.5"
-
-
-def test_responsibilities_against_a_hand_computation():
-    """r_k = w_k exp(-e_k / s) / sum_j w_j exp(-e_j / s), s = T mean_k e_k, by hand; its loss's gradient; the agent's loss."""
-    w, e, T = torch.tensor([[0.5, 0.3, 0.2], [0.2, 0.2, 0.6]]), torch.tensor([[1.0, 2.0, 3.0], [0.5, 0.5, 0.2]]), 0.5
-    hand = []
-    for w_row, e_row in zip(w.tolist(), e.tolist()):
-        s = T * sum(e_row) / 3
-        unnormalised = [wk * math.exp(-ek / s) for wk, ek in zip(w_row, e_row)]
-        hand.append([u / sum(unnormalised) for u in unnormalised])
-    np.testing.assert_allclose(prism.responsibilities(w, e, T).numpy(), hand, rtol=1e-5)
-    equal = prism.responsibilities(w, torch.ones(2, 3), T)  # experts that predict alike leave the gate's prior
-    np.testing.assert_allclose(equal.numpy(), w.numpy(), rtol=1e-5)
-    logits, r = torch.randn(2, 3, requires_grad=True), torch.tensor(hand)  # the cross-entropy's gradient in the logits: w - r
-    prism.responsibility_loss(torch.softmax(logits, -1), r).backward()
-    expected = (torch.softmax(logits, -1) - r).detach() / 2  # the mean over 2 samples
-    np.testing.assert_allclose(logits.grad.numpy(), expected.numpy(), atol=1e-6)
-    torch.manual_seed(0)  # the block's expert outputs: the forward with the gate replaced by each one-hot in turn
-    block = prism.PrismBlock(6, 5, num_experts=3, expert_dim=8, gate_objective="responsibility")
-    x = torch.randn(4, 6)
-    info = block(x, diagnostics=True)[1]
-    for k in range(3):  # each expert's own one-hot prediction through the shared head
-        one_hot = prism.PrismBlock(6, 5, num_experts=3, expert_dim=8)
-        one_hot.load_state_dict(block.state_dict())
-        one_hot.gate.forward = lambda c, tau, k=k: torch.eye(3)[[k] * len(c)]
-        torch.testing.assert_close(info["expert_y"][:, k], one_hot(x), rtol=1e-5, atol=1e-6)
-    block.fused = True  # the compiled form's coefficients give the same v_k
-    torch.testing.assert_close(block(x, diagnostics=True)[1]["expert_y"], info["expert_y"], rtol=1e-4, atol=1e-5)
-    agent = tiny_agent(gate_objective="responsibility", gate_coef=0.5, gate_warmup=1, seed=0)  # its objective, step by step
-    batch = filled_buffer().sample(8, "cpu")
-    plain, (obs, action) = tiny_agent(), batch[:2]
-    plain.model.load_state_dict(agent.model.state_dict())
-    agent.num_updates = 1
-    agent.ramp_gate()
-    with torch.no_grad():
-        next_z, z = agent.model.encode(obs[1:]), agent.model.encode(obs[0])
-        cross_entropy = balance = 0.0
-        for t in range(agent.cfg.horizon):
-            _, info = agent.model.next(z, action[t], diagnostics=True)
-            errors = ((info["expert_z"] - next_z[t][:, None]) ** 2).mean(-1)
-            r = prism.responsibilities(info["w"], errors, agent.cfg.gate_temperature)
-            cross_entropy += agent.cfg.rho**t * -(r * torch.log(info["w"])).sum(-1).mean() / agent.cfg.horizon
-            load = info["w"].mean(0)
-            balance += agent.cfg.rho**t * -(load * torch.log(load)).sum() / agent.cfg.horizon
-            z = agent.model.next(z, action[t])
-    loss, out, _ = seeded(agent.world_model_loss, *batch[:3])
-    assert float(out["gate_loss"]) == pytest.approx(float(cross_entropy), rel=1e-4)
-    added = float((loss - seeded(plain.world_model_loss, *batch[:3])[0]).detach())  # to the plain agent's loss:
-    assert added == pytest.approx(float(0.5 * (cross_entropy - balance)), rel=1e-4, abs=1e-6)  # (CE - load entropy) x coef
-
-
-def test_gate_balance_on_recent_episodes():
-    """ReplayBuffer.recent draws the newest episodes (resumed too); --gate-recent's load entropy: the gate's on them, by hand."""
-    buffer = tdmpc.ReplayBuffer(200, 2, 1, horizon=3, max_episode_length=20, seed=0)
-    for e in range(5):  # episode e's observations are all e; the fourth is truncated at 7 steps
-        length = 7 if e == 3 else 20
-        buffer.add(np.full((length + 1, 2), float(e)), np.full((length, 1), float(e)), np.zeros(length))
-    copy = tdmpc.ReplayBuffer(200, 2, 1, horizon=3, max_episode_length=20)
-    copy.load_state_dict(buffer.state_dict())
-    for buf in (buffer, copy):
-        obs, action, task = buf.recent(500, "cpu", episodes=2)
-        assert set(obs[:, 0].tolist()) == {3.0, 4.0} and torch.equal(obs[:, 0:1], action) and task.shape == (500,)
-        assert set(buf.recent(500, "cpu", episodes=9)[0][:, 0].tolist()) == {0.0, 1.0, 2.0, 3.0, 4.0}  # all there are
-    agent = tiny_agent(gate_objective="responsibility", gate_coef=1.0, gate_warmup=1, gate_recent=2, seed=0)
-    agent.num_updates = 1
-    agent.ramp_gate()
-    batch, recent = filled_buffer().sample(8, "cpu")[:3], tuple(filled_buffer().recent(16, "cpu", 2)[:2]) + (None,)
-    load = agent.recent_gate(recent).detach().mean(0)
-    recent_balance = float(-(load * torch.log(load)).sum()) * sum(0.5**t for t in range(3)) / 3
-    with_recent, out, _ = seeded(agent.world_model_loss, *batch, recent=recent)
-    without, plain, _ = seeded(agent.world_model_loss, *batch)
-    assert float(out["gate_loss"]) == pytest.approx(float(plain["gate_loss"]), rel=1e-6)  # the cross-entropy as before
-    infos_balance, batch_balance = float((without - with_recent).detach()), 0.0  # = recent balance - batch balance
-    with torch.no_grad():
-        z = agent.model.encode(batch[0][0])
-        for t in range(3):
-            z, info = agent.model.next(z, batch[1][t], diagnostics=True)
-            load_t = info["w"].mean(0)
-            batch_balance += 0.5**t * float(-(load_t * torch.log(load_t)).sum()) / 3
-    assert infos_balance == pytest.approx(recent_balance - batch_balance, rel=1e-4, abs=1e-6)
-    assert float(out["recent_load_max"]) == pytest.approx(float(load.max()))
 
 
 def test_tau_schedule_against_its_formula():
@@ -660,15 +541,14 @@ def test_deferred_checks_skip_a_nonfinite_step_on_the_device():
             self.count += func.overloadpacket.__name__ in ("_local_scalar_dense", "is_nonzero")
             return func(*args, **(kwargs or {}))
 
-    agent = tiny_agent(gate_objective="responsibility", gate_recent=2)
-    batch, recent = buffer.sample(8, "cpu")[:3], buffer.recent(8, "cpu", 2)
+    agent, batch = tiny_agent(), buffer.sample(8, "cpu")[:3]
     for deferred, expected in ((False, 2), (True, 0)):
         agent.defer_checks = deferred
         with Reads() as reads:
-            agent.update(*batch, recent=recent)
+            agent.update(*batch)
         assert reads.count == expected
     with Reads() as reads, torch.device("meta"):  # a tensor made without the agent's device would fail to meet it
-        agent.update(*batch, recent=recent)
+        agent.update(*batch)
         for t0 in (True, False):
             agent.act(np.zeros(5, np.float32), t0=t0)
     assert reads.count == 0
@@ -844,6 +724,11 @@ def test_run_directories_of_another_kind_are_refused(tmp_path, capsys):
     code, err = in_process(train, "--run-dir", run_dir, "--preset", "small", "--dynamics", "mlp", capsys=capsys)
     assert code == 2 and "eval.csv and train.csv but no checkpoint.pt" in err and len(err.strip().splitlines()) == 1
     assert {p.name: p.read_bytes() for p in run_dir.iterdir()} == before  # a new run once appended to its logs
+    (log := tmp_path / "log.csv").write_text("step,gate_loss,sps\n10,0.5,2\n20,0.4,3\n")  # an earlier version's columns
+    train.CSVLog(log, ["step", "sps"], keep_to=10).write({"step": 20, "sps": 4})  # resumed at 10: 20 is logged again
+    assert log.read_text() == "step,gate_loss,sps\n10,0.5,2\n20,,4\n"
+    with pytest.raises(train.UsageError, match="columns of another version"):
+        train.CSVLog(log, ["step", "new_metric"])
 
 
 # 6 episodes of 200 env steps: 2 random, then learning (200 pretraining updates, then one per agent step)
@@ -933,13 +818,16 @@ def test_small_preset_and_run_names(tmp_path):
     typed_10 = train.Args(resume=str(run_dir), eval_episodes=10)
     resumed = [train.resolve_resume(typed_10, flags) for flags in ({"resume"}, {"resume", "eval_episodes"})]
     assert [r.eval_episodes for r in resumed] == [3, 10] and resumed[1].agent.batch_size == 64
-    options = (("routing", "task", 0, 0), ("routing", "batch", 0, 0), ("responsibility", "batch", 0.1, 10))
-    cfgs = [tdmpc.AgentConfig(gate_objective=o, gate_within=w, expert_compete=c, gate_recent=n) for o, w, c, n in options]
-    names = ["prism-k4-routing0.01", "prism-k4-routing0.01-batchwide", "prism-k4-responsibility0.01-recent10-compete0.1"]
-    assert [train.block_name(c) for c in cfgs] == names and "balanced on the newest 10 episodes" in train.describe_block(cfgs[2])
-    assert train.block_name(tdmpc.AgentConfig(gate_within="batch")) == "prism-k4"  # no objective: nothing to take within
+    cfgs = [tdmpc.AgentConfig(residual="log"), tdmpc.AgentConfig(mixture="unit", residual="linear")]
+    names = ["prism-k4-log-residual", "prism-k4-linear-residual-unit-mixture"]
+    assert [train.block_name(c) for c in cfgs] == names and "unit mixture" in train.describe_block(cfgs[1])
     with pytest.raises(ValueError, match="gate=layernorm, gate_top_k=2, removed after commit 71cc956"):
         tdmpc.agent_config({"dynamics": "prism", "gate": "layernorm", "gate_top_k": 2})
+    with pytest.raises(ValueError, match="gate_top_k=2, gate_objective=routing, removed after commit fa16d36"):
+        tdmpc.agent_config({"dynamics": "prism", "gate_top_k": 2, "gate_objective": "routing"})  # the later commit
+    (run_dir / "config.json").write_text(json.dumps({"agent": {"gate_objective": "responsibility"}}))
+    with pytest.raises(ValueError, match="gate_objective=responsibility, removed after commit fa16d36"):
+        train.resolve_resume(train.Args(resume=str(run_dir)), {"resume"})  # a resume would otherwise drop the option
     mlp = tdmpc.agent_config({"dynamics": "mlp", "gate": "layernorm", "tau_schedule": "feedback", "unknown": 1})
     assert mlp == tdmpc.AgentConfig(dynamics="mlp")  # an mlp has no gate: its config loads
 
@@ -977,6 +865,7 @@ def test_kill_and_resume_matches_uninterrupted(tiny_run, tmp_path):
     [
         (["returns", "--checkpoint", "{tmp}/missing.pt"], "no such checkpoint"),
         (["returns", "--checkpoint", "{tmp}/junk.pt"], "not a readable checkpoint"),
+        (["returns", "--checkpoint", "{tmp}/removed.pt"], "gate_objective=routing, removed after commit fa16d36"),
         (["fidelity", "--checkpoints", "/nonexistent/checkpoint.pt"], "no such checkpoint"),
         (["fidelity", "--checkpoints", "/nonexistent/checkpoint.pt", "--episodes", "0"], "--episodes must be positive"),
         (["fidelity", "--checkpoints", "/nonexistent/checkpoint.pt", "--max-horizon", "0"], "--max-horizon must be positive"),
@@ -984,6 +873,8 @@ def test_kill_and_resume_matches_uninterrupted(tiny_run, tmp_path):
 )
 def test_eval_cli_errors(args, message, tmp_path, capsys):
     (tmp_path / "junk.pt").write_text("junk")
+    removed = {"task": "cartpole-swingup", "seed": 1, "agent": {"dynamics": "prism", "gate_objective": "routing"}}
+    train.save_checkpoint({"config": removed, "agent": {}, "step": 0}, tmp_path / "removed.pt")
     code, err = in_process(ev, *(a.format(tmp=tmp_path) for a in args), capsys=capsys)
     assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
 

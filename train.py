@@ -162,11 +162,9 @@ def learn(run: Run, owed: int, skipped: int, stop: Stop, logs: Logs, env_step: i
         if stop.requested:
             break
         obs, action, reward, task, terminal = run.buffer.sample(cfg.batch_size, run.agent.device)
-        balanced = cfg.gate_recent and cfg.gate_objective != "none"
-        recent = run.buffer.recent(cfg.batch_size, run.agent.device, cfg.gate_recent) if balanced else None
         task, terminal = task if run.multitask else None, terminal if cfg.episodic else None
         try:
-            logs.add(run.agent.update(obs, action, reward, task, terminal, recent))
+            logs.add(run.agent.update(obs, action, reward, task, terminal))
         except tdmpc.NonFiniteError as e:
             if not run.args.skip_nonfinite:
                 raise nonfinite_stop(run, f"{e} (env step {env_step})") from None
@@ -363,6 +361,7 @@ def resolve_resume(args: Args, typed: set[str]) -> Args:
     if not (run_dir / "config.json").is_file() or not (run_dir / "checkpoint.pt").is_file():
         raise UsageError(f"--resume {run_dir}: no config.json and checkpoint.pt there; give a run directory of train.py")
     saved = json.loads((run_dir / "config.json").read_text())
+    tdmpc.agent_config(saved.get("agent", {}))  # a ValueError for a run of an option that has since been removed
     flat = lambda d: {**{k: v for k, v in d.items() if k != "agent"}, **d["agent"]}  # noqa: E731
     default, given = flat(dataclasses.asdict(Args())), flat(dataclasses.asdict(args))
     merged = {**default, **flat(saved)}
@@ -393,7 +392,7 @@ def check_args(args: Args) -> None:
         raise UsageError(f"--num-experts {a.num_experts} must be between 1 and the expert width {expert_dim} (or raise it)")
     positive = "horizon batch_size num_samples iterations num_elites lr gs_eps tau_start tau_end temperature min_std"
     checks = [(args, "steps eval_freq eval_episodes checkpoint_freq log_freq", "positive"), (args, "seed_steps", ">= 0")]
-    checks += [(a, positive + " gate_temperature", "positive"), (a, "gate_coef gate_warmup gate_recent expert_compete", ">= 0")]
+    checks.append((a, positive, "positive"))
     for config, names, bound in checks:
         for name in names.split():
             value = getattr(config, name)
@@ -587,17 +586,18 @@ class Logs:
 
 class CSVLog:
     """Append-only CSV with a fixed header, flushed each row so a crash loses nothing already written. A resumed run
-    first drops the rows after `keep_to` (env steps): the run logs them again."""
+    first drops the rows after `keep_to` (env steps): the run logs them again. A file with more columns than `header`
+    (an earlier version's) keeps its header, the dropped columns left empty."""
 
     def __init__(self, path: Path, header: list[str], keep_to: int | None = None):
         lines = path.read_text().splitlines(keepends=True) if path.is_file() else []
         old = lines[0].rstrip("\n").split(",") if lines else None
-        if keep_to is not None and old == header:
-            path.write_text("".join(lines[:1] + [ln for ln in lines[1:] if int(ln.split(",", 1)[0]) <= keep_to]))
-        if old not in (None, header):
+        if old is not None and not set(header) <= set(old):
             raise UsageError(f"{path} has the columns of another version of train.py: start a new run (another --run-dir)")
+        if keep_to is not None and old is not None:
+            path.write_text("".join(lines[:1] + [ln for ln in lines[1:] if int(ln.split(",", 1)[0]) <= keep_to]))
         self.file = open(path, "a", newline="")
-        self.writer = csv.DictWriter(self.file, fieldnames=header, extrasaction="ignore")
+        self.writer = csv.DictWriter(self.file, fieldnames=old or header, extrasaction="ignore")
         if old is None:
             self.writer.writeheader()
 
@@ -608,8 +608,7 @@ class CSVLog:
 
 TRAIN_FIELDS = """step agent_step episode episode_reward sps skipped_updates consistency_loss reward_loss value_loss
 pi_loss pi_entropy grad_norm q_scale tau latent_var latent_rank identity_ratio gate_entropy gate_routing ortho_error
-expert_load_max reward_gate_entropy reward_gate_routing reward_expert_load_max gate_loss expert_best_error
-recent_load_max termination_loss""".split()
+expert_load_max reward_gate_entropy reward_gate_routing reward_expert_load_max termination_loss""".split()
 
 
 # ---------------------------------------------------------------- checkpoint files
@@ -699,16 +698,10 @@ def bf16_warning(device: str, precision: str) -> str | None:
 
 def block_options(cfg: tdmpc.AgentConfig) -> list[tuple[str, str]]:
     """The block's non-default settings as (run-name part, description): [("log-residual", "log residual"), ...]."""
-    d, coef = tdmpc.AgentConfig.__dataclass_fields__, f"{cfg.gate_coef:g}"
-    objective = cfg.gate_objective != "none"
+    d = tdmpc.AgentConfig.__dataclass_fields__
     options = [
         (cfg.residual != d["residual"].default, f"{cfg.residual}-residual", f"{cfg.residual} residual"),
         (cfg.mixture != d["mixture"].default, f"{cfg.mixture}-mixture", f"{cfg.mixture} mixture"),
-        (objective, f"{cfg.gate_objective}{coef}", f"{cfg.gate_objective} objective x{coef}"),
-        (objective and cfg.gate_objective == "routing" and cfg.gate_within != "task", "batchwide", "over the batch"),
-        (cfg.gate_input != d["gate_input"].default, f"{cfg.gate_input}-gate", f"gate on the {cfg.gate_input}"),
-        (objective and cfg.gate_recent > 0, f"recent{cfg.gate_recent}", f"balanced on the newest {cfg.gate_recent} episodes"),
-        (cfg.expert_compete > 0, f"compete{cfg.expert_compete:g}", f"competing experts x{cfg.expert_compete:g}"),
     ]
     return [(name, text) for differs, name, text in options if differs]
 

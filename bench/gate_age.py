@@ -57,7 +57,8 @@ def buffer_gates(run: Path) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
     if not isinstance(agent.model.dynamics.head, prism.PrismBlock):
         raise SystemExit(f"{run}: the dynamics of this run has no gate (family {config['agent']['dynamics']})")
     with torch.no_grad():
-        w = agent.recent_gate((obs, action, task))  # the gate at any stored states, as the recent balance reads it
+        task = task if agent.model.multitask else None
+        w = agent.model.next(agent.model.encode(obs, task), action, task, diagnostics=True)[1]["w"]  # (N, K)
     return w, episode, obs.numpy()
 
 

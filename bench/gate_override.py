@@ -2,8 +2,10 @@
 the uniform mixture (w = 1/K), and replaced by its own argmax (a one-hot w), on the same evaluation episodes (seeds).
 A gate whose switching costs the planner scores higher uniform; one whose experts specialised loses there.
 
-    python bench/gate_override.py --checkpoints runs/walker-run__prism-k4-responsibility0.1-recent10__small-v3-compile__s1/model.pt \
+    python bench/gate_override.py --checkpoints runs/walker-run__prism-k4__small-v3__s1/model.pt \
         --episodes 5 --out results/analysis/gate-override.csv
+
+The rows of the responsibility objective (since removed) in results/analysis/gate-override.csv ran at commit fa16d36.
 """
 
 import sys

@@ -2,11 +2,12 @@
 variants, timed in one process one call of each in turn (a rotating order), one thread; ratios to the mlp are medians
 of per-round ratios, so a slow spell of the machine hits every variant alike.
 
-    python bench/preset_speed.py --variants mlp prism prism-routing --rounds 40 --out results/speed-preset-small.csv
+    python bench/preset_speed.py --variants mlp prism --rounds 40 --out results/speed-preset-small.csv
     python bench/preset_speed.py --variants mlp prism --compile --out results/speed-preset-small-compiled.csv
 
 The rows prism-layernorm-gate* and prism-routing-gate of results/speed-preset-small*.csv (the layernorm gate and top-2,
-since removed) come from this script at commit 71cc956.
+since removed) come from this script at commit 71cc956; results/speed-preset-small-responsibility*.csv (the gate
+objectives, the logits input and the recent balance, since removed) at fa16d36.
 """
 
 import statistics
@@ -50,8 +51,6 @@ def main(cmd: PresetSpeed) -> None:
         cfg = tdmpc.AgentConfig(**settings | probe.PROBE_VARIANTS[name])
         agents[name] = tdmpc.TDMPC2(cfg, env.obs_dim, env.action_dim)
         batches[name] = ev.random_batch(agents[name], env.obs_dim)
-        if cfg.gate_recent:  # a second batch of single states, as train.py draws from the newest episodes
-            batches[name] += (None, None, (batches[name][0][0], batches[name][1][0], None))
         if cmd.compile:
             agents[name].compile()
         for _ in range(20 if cmd.compile else 5):  # warm-up

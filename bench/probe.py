@@ -3,8 +3,7 @@ latent health, both gates' entropy, routing information and largest load, and at
 mode of held-out transitions, against shuffled labels.
 
     python bench/probe.py --data synthetic --updates 3000 --every 1000 --out results/probe-synthetic.csv
-    python bench/probe.py --data synthetic-offset --variants prism prism-routing prism-responsibility0.1 \
-        prism-responsibility1 --updates 2000 --every 1000 --out results/probe-synthetic-offset.csv
+    python bench/probe.py --data synthetic-offset --variants prism moe --updates 2000 --every 1000
     python bench/probe.py --data agent --checkpoint runs/walker-run__prism-k4__small-v3__s1/model.pt
     python bench/probe.py --data random --variants mlp prism prism-earlier prism-unit-mixture prism-log-residual \
         prism-linear-residual moe prism-full-width --updates 1000 --every 250 --out results/probe.csv
@@ -12,7 +11,8 @@ mode of held-out transitions, against shuffled labels.
         --out results/probe-gate-temperature.csv
 
 results/probe.csv and results/probe-gate-temperature.csv were made before the deterministic TD target; the rows of the
-layernorm gate, top-2 and the feedback temperature (options since removed) by `python eval.py probe` at commit 71cc956.
+layernorm gate, top-2 and the feedback temperature (options since removed) by `python eval.py probe` at commit 71cc956;
+those of the routing and responsibility objectives, the logits input and the recent balance by this file at fa16d36.
 """
 
 import sys
@@ -33,21 +33,10 @@ import train  # noqa: E402
 from train import UsageError  # noqa: E402
 
 PROBE_SETTINGS = {"model_size": 1, "mlp_dim": 128, "enc_dim": 128, "latent_dim": 64, "batch_size": 64}
-RESPONSIBILITY = {"gate_objective": "responsibility", "gate_warmup": 1000}  # ramps in over 1000 probe updates
 DEFAULT_VARIANTS = {  # --variants' default: name -> AgentConfig overrides of PROBE_SETTINGS ("prism": the default agent)
     "mlp": {"dynamics": "mlp"},
     "prism": {},
     "moe": {"dynamics": "moe"},
-    "prism-routing": {"gate_objective": "routing", "gate_warmup": 1000},
-    "prism-responsibility": RESPONSIBILITY,
-    "prism-responsibility0.1": RESPONSIBILITY | {"gate_coef": 0.1},
-    "prism-responsibility1": RESPONSIBILITY | {"gate_coef": 1.0},
-    "prism-responsibility0.1-T0.3": RESPONSIBILITY | {"gate_coef": 0.1, "gate_temperature": 0.3},
-    "prism-responsibility-compete": RESPONSIBILITY | {"expert_compete": 0.1},
-    "prism-routing-logits": {"gate_objective": "routing", "gate_warmup": 1000, "gate_input": "logits"},
-    "prism-responsibility0.1-logits": RESPONSIBILITY | {"gate_coef": 0.1, "gate_input": "logits"},
-    "prism-responsibility0.1-recent10": RESPONSIBILITY | {"gate_coef": 0.1, "gate_recent": 10},
-    "prism-responsibility0.1-recent10-logits": RESPONSIBILITY | {"gate_coef": 0.1, "gate_recent": 10, "gate_input": "logits"},
 }
 LAB_VARIANTS = {  # named by --variants only
     "prism-tau0.25": {"tau_start": 0.25, "tau_end": 0.25},  # a sharp gate from the start
@@ -194,8 +183,7 @@ def probe_variant(cfg: tdmpc.AgentConfig, episodes: list, modes: list | None, cm
     held_obs = torch.as_tensor(np.concatenate([obs for obs, *_ in held]))
     rows, window = [], []
     for i in range(1, cmd.updates + 1):
-        recent = buffer.recent(cfg.batch_size, agent.device, cfg.gate_recent) if cfg.gate_recent else None  # the last episodes
-        metrics = agent.update(*buffer.sample(cfg.batch_size, agent.device)[:3], recent=recent)
+        metrics = agent.update(*buffer.sample(cfg.batch_size, agent.device)[:3])
         window.append({k: float(v) for k, v in metrics.items() if v.numel() == 1})  # the losses and gate statistics
         if i % cmd.every == 0:
             with torch.no_grad():

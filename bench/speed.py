@@ -65,13 +65,6 @@ class BenchSpeed(ev.Speed):
     """also time official TD-MPC2 at each size: the tdmpc2/ directory of a CPU-patched checkout (bench/README.md)"""
     official_python: str = "python"
     """the Python of official's environment (a venv with tensordict, torchrl, hydra-core)"""
-    gate_objective: prism.GateObjective = tdmpc.AgentConfig.gate_objective  # train.py's default, read from AgentConfig
-    """train.py --gate-objective (on from the first update here: no warm-up)"""
-
-
-def gate_options(cmd: "BenchSpeed", family: str) -> dict:
-    """The AgentConfig settings of --gate-objective (none for the mlp, which has no gate)."""
-    return {} if family == "mlp" else {"gate_objective": cmd.gate_objective, "gate_warmup": 0}
 
 
 def fresh_processes():
@@ -105,9 +98,9 @@ def fused_form(cmd: BenchSpeed) -> bool | None:
 
 
 def timed_agent(cmd: BenchSpeed, size, family, num_experts, mlp_dim, env, compile: bool):
-    """eval.speed_agent with the gate options, PRISM in --gram-schmidt's form (compilation is lazy: this form is traced)."""
+    """eval.speed_agent with PRISM in --gram-schmidt's form (compilation is lazy: this form is traced)."""
     timed = dataclasses.replace(cmd, compile=compile)
-    agent = ev.speed_agent(timed, size, family, num_experts, env, mlp_dim=mlp_dim, **gate_options(cmd, family))
+    agent = ev.speed_agent(timed, size, family, num_experts, env, mlp_dim=mlp_dim)
     for block in agent.model.moe_blocks() if fused_form(cmd) is not None else []:
         block.fused = fused_form(cmd)
     return agent, ev.random_batch(agent, env.obs_dim)
