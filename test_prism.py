@@ -673,6 +673,10 @@ def test_replay_buffer_and_checkpoint_round_trips(tmp_path):
     torch.save({"weights": torch.zeros(1)}, tmp_path / "other.pt")
     with pytest.raises(train.CheckpointError, match="not a PRISM-WM checkpoint"):
         train.load_checkpoint(tmp_path / "other.pt")
+    config = {"task": "x", "agent": dataclasses.asdict(tdmpc.AgentConfig())}  # a run older than a field resumes
+    train.load_checkpoint(path, config=config)  # its config lacks every field: each at its default matches
+    with pytest.raises(train.CheckpointError, match="trained with lr=0.0003, not 0.001"):
+        train.load_checkpoint(path, config=config | {"agent": config["agent"] | {"lr": 1e-3}})
 
 
 # -------------------------------------------------------------------- train.py / eval.py as a user runs them

@@ -662,8 +662,9 @@ def load_checkpoint(path: Path, config: dict | None = None, keys=("agent",)) -> 
         raise CheckpointError(f"{path} has checkpoint version {state['version']}, this code reads {CHECKPOINT_VERSION}")
     if config is not None:
         saved = state.get("config", {})
-        for name in ["task", "tasks"] + [f.name for f in dataclasses.fields(tdmpc.AgentConfig)]:
-            a, b = (c.get("agent", {}).get(name, c.get(name)) for c in (saved, config))
+        agent_defaults = {f.name: f.default for f in dataclasses.fields(tdmpc.AgentConfig)}  # a field newer than the run
+        for name in ["task", "tasks", *agent_defaults]:
+            a, b = (c.get("agent", {}).get(name, c.get(name, agent_defaults.get(name))) for c in (saved, config))
             if a != b:
                 raise CheckpointError(f"{path} was trained with {name}={a!r}, not {b!r}: use the run's config or a new run")
     return state
