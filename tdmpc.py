@@ -615,7 +615,9 @@ class ReplayBuffer:
     """Preallocated episodes (obs (L+1, O), action (L, A), reward (L,)) in contiguous rows, row i holding obs_i and the
     action taken / reward received from it; samples sub-trajectories of horizon+1 observations within one episode.
     The rows are torch tensors: on the GPU when they fit in a quarter of its free memory (a batch is then one gather
-    there, TD-MPC2's choice), else in host memory, pinned when a GPU reads them. The indices are drawn on the host."""
+    there, TD-MPC2's choice), else in host memory, pinned when a GPU reads them. The indices are drawn on the host.
+    capacity counts steps; the rows allow one extra observation per full-length episode, and grow when episodes that
+    terminate early need more."""
 
     def __init__(self, capacity: int, obs_dim: int, action_dim: int, horizon: int, max_episode_length: int, seed=0, device="cpu"):
         rows = capacity + capacity // max(max_episode_length, 1) + 1  # one extra obs row per episode
@@ -627,7 +629,8 @@ class ReplayBuffer:
         self.reward, self.task = torch.zeros(rows, **store), torch.zeros(rows, dtype=torch.int64, **store)
         self.terminal = torch.zeros(rows, **store)  # 1 at the action that ended an episode in a terminal state
         self.starts = np.zeros(rows, np.int64)  # valid slice starts
-        self.horizon, self.num_rows, self.num_starts, self.num_steps, self.num_episodes = horizon, 0, 0, 0, 0
+        self.capacity, self.horizon, self.num_rows, self.num_starts, self.num_steps = capacity, horizon, 0, 0, 0
+        self.num_episodes = 0
         self.rng = np.random.default_rng(seed)
 
     @property
@@ -638,8 +641,9 @@ class ReplayBuffer:
     def add(self, obs: np.ndarray, action: np.ndarray, reward: np.ndarray, task: int = 0, terminated: bool = False) -> None:
         """One episode; terminated: it ended in a terminal state (not at a time limit or an interruption)."""
         length = len(action)
-        if self.num_rows + length + 1 > len(self.obs):
+        if self.num_steps + length > self.capacity:
             raise RuntimeError(f"replay buffer full ({self.num_steps} steps): raise --buffer-size")
+        self.reserve(self.num_rows + length + 1)
         r = slice(self.num_rows, self.num_rows + length + 1)  # the episode's L+1 rows; the last has no action or reward
         self.obs[r] = torch.as_tensor(obs)
         self.action[r][:length], self.reward[r][:length] = torch.as_tensor(action), torch.as_tensor(reward)
@@ -665,10 +669,25 @@ class ReplayBuffer:
         counts = [self.num_rows, self.num_starts, self.num_steps, self.num_episodes]
         return state | {"counts": counts, "rng": self.rng.bit_generator.state}
 
+    def reserve(self, rows: int) -> None:
+        """Room for `rows` rows: the tensors grow by at least a quarter when short episodes' extra rows outrun them."""
+        if rows <= len(self.obs):
+            return
+        size = max(rows, len(self.obs) * 5 // 4)
+        for key in ("obs", "action", "reward", "task", "terminal"):
+            old = getattr(self, key)
+            grown = torch.zeros(size, *old.shape[1:], dtype=old.dtype, device=old.device, pin_memory=old.is_pinned())
+            grown[: len(old)] = old
+            setattr(self, key, grown)
+        self.starts = np.concatenate([self.starts, np.zeros(size - len(self.starts), np.int64)])
+
     def load_state_dict(self, state: dict) -> None:
-        n, s = state["counts"][0], state["counts"][1]
-        if n > len(self.obs):
-            raise ValueError(f"checkpoint buffer holds {n} rows, this run's has room for {len(self.obs)}: raise --buffer-size")
+        n, s, steps = state["counts"][0], state["counts"][1], state["counts"][2]
+        if steps > self.capacity:
+            raise ValueError(
+                f"checkpoint buffer holds {steps} steps, this run's has room for {self.capacity}: raise --buffer-size"
+            )
+        self.reserve(n)
         for key in ("obs", "action", "reward", "task"):
             getattr(self, key)[:n] = state[key]
         self.terminal[:n] = state["terminal"] if "terminal" in state else 0.0  # before terminations: none

@@ -656,6 +656,15 @@ def test_replay_buffer_and_checkpoint_round_trips(tmp_path):
     copy = tdmpc.ReplayBuffer(40, 5, 2, 3, 10)
     copy.load_state_dict(buffer.state_dict())
     assert all(torch.equal(a, b) for a, b in zip(copy.sample(64, "cpu"), buffer.sample(64, "cpu")))
+    short = tdmpc.ReplayBuffer(100, 1, 1, horizon=1, max_episode_length=50)  # rows for 2 full episodes' extra observations
+    for e in range(25):  # episodes that terminate after 4 steps: 125 rows for 100 steps
+        short.add(np.arange(5.0)[:, None] + 10 * e, np.full((4, 1), float(e)), np.zeros(4), terminated=True)
+    obs, action = short.sample(1000, "cpu")[:2]
+    assert short.num_steps == 100 and torch.equal(obs[1] - obs[0], torch.ones(1000, 1)) and torch.equal(obs[0] // 10, action[0])
+    with pytest.raises(RuntimeError, match=r"replay buffer full \(100 steps\)"):
+        short.add(np.zeros((2, 1)), np.zeros((1, 1)), np.zeros(1))
+    (copy := tdmpc.ReplayBuffer(100, 1, 1, horizon=1, max_episode_length=50)).load_state_dict(short.state_dict())
+    assert torch.equal(copy.obs[:125], short.obs[:125]) and copy.num_episodes == 25
     agent, buffer = tiny_agent(seed=0), filled_buffer()
     for _ in range(2):
         agent.update(*buffer.sample(8, "cpu")[:3])
