@@ -682,7 +682,7 @@ class ReplayBuffer:
         self.starts = np.concatenate([self.starts, np.zeros(size - len(self.starts), np.int64)])
 
     def load_state_dict(self, state: dict) -> None:
-        n, s, steps = state["counts"][0], state["counts"][1], state["counts"][2]
+        n, s, steps = state["counts"][:3]  # rows, slice starts, steps
         if steps > self.capacity:
             raise ValueError(
                 f"checkpoint buffer holds {steps} steps, this run's has room for {self.capacity}: raise --buffer-size"

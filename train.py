@@ -392,7 +392,7 @@ def check_args(args: Args) -> None:
         raise UsageError(f"--num-experts {a.num_experts} must be between 1 and the expert width {expert_dim} (or raise it)")
     positive = "horizon batch_size num_samples iterations num_elites lr gs_eps tau_start tau_end temperature min_std"
     checks = [(args, "steps eval_freq eval_episodes checkpoint_freq log_freq", "positive"), (args, "seed_steps", ">= 0")]
-    checks.append((a, positive, "positive"))
+    checks += [(a, positive, "positive")]
     for config, names, bound in checks:
         for name in names.split():
             value = getattr(config, name)
@@ -660,12 +660,11 @@ def load_checkpoint(path: Path, config: dict | None = None, keys=("agent",)) -> 
         raise CheckpointError(f"{path} is not a PRISM-WM checkpoint (written by train.py)")
     if state["version"] != CHECKPOINT_VERSION:
         raise CheckpointError(f"{path} has checkpoint version {state['version']}, this code reads {CHECKPOINT_VERSION}")
-    if config is not None:
-        saved = state.get("config", {})
-        agent_defaults = {f.name: f.default for f in dataclasses.fields(tdmpc.AgentConfig)}  # a field newer than the run
-        for name in ["task", "tasks", *agent_defaults]:
-            a, b = (c.get("agent", {}).get(name, c.get(name, agent_defaults.get(name))) for c in (saved, config))
-            if a != b:
+    if config is not None:  # compared as agent_config reads them: a field newer than the run is at its default
+        agent = lambda c: dataclasses.asdict(tdmpc.agent_config(c.get("agent", {})))  # noqa: E731
+        saved, wanted = ({"task": c.get("task"), "tasks": c.get("tasks"), **agent(c)} for c in (state.get("config", {}), config))
+        for name, b in wanted.items():
+            if (a := saved[name]) != b:
                 raise CheckpointError(f"{path} was trained with {name}={a!r}, not {b!r}: use the run's config or a new run")
     return state
 
