@@ -313,8 +313,9 @@ def read_curve(path: Path, task: str | None = None, divide: int = 1, column: str
 SCORE = "mean normalised score"  # the multi-task panel: the paper's 0-1 score against total env steps (eval_summary.csv)
 
 
-def run_curve(run: Path, run_tasks: list[str], panel: str) -> dict[int, float]:
-    """A run's {step: value} on a panel ({} if none): its mean return per env step on that task, or eval_summary's score."""
+def run_curve(run: Path, run_tasks: list[str], panel: str, grid: int = 1) -> dict[int, float]:
+    """A run's {step: value} on a panel ({} if none): its mean return per env step on that task, or eval_summary's score;
+    steps floored to multiples of grid (an evaluation waits for the episode to end, so with terminations seeds differ)."""
     if panel == SCORE:
         summary = run / "eval_summary.csv"
         scored = len(run_tasks) > 1 and summary.is_file()
@@ -322,16 +323,20 @@ def run_curve(run: Path, run_tasks: list[str], panel: str) -> dict[int, float]:
     if panel not in run_tasks:
         return {}
     column = "success" if panel in envs.MYOSUITE else "reward"  # MyoSuite: TD-MPC2's success rate
-    curve = read_curve(run / "eval.csv", panel if len(run_tasks) > 1 else None, len(run_tasks), column)
+    curve = {}
+    for step, values in read_curve(run / "eval.csv", panel if len(run_tasks) > 1 else None, len(run_tasks), column).items():
+        curve.setdefault(step // grid * grid, []).extend(values)
     return {s: float(np.mean(v)) for s, v in curve.items()}
 
 
 def plot_panel(ax, panel: str, runs: list, cmd: Curves, multitask: bool) -> list[dict]:
-    """One panel: each run's curve (--group-seeds: a label's mean at the steps all its runs have, 95% Student-t interval, as
-    a bootstrap of 2-5 seeds is far too narrow), on a task's panel the published curves up to the longest run; CSV rows."""
+    """One panel: each run's curve (--group-seeds: a label's mean at the --eval-freq steps all its runs have, 95% Student-t
+    interval, as a bootstrap of 2-5 seeds is far too narrow), on a task's panel the published curves up to the longest run;
+    CSV rows."""
     curves, table = {}, []  # (label, number of tasks, run or None when pooled) -> one {step: value} per run
     for name, run_tasks, run in runs:
-        if curve := run_curve(run, run_tasks, panel):
+        grid = json.loads((run / "config.json").read_text())["eval_freq"] if cmd.group_seeds and len(run_tasks) == 1 else 1
+        if curve := run_curve(run, run_tasks, panel, grid):
             curves.setdefault((name, len(run_tasks), None if cmd.group_seeds else run), []).append(curve)
     for (name, num_tasks, _), seeds in curves.items():
         steps = sorted(set.intersection(*(set(c) for c in seeds)))

@@ -911,12 +911,13 @@ def fake_run(run_dir, config, evals, summary=None):
 
 
 def test_curves_group_seeds_and_published_curves(tmp_path, figures):
-    """--group-seeds: a line per family, the mean over seeds and Student-t band by hand, in the CSV; published/ ships."""
+    """--group-seeds: a line per family, the mean over seeds at --eval-freq steps and Student-t band by hand, in the CSV;
+    published/ ships."""
     run = "walker-run__prism-k4__small-v3__s1"  # the default block's settings
     config = json.loads((ROOT / "runs" / run / "config.json").read_text())
     runs, curves = [], {("prism", 1): [10.0, 100.0, 300.0], ("prism", 2): [20.0, 140.0], ("mlp", 1): [5.0, 50.0]}
-    for (family, seed), rewards in curves.items():  # evaluations every 10k steps
-        evals = "step,reward,seed\n" + "".join(f"{10_000 * i},{r},{seed}\n" for i, r in enumerate(rewards))
+    for (family, seed), rewards in curves.items():  # evaluations every 10k steps, seed 2's at the episode end after each
+        evals = "step,reward,seed\n" + "".join(f"{10_000 * i + 90 * i * (seed - 1)},{r},{seed}\n" for i, r in enumerate(rewards))
         agent = config["agent"] | {"dynamics": family}
         runs.append(fake_run(tmp_path / f"{family}{seed}", config | {"seed": seed, "agent": agent}, evals))
     ev.run_curves(ev.Curves(runs=runs, out=tmp_path / "c.png", group_seeds=True))
