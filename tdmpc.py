@@ -616,8 +616,11 @@ class ReplayBuffer:
     action taken / reward received from it; samples sub-trajectories of horizon+1 observations within one episode.
     The rows are torch tensors: on the GPU when they fit in a quarter of its free memory (a batch is then one gather
     there, TD-MPC2's choice), else in host memory, pinned when a GPU reads them. The indices are drawn on the host.
-    capacity counts steps; the rows allow one extra observation per full-length episode, and grow when episodes that
-    terminate early need more."""
+    An episode that terminates is followed by horizon - 1 absorbing transitions (its terminal observation again, action 0,
+    reward 0, terminal 1), so that a sub-trajectory can start at its terminal action: the termination head, reward and Q
+    then learn the terminal state at every rollout step the planner queries, not only at the last (official TD-MPC2's
+    slices end at an episode's last observation). capacity counts steps; the rows allow one extra observation per
+    full-length episode, and grow when episodes that terminate early need more."""
 
     def __init__(self, capacity: int, obs_dim: int, action_dim: int, horizon: int, max_episode_length: int, seed=0, device="cpu"):
         rows = capacity + capacity // max(max_episode_length, 1) + 1  # one extra obs row per episode
@@ -640,18 +643,18 @@ class ReplayBuffer:
 
     def add(self, obs: np.ndarray, action: np.ndarray, reward: np.ndarray, task: int = 0, terminated: bool = False) -> None:
         """One episode; terminated: it ended in a terminal state (not at a time limit or an interruption)."""
-        length = len(action)
+        length, absorbing = len(action), (self.horizon - 1 if terminated else 0)
         if self.num_steps + length > self.capacity:
             raise RuntimeError(f"replay buffer full ({self.num_steps} steps): raise --buffer-size")
-        self.reserve(self.num_rows + length + 1)
-        r = slice(self.num_rows, self.num_rows + length + 1)  # the episode's L+1 rows; the last has no action or reward
-        self.obs[r] = torch.as_tensor(obs)
+        self.reserve(self.num_rows + length + absorbing + 1)
+        r = slice(self.num_rows, self.num_rows + length + absorbing + 1)  # the last row has no action or reward
+        self.obs[r] = torch.as_tensor(obs[np.minimum(np.arange(length + absorbing + 1), length)])  # absorbing: obs_L again
+        self.action[r], self.reward[r], self.task[r], self.terminal[r] = 0.0, 0.0, task, 0.0
         self.action[r][:length], self.reward[r][:length] = torch.as_tensor(action), torch.as_tensor(reward)
-        self.task[r], self.terminal[r] = task, 0.0
-        self.terminal[r.start + length - 1] = float(terminated)
-        new_starts = np.arange(self.num_rows, self.num_rows + length + 1 - self.horizon)
+        self.terminal[r][length - 1 : length + absorbing] = float(terminated)
+        new_starts = np.arange(self.num_rows, r.stop - self.horizon)
         self.starts[self.num_starts : self.num_starts + len(new_starts)] = new_starts
-        self.num_rows, self.num_starts = self.num_rows + length + 1, self.num_starts + len(new_starts)
+        self.num_rows, self.num_starts = r.stop, self.num_starts + len(new_starts)
         self.num_steps, self.num_episodes = self.num_steps + length, self.num_episodes + 1
 
     def sample(self, batch_size: int, device) -> tuple[torch.Tensor, ...]:

@@ -1523,10 +1523,16 @@ def test_gymnasium_adapter_and_terminations(chain):
     agent = tiny_agent(obs_dim=2, action_dim=1, episodic=True, seed=0)  # episodic: terminal flags, TD target, MPPI, loss
     buffer = tdmpc.ReplayBuffer(100, 2, 1, horizon=3, max_episode_length=10)
     for terminated, length in ((True, 3), (False, 10)):
-        buffer.add(np.zeros((length + 1, 2)), np.ones((length, 1)), np.ones(length), terminated=terminated)
-    assert buffer.terminal[:15].tolist() == [0, 0, 1, 0] + [0] * 11  # the last action of the terminated episode only
-    obs, action, reward, _, terminal = buffer.sample(64, "cpu")
-    assert terminal.shape == (3, 64, 1) and set(terminal.flatten().tolist()) <= {0.0, 1.0}
+        buffer.add(np.arange(length + 1.0)[:, None].repeat(2, 1), np.ones((length, 1)), np.ones(length), terminated=terminated)
+    assert buffer.terminal[:17].tolist() == [0, 0, 1, 1, 1, 0] + [0] * 11  # the terminal action, then 2 absorbing ones
+    assert buffer.obs[:6, 0].tolist() == [0, 1, 2, 3, 3, 3] and buffer.reward[:6].tolist() == [1, 1, 1, 0, 0, 0]
+    assert buffer.num_starts == 3 + (10 + 1 - 3)  # slices may start at the terminal action (rows 0-2), not after it
+    obs, action, reward, _, terminal = buffer.sample(500, "cpu")
+    ended = terminal[:, :, 0].bool().any(0)  # slices of the terminated episode that reach its end
+    first = terminal[:, ended, 0].argmax(0)  # the step of the terminal action in each
+    assert set(first.tolist()) == {0, 1, 2}  # the terminal state met at every rollout step
+    assert all(terminal[t:, i].all() and (obs[t + 1 :, i] == 3).all() for i, t in zip(ended.nonzero()[:, 0], first))
+    obs, action, reward, terminal = obs[:, :64], action[:, :64], reward[:, :64], terminal[:, :64]
     with torch.no_grad():
         next_z = agent.model.encode(obs[1:])
         masked = seeded(agent.td_target, next_z, reward, None, torch.ones_like(reward), seed=5)
