@@ -67,6 +67,7 @@ def label(config: dict, seed: bool = True) -> str:
     width = f", mlp_dim {a['mlp_dim']}" if a.get("mlp_dim") else ""
     update = f", {a['policy_update']} policy" if a.get("policy_update", "tdmpc2") != "tdmpc2" else ""
     update += ", no mpc" if not a.get("mpc", True) else ""
+    update += ", official terminal layout" if a.get("episodic") and not a.get("absorbing_terminals", True) else ""
     run = f", s{config['seed']}" if seed else ""
     try:
         block = describe_block(tdmpc.agent_config(a))

@@ -66,6 +66,9 @@ class AgentConfig:
     """TD-MPC2's episodic mode, for tasks that terminate (train.py switches it on for them): a termination head (binary
     cross-entropy on terminal transitions), TD targets masked by 1 - terminal, MPPI returns cut at predicted terminations"""
     termination_coef: float = 1.0  # weight of the termination loss (episodic)
+    absorbing_terminals: bool = True
+    """episodic: store horizon - 1 absorbing transitions after each terminal state, so that training meets it at every
+    rollout step (--no-absorbing-terminals: official TD-MPC2's layout, the terminal state at a slice's last step only)"""
 
     # PRISM (paper §III-B): the world-model family, its experts and its gate
     dynamics: prism.Family = "prism"
@@ -622,7 +625,17 @@ class ReplayBuffer:
     slices end at an episode's last observation). capacity counts steps; the rows allow one extra observation per
     full-length episode, and grow when episodes that terminate early need more."""
 
-    def __init__(self, capacity: int, obs_dim: int, action_dim: int, horizon: int, max_episode_length: int, seed=0, device="cpu"):
+    def __init__(
+        self,
+        capacity: int,
+        obs_dim: int,
+        action_dim: int,
+        horizon: int,
+        max_episode_length: int,
+        seed=0,
+        device="cpu",
+        absorbing=True,
+    ):
         rows = capacity + capacity // max(max_episode_length, 1) + 1  # one extra obs row per episode
         row_bytes = 4 * (obs_dim + action_dim + 4)  # float32 obs, action, reward and terminal, and an int64 task
         cuda = torch.device(device).type == "cuda"
@@ -633,6 +646,7 @@ class ReplayBuffer:
         self.terminal = torch.zeros(rows, **store)  # 1 at the action that ended an episode in a terminal state
         self.starts = np.zeros(rows, np.int64)  # valid slice starts
         self.capacity, self.horizon, self.num_rows, self.num_starts, self.num_steps = capacity, horizon, 0, 0, 0
+        self.absorbing = absorbing  # horizon - 1 absorbing transitions after a terminal state (off: official TD-MPC2's)
         self.num_episodes = 0
         self.rng = np.random.default_rng(seed)
 
@@ -643,7 +657,7 @@ class ReplayBuffer:
 
     def add(self, obs: np.ndarray, action: np.ndarray, reward: np.ndarray, task: int = 0, terminated: bool = False) -> None:
         """One episode; terminated: it ended in a terminal state (not at a time limit or an interruption)."""
-        length, absorbing = len(action), (self.horizon - 1 if terminated else 0)
+        length, absorbing = len(action), (self.horizon - 1 if terminated and self.absorbing else 0)
         if self.num_steps + length > self.capacity:
             raise RuntimeError(f"replay buffer full ({self.num_steps} steps): raise --buffer-size")
         self.reserve(self.num_rows + length + absorbing + 1)

@@ -1533,6 +1533,9 @@ def test_gymnasium_adapter_and_terminations(chain):
     assert set(first.tolist()) == {0, 1, 2}  # the terminal state met at every rollout step
     assert all(terminal[t:, i].all() and (obs[t + 1 :, i] == 3).all() for i, t in zip(ended.nonzero()[:, 0], first))
     obs, action, reward, terminal = obs[:, :64], action[:, :64], reward[:, :64], terminal[:, :64]
+    official = tdmpc.ReplayBuffer(100, 2, 1, horizon=3, max_episode_length=10, absorbing=False)  # --no-absorbing-terminals
+    official.add(np.zeros((4, 2)), np.ones((3, 1)), np.ones(3), terminated=True)
+    assert official.terminal[:5].tolist() == [0, 0, 1, 0, 0] and official.num_starts == 1  # the last step of one slice
     with torch.no_grad():
         next_z = agent.model.encode(obs[1:])
         masked = seeded(agent.td_target, next_z, reward, None, torch.ones_like(reward), seed=5)

@@ -459,7 +459,9 @@ class Run:
             self.seed_steps = -(-self.seed_steps // sum(lengths)) * sum(lengths)
         capacity = (args.buffer_size or args.steps) // args.action_repeat + max(lengths)
         self.agent = tdmpc.TDMPC2(cfg, obs_dim, action_dim, len(self.task_names), masks, lengths, device, args.precision)
-        self.buffer = tdmpc.ReplayBuffer(capacity, obs_dim, action_dim, cfg.horizon, max(lengths), args.seed, device)
+        self.buffer = tdmpc.ReplayBuffer(
+            capacity, obs_dim, action_dim, cfg.horizon, max(lengths), args.seed, device, cfg.absorbing_terminals
+        )
         if args.compile:
             self.agent.compile()
         m, count, names = self.agent.model, prism.count_parameters, self.task_names

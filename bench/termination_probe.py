@@ -119,13 +119,10 @@ def retrain(checkpoint: Path, updates: int, seed: int) -> list[dict]:
     buf = torch.load(checkpoint, map_location="cpu", weights_only=True)["buffer"]
     rows, cfg = [], agent.cfg
     for layout in ("last-step", "absorbing"):
-        buffer = tdmpc.ReplayBuffer(
-            buf["counts"][2] + 1, buf["obs"].shape[1], buf["action"].shape[1], cfg.horizon, 1000, seed=seed
-        )
+        shape = buf["counts"][2] + 1, buf["obs"].shape[1], buf["action"].shape[1], cfg.horizon, 1000
+        buffer = tdmpc.ReplayBuffer(*shape, seed=seed, absorbing=layout == "absorbing")
         for obs, action, reward, terminated in episodes_of(buf, cfg.horizon):
-            buffer.add(obs, action, reward, terminated=terminated and layout == "absorbing")
-            if terminated and layout == "last-step":
-                buffer.terminal[buffer.num_rows - 2] = 1.0  # the last action's flag, no absorbing rows
+            buffer.add(obs, action, reward, terminated=terminated)
         learner, rng = copy.deepcopy(agent), np.random.default_rng(seed)
         torch.manual_seed(seed)
         rows.append({"checkpoint": str(checkpoint), "layout": layout, "updates": 0} | head_report(learner, buffer, rng))
