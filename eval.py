@@ -332,8 +332,7 @@ def run_curve(run: Path, run_tasks: list[str], panel: str, grid: int = 1) -> dic
 
 def plot_panel(ax, panel: str, runs: list, cmd: Curves, multitask: bool) -> list[dict]:
     """One panel: each run's curve (--group-seeds: a label's mean at the --eval-freq steps all its runs have, 95% Student-t
-    interval, as a bootstrap of 2-5 seeds is far too narrow), on a task's panel the published curves up to the longest run;
-    CSV rows."""
+    interval, as a bootstrap of 2-5 seeds is far too narrow), the published curves up to the longest run; CSV rows."""
     curves, table = {}, []  # (label, number of tasks, run or None when pooled) -> one {step: value} per run
     for name, run_tasks, run in runs:
         grid = json.loads((run / "config.json").read_text())["eval_freq"] if cmd.group_seeds and len(run_tasks) == 1 else 1

@@ -619,11 +619,9 @@ class ReplayBuffer:
     action taken / reward received from it; samples sub-trajectories of horizon+1 observations within one episode.
     The rows are torch tensors: on the GPU when they fit in a quarter of its free memory (a batch is then one gather
     there, TD-MPC2's choice), else in host memory, pinned when a GPU reads them. The indices are drawn on the host.
-    An episode that terminates is followed by horizon - 1 absorbing transitions (its terminal observation again, action 0,
-    reward 0, terminal 1), so that a sub-trajectory can start at its terminal action: the termination head, reward and Q
-    then learn the terminal state at every rollout step the planner queries, not only at the last (official TD-MPC2's
-    slices end at an episode's last observation). capacity counts steps; the rows allow one extra observation per
-    full-length episode, and grow when episodes that terminate early need more."""
+    A terminated episode is followed by horizon - 1 absorbing transitions (its terminal observation again, action 0, reward
+    0, terminal 1): a slice can start at its terminal action, so the heads meet the terminal state at every rollout step.
+    capacity counts steps; the rows allow one extra observation per full-length episode, and grow as needed."""
 
     def __init__(
         self,
@@ -646,7 +644,7 @@ class ReplayBuffer:
         self.terminal = torch.zeros(rows, **store)  # 1 at the action that ended an episode in a terminal state
         self.starts = np.zeros(rows, np.int64)  # valid slice starts
         self.capacity, self.horizon, self.num_rows, self.num_starts, self.num_steps = capacity, horizon, 0, 0, 0
-        self.absorbing = absorbing  # horizon - 1 absorbing transitions after a terminal state (off: official TD-MPC2's)
+        self.absorbing = absorbing  # off: official TD-MPC2's layout, the terminal state at a slice's last step only
         self.num_episodes = 0
         self.rng = np.random.default_rng(seed)
 
