@@ -1,6 +1,6 @@
 """Why an episodic agent ends its episodes: per evaluation episode of a Gymnasium MuJoCo checkpoint, its length, whether
 it terminated, the env's reward terms (Gymnasium's info["reward_*"], summed), the executed actions' mean squared size and
-saturation, the torso height at the end, and the agent's own Q(z_t, pi(z_t)) along the episode (a negative value of a
+saturation, the torso's height (and a planar body's pitch) at the end, and the agent's own Q(z_t, pi(z_t)) along the episode (a negative value of a
 live state says the agent prefers ending the episode). One CSV row per episode.
 
     python bench/termination_probe.py --checkpoints runs/Ant-v5__{prism-k4,mlp}__small-v3-compile__s1/model.pt \
@@ -11,7 +11,7 @@ buffer laid out two ways, terminal flag on the last action only (each terminal s
 slice) or followed by horizon - 1 absorbing transitions (tdmpc.ReplayBuffer's); then the termination head's recall at
 the buffer's terminal states, encoded and rolled out 1..H steps, its false-positive rate, and Q before the end.
 
-    python bench/termination_probe.py --retrain 3000 --checkpoints runs/Ant-v5__mlp__small-v3-compile__s1/checkpoint.pt \
+    python bench/termination_probe.py --retrain 3000 --checkpoints runs/Ant-v5__{mlp,prism-k4}__small-v3-compile__s1/checkpoint.pt \
         --out results/analysis/termination-retrain.csv
 """
 
@@ -64,7 +64,8 @@ def episode(agent, env, seed: int) -> dict:
     env._env.step = inner
     actions = np.array(actions)
     terms = {k: float(sum(i[k] for i in infos)) for k in infos[0] if k.startswith("reward_")}
-    height = float(env._data.qpos[2]) if env._data is not None else float("nan")
+    planar = type(env._env.unwrapped).__name__ in ("HopperEnv", "Walker2dEnv")  # qpos: x, z, pitch; else a free joint's z
+    height, angle = (env._data.qpos[1], env._data.qpos[2]) if planar else (env._data.qpos[2], float("nan"))
     return {
         "length": t,
         "terminated": int(info["terminated"]),
@@ -72,7 +73,8 @@ def episode(agent, env, seed: int) -> dict:
         **{k: round(v, 2) for k, v in terms.items()},
         "action_sq_mean": round(float((actions**2).sum(1).mean()), 3),
         "saturated": round(float((np.abs(actions) > 0.95).mean()), 3),
-        "end_height": round(height, 3),
+        "end_height": round(float(height), 3),
+        "end_pitch": round(float(angle), 3),
         "q_first": round(values[0], 2),
         "q_mean": round(float(np.mean(values)), 2),
         "q_min": round(float(np.min(values)), 2),
