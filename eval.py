@@ -334,8 +334,8 @@ def plot_panel(ax, panel: str, runs: list, cmd: Curves, multitask: bool) -> list
     """One panel: each run's curve (--group-seeds: a label's mean at the --eval-freq steps all its runs have, 95% Student-t
     interval, as a bootstrap of 2-5 seeds is far too narrow), the published curves up to the longest run; CSV rows."""
     curves, table = {}, []  # (label, number of tasks, run or None when pooled) -> one {step: value} per run
-    for name, run_tasks, run in runs:
-        grid = json.loads((run / "config.json").read_text())["eval_freq"] if cmd.group_seeds and len(run_tasks) == 1 else 1
+    for name, run_tasks, run, eval_freq in runs:
+        grid = eval_freq if cmd.group_seeds and len(run_tasks) == 1 else 1
         if curve := run_curve(run, run_tasks, panel, grid):
             curves.setdefault((name, len(run_tasks), None if cmd.group_seeds else run), []).append(curve)
     for (name, num_tasks, _), seeds in curves.items():
@@ -368,14 +368,14 @@ def plot_panel(ax, panel: str, runs: list, cmd: Curves, multitask: bool) -> list
 
 
 def run_curves(cmd: Curves) -> None:
-    runs = []  # (label, tasks, run directory)
+    runs = []  # (label, tasks, run directory, --eval-freq)
     for run in map(Path, cmd.runs):
         if not (run / "eval.csv").is_file() or not (run / "config.json").is_file():
             raise UsageError(f"{run} has no eval.csv and config.json: give run directories written by train.py")
         config = json.loads((run / "config.json").read_text())
-        runs.append((label(config, seed=not cmd.group_seeds), config_tasks(config), run))
-    multitask = any(len(ts) > 1 for _, ts, _ in runs)
-    panels = list(dict.fromkeys(t for _, ts, _ in runs for t in ts)) + ([SCORE] if multitask else [])  # every run's tasks
+        runs.append((label(config, seed=not cmd.group_seeds), config_tasks(config), run, config["eval_freq"]))
+    multitask = any(len(ts) > 1 for _, ts, _, _ in runs)
+    panels = list(dict.fromkeys(t for _, ts, _, _ in runs for t in ts)) + ([SCORE] if multitask else [])  # every run's tasks
     cols, rows = min(len(panels), 4), -(-len(panels) // min(len(panels), 4))
     fig, axes = pyplot().subplots(rows, cols, figsize=(max(6 * cols, 10), 4 * rows), squeeze=False)
     table = [row for ax, panel in zip(axes.flat, panels) for row in plot_panel(ax, panel, runs, cmd, multitask)]

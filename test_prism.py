@@ -1299,10 +1299,11 @@ def test_analysis_helpers():
     buffer = tdmpc.ReplayBuffer(100, 2, 1, horizon=3, max_episode_length=20)  # bench/gate_age.py's episodes of it, by hand
     for length in (20, 7, 20):  # the middle one truncated (an interrupted episode, then a resume)
         buffer.add(np.zeros((length + 1, 2)), np.zeros((length, 1)), np.zeros(length))
+    buffer.add(np.zeros((6, 2)), np.zeros((5, 1)), np.zeros(5), terminated=True)  # rows 50-57: 2 absorbing ones, 55-56
     rows, episode = buffer_episodes(buffer.state_dict())
     want_rows = np.r_[np.arange(0, 20), np.arange(21, 28), np.arange(29, 49)]  # each episode's last row has no action
-    np.testing.assert_array_equal(rows, want_rows)
-    np.testing.assert_array_equal(episode, np.repeat([0, 1, 2], [20, 7, 20]))
+    np.testing.assert_array_equal(rows, np.r_[want_rows, np.arange(50, 55)])  # nor the absorbing transitions
+    np.testing.assert_array_equal(episode, np.repeat([0, 1, 2, 3], [20, 7, 20, 5]))
 
 
 # -------------------------------------------------------------------- envs.py

@@ -39,12 +39,14 @@ class GateAge:
 def buffer_episodes(buf: dict) -> tuple[np.ndarray, np.ndarray]:
     """The rows of a saved replay buffer that hold an action, and each one's episode. Episodes are found from the slice
     starts, which run consecutively within an episode and jump at its end, so truncated (resumed, interrupted) episodes of
-    any length count too; a row is acted unless it is an episode's last, the one observation without an action."""
+    any length count too; a row is acted unless it is an episode's last, the one observation without an action, or an
+    absorbing transition after a terminal state (a terminal flag after a terminal flag)."""
     starts, rows = buf["starts"].numpy(), np.arange(buf["counts"][0])
     firsts = starts[np.r_[True, np.diff(starts) != 1]]  # each episode's first row
     last_rows = np.r_[firsts[1:] - 1, len(rows) - 1]
     episode = np.searchsorted(firsts, rows, side="right") - 1
-    acted = ~np.isin(rows, last_rows)
+    terminal = buf["terminal"][: len(rows)].numpy() if "terminal" in buf else np.zeros(len(rows))
+    acted = ~np.isin(rows, last_rows) & ~((terminal == 1) & (np.r_[0, terminal[:-1]] == 1))
     return rows[acted], episode[acted]
 
 

@@ -1,7 +1,7 @@
 """Why an episodic agent ends its episodes: per evaluation episode of a Gymnasium MuJoCo checkpoint, its length, whether
 it terminated, the env's reward terms (Gymnasium's info["reward_*"], summed), the executed actions' mean squared size and
-saturation, the torso's height (and a planar body's pitch) at the end, and the agent's own Q(z_t, pi(z_t)) along the episode (a negative value of a
-live state says the agent prefers ending the episode). One CSV row per episode.
+saturation, the torso's height (a planar body's pitch too) at the end, and the agent's own Q(z_t, pi(z_t)) along the
+episode (a negative value of a live state says the agent prefers ending the episode). One CSV row per episode.
 
     python bench/termination_probe.py --checkpoints runs/Ant-v5__{prism-k4,mlp}__small-v3-compile__s1/model.pt \
         --episodes 5 --out results/analysis/termination-probe.csv
@@ -18,7 +18,6 @@ the buffer's terminal states, encoded and rolled out 1..H steps, its false-posit
 from __future__ import annotations
 
 import copy
-import csv
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -88,9 +87,8 @@ def episodes_of(buf: dict, horizon: int):
     jumps = np.nonzero(np.diff(starts) != 1)[0]
     for a, b in zip(starts[np.r_[0, jumps + 1]], starts[np.r_[jumps, len(starts) - 1]]):
         end = b + horizon  # the episode's last observation row
-        yield buf["obs"][a : end + 1].numpy(), buf["action"][a:end].numpy(), buf["reward"][a:end].numpy(), bool(
-            buf["terminal"][end - 1]
-        )
+        obs, action, reward = buf["obs"][a : end + 1], buf["action"][a:end], buf["reward"][a:end]
+        yield obs.numpy(), action.numpy(), reward.numpy(), bool(buf["terminal"][end - 1])
 
 
 @torch.no_grad()
@@ -146,12 +144,7 @@ def main(args: Args) -> None:
             row = {"checkpoint": str(checkpoint), "task": config["task"], "episode": e} | episode(agent, env, args.seed + e)
             print(row, flush=True)
             rows.append(row)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    fields = list(dict.fromkeys(k for r in rows for k in r))
-    with open(args.out, "w", newline="") as f:
-        writer = csv.DictWriter(f, fields)
-        writer.writeheader()
-        writer.writerows(rows)
+    ev.write_csv(args.out, rows)
     print(f"wrote {args.out}")
 
 
