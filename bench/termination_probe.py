@@ -13,6 +13,15 @@ the buffer's terminal states, encoded and rolled out 1..H steps, its false-posit
 
     python bench/termination_probe.py --retrain 3000 --checkpoints runs/Ant-v5__{mlp,prism-k4}__small-v3-compile__s1/checkpoint.pt \
         --out results/analysis/termination-retrain.csv
+
+--lead K: from a finished run's checkpoint.pt, the approach to each terminal state of its buffer, k = 1..K steps before
+it (k = 1: the terminal action): Q of the action taken (training's, with exploration noise), of the policy's mean
+action and of the best of 256 uniform random actions (can any action still save the episode, by the agent's own Q?),
+the torso's height and the share of states whose ballistic apex z + max(vz, 0)^2 / 2g is past Ant's 1.0 m limit; and
+the termination head's recall at the terminal states rolled out 1..H steps. One CSV row per checkpoint and k.
+
+    python bench/termination_probe.py --lead 8 --checkpoints runs/Ant-v5__{prism-k4,mlp}__small-v4-compile__s1/checkpoint.pt \
+        --out results/analysis/termination-lead.csv
 """
 
 from __future__ import annotations
@@ -38,6 +47,10 @@ class Args:
     out: Path = Path("results/analysis/termination-probe.csv")
     seed: int = 0  # planner noise and evaluation env seed offset
     retrain: int = 0  # >0: updates per buffer layout from each checkpoint.pt (see the module docstring)
+    lead: int = 0  # >0: steps before each terminal state of each checkpoint.pt's buffer (see the module docstring)
+
+
+VERTICAL_VELOCITY = {"Ant-v5": 15, "Hopper-v5": 6, "Walker2d-v5": 9, "Humanoid-v5": 24}  # obs index of the torso's vz
 
 
 @torch.no_grad()
@@ -134,11 +147,48 @@ def retrain(checkpoint: Path, updates: int, seed: int) -> list[dict]:
     return rows
 
 
+@torch.no_grad()
+def lead(checkpoint: Path, steps: int, seed: int) -> list[dict]:
+    """The approach to each terminal state of a checkpoint.pt's buffer: one row per step k before it (module docstring)."""
+    agent, config, _ = ev.load_agent(checkpoint)
+    buf, m = torch.load(checkpoint, map_location="cpu", weights_only=True)["buffer"], agent.model
+    n = buf["counts"][0]
+    obs, action, flags = buf["obs"][:n], buf["action"][:n], buf["terminal"][:n].numpy()
+    ends = np.nonzero((flags == 1) & (np.roll(flags, 1) == 0))[0]  # the terminal actions' rows
+    live = torch.as_tensor(np.random.default_rng(seed).choice(np.nonzero(flags == 0)[0], 5000))
+    q = lambda z, a: m.q(z, a, kind="avg").squeeze(-1)  # noqa: E731
+    base = {
+        "checkpoint": str(checkpoint),
+        "terminal_states": len(ends),
+        "q_live": round(float(q(m.encode(obs[live]), action[live]).mean()), 2),
+    }
+    for k in range(1, agent.cfg.horizon + 1):  # the head at the terminal states rolled out k steps
+        z = m.encode(obs[ends - k + 1])
+        for j in range(k):
+            z = m.next(z, action[ends - k + 1 + j])
+        base[f"recall_rolled{k}"] = round(float((torch.sigmoid(m.terminal_logit(z)) > 0.5).float().mean()), 3)
+    rows, generator, vz_index = [], torch.Generator().manual_seed(seed), VERTICAL_VELOCITY.get(config["task"])
+    for k in range(1, steps + 1):
+        r = torch.as_tensor(ends - k + 1)
+        z = m.encode(obs[r])
+        random_actions = torch.rand(256, *action[r].shape, generator=generator) * 2 - 1
+        height = obs[r, 0].numpy()  # Gymnasium MuJoCo's first observation: the torso's height
+        apex = height + np.maximum(obs[r, vz_index].numpy(), 0) ** 2 / (2 * 9.81) if vz_index else np.full_like(height, np.nan)
+        rows.append(base | {"k": k, "q_taken": float(q(z, action[r]).mean()), "q_policy": float(q(z, m.policy(z)[1]).mean()),
+                            "q_best_random": float(torch.stack([q(z, a) for a in random_actions]).max(0).values.mean()),
+                            "height": float(height.mean()), "apex_above_1m": float((apex > 1.0).mean())})  # fmt: skip
+        rows[-1] = {key: round(v, 3) if isinstance(v, float) else v for key, v in rows[-1].items()}
+        print(rows[-1], flush=True)
+    return rows
+
+
 def main(args: Args) -> None:
     rows = []
-    for checkpoint in args.checkpoints if args.retrain else []:
+    for checkpoint in args.checkpoints if args.lead else []:
+        rows += lead(checkpoint, args.lead, args.seed)
+    for checkpoint in args.checkpoints if args.retrain and not args.lead else []:
         rows += retrain(checkpoint, args.retrain, args.seed)
-    for checkpoint in [] if args.retrain else args.checkpoints:
+    for checkpoint in [] if args.retrain or args.lead else args.checkpoints:
         agent, config, (env,) = ev.load_agent(checkpoint, seed=args.seed)
         for e in range(args.episodes):
             row = {"checkpoint": str(checkpoint), "task": config["task"], "episode": e} | episode(agent, env, args.seed + e)
