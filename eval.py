@@ -259,20 +259,13 @@ def band(ax, x, mean, lo, hi, alpha: float, **style) -> None:
 class Returns:
     """Evaluate a checkpoint: mean, std and per-episode returns, optionally an MP4 of the first episode."""
 
-    checkpoint: Path
-    """model.pt (or checkpoint.pt) written by train.py"""
-    episodes: int = 10
-    """evaluation episodes"""
-    video: Path | None = None
-    """write an MP4 of the first episode here"""
-    seed: int = 0
-    """evaluation seed offset (environment and planner noise)"""
-    device: str = "auto"
-    """torch device (auto: CUDA if present)"""
-    out: Path | None = None
-    """write the numbers as JSON here (default: returns.json next to the checkpoint)"""
-    task: str | None = None
-    """task of a multi-task checkpoint to evaluate (default: its first task)"""
+    checkpoint: Path  # model.pt (or checkpoint.pt) written by train.py
+    episodes: int = 10  # evaluation episodes
+    video: Path | None = None  # write an MP4 of the first episode here
+    seed: int = 0  # evaluation seed offset (environment and planner noise)
+    device: str = "auto"  # torch device (auto: CUDA if present)
+    out: Path | None = None  # write the numbers as JSON here (default: returns.json next to the checkpoint)
+    task: str | None = None  # task of a multi-task checkpoint to evaluate (default: its first task)
 
 
 def run_returns(cmd: Returns) -> None:
@@ -333,7 +326,7 @@ def run_curve(run: Path, run_tasks: list[str], panel: str, grid: int = 1) -> dic
 def plot_panel(ax, panel: str, runs: list, cmd: Curves, multitask: bool) -> list[dict]:
     """One panel: each run's curve (--group-seeds: a label's mean at the --eval-freq steps all its runs have, 95% Student-t
     interval, as a bootstrap of 2-5 seeds is far too narrow), the published curves up to the longest run; CSV rows."""
-    curves, table = {}, []  # (label, number of tasks, run or None when pooled) -> one {step: value} per run
+    curves, table, extremes = {}, [], []  # (label, number of tasks, run or None when pooled) -> one {step: value} per run
     for name, run_tasks, run, eval_freq in runs:
         grid = eval_freq if cmd.group_seeds and len(run_tasks) == 1 else 1
         if curve := run_curve(run, run_tasks, panel, grid):
@@ -341,6 +334,7 @@ def plot_panel(ax, panel: str, runs: list, cmd: Curves, multitask: bool) -> list
     for (name, num_tasks, _), seeds in curves.items():
         steps = sorted(set.intersection(*(set(c) for c in seeds)))
         x = np.array([[c[s] for s in steps] for c in seeds])  # (seeds, steps)
+        extremes += [x.min(), x.max()] if x.size else []  # a Gymnasium panel's y range: the seeds', not the intervals'
         half = stats.t.ppf(0.975, len(x) - 1) * x.std(0, ddof=1) / np.sqrt(len(x)) if len(x) > 1 else 0.0
         mean, lo, hi = x.mean(0), x.mean(0) - half, x.mean(0) + half  # (steps,) each
         legend = name + (f", {num_tasks} tasks" if panel == SCORE else "")
@@ -362,7 +356,11 @@ def plot_panel(ax, panel: str, runs: list, cmd: Curves, multitask: bool) -> list
             legend = f"{algo} (published, {seeds} seed{'s' if seeds > 1 else ''})"
             band(ax, list(curve), mean, mean - std, mean + std, 0.1, ls="--", lw=1, label=legend)
     xlabel = "environment steps on this task" if multitask else "environment steps"
-    ylim = (0, 1) if myo else None if envs.is_gym(panel) else (0, envs.EPISODE_ENV_STEPS)  # DMC returns are <= 1000
+    low, high = (min(extremes), max(extremes)) if extremes else (0.0, 1.0)
+    pad = (high - low) / 20 or 1.0
+    ylim = (
+        (0, 1) if myo else (low - pad, high + pad) if envs.is_gym(panel) else (0, envs.EPISODE_ENV_STEPS)
+    )  # DMC returns are <= 1000
     ax.set(xlabel=xlabel, ylabel="success rate" if myo else "episode return", title=panel, xlim=(0, max_step * 1.02), ylim=ylim)
     return table
 

@@ -928,6 +928,10 @@ def test_curves_group_seeds_and_published_curves(tmp_path, figures):
     rows = [r for r in read_csv(tmp_path / "c.csv") if r["run"].startswith("prism")]
     half, band = 12.7062 * np.std([100.0, 140.0], ddof=1) / np.sqrt(2), [float(rows[1][k]) for k in ("lo", "hi")]
     assert rows[1]["seeds"] == "2" and band == pytest.approx([120 - half, 120 + half], rel=1e-4)
+    for run in runs:  # on a Gymnasium task the y range is the pooled seeds' (5 to 140), 5% beyond, not the 2-seed band's
+        (run / "config.json").write_text(json.dumps(json.loads((run / "config.json").read_text()) | {"task": "Hopper-v5"}))
+    ev.run_curves(ev.Curves(runs=runs, out=tmp_path / "gym.png", group_seeds=True))
+    assert figures[1].axes[0].get_ylim() == pytest.approx((5 - 135 / 20, 140 + 135 / 20))
     config = json.loads((ROOT / "runs/walker__prism-k4__small-v2__s1/config.json").read_text())  # multi-task runs
     runs = []
     for seed, scores in ((1, [0.1, 0.5]), (2, [0.2, 0.7])):
@@ -937,7 +941,7 @@ def test_curves_group_seeds_and_published_curves(tmp_path, figures):
         summary = "step,score\n" + "".join(f"{s},{x}\n" for s, x in zip((0, 3000), scores))
         runs.append(fake_run(tmp_path / f"mt{seed}", config | {"seed": seed}, evals, summary))
     ev.run_curves(ev.Curves(runs=runs, out=tmp_path / "mt.png", group_seeds=True))
-    panel = figures[1].axes[len(config["tasks"])]
+    panel = figures[2].axes[len(config["tasks"])]
     assert panel.get_title() == "mean normalised score"
     (line,) = panel.get_lines()
     assert line.get_label().endswith("3 tasks, 2 seeds") and list(line.get_ydata()) == pytest.approx([0.15, 0.6])

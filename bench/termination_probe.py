@@ -50,7 +50,7 @@ class Args:
     lead: int = 0  # >0: steps before each terminal state of each checkpoint.pt's buffer (see the module docstring)
 
 
-VERTICAL_VELOCITY = {"Ant-v5": 15, "Hopper-v5": 6, "Walker2d-v5": 9, "Humanoid-v5": 24}  # obs index of the torso's vz
+VERTICAL_VELOCITY = {"Ant-v5": 15}  # obs index of the torso's vz where the 1.0 m limit ends episodes (apex: nan elsewhere)
 
 
 @torch.no_grad()
@@ -173,10 +173,13 @@ def lead(checkpoint: Path, steps: int, seed: int) -> list[dict]:
         z = m.encode(obs[r])
         random_actions = torch.rand(256, *action[r].shape, generator=generator) * 2 - 1
         height = obs[r, 0].numpy()  # Gymnasium MuJoCo's first observation: the torso's height
-        apex = height + np.maximum(obs[r, vz_index].numpy(), 0) ** 2 / (2 * 9.81) if vz_index else np.full_like(height, np.nan)
+        if vz_index:  # the share of states whose ballistic apex is past the limit, nan for other tasks
+            above = float((height + np.maximum(obs[r, vz_index].numpy(), 0) ** 2 / (2 * 9.81) > 1.0).mean())
+        else:
+            above = float("nan")
         rows.append(base | {"k": k, "q_taken": float(q(z, action[r]).mean()), "q_policy": float(q(z, m.policy(z)[1]).mean()),
                             "q_best_random": float(torch.stack([q(z, a) for a in random_actions]).max(0).values.mean()),
-                            "height": float(height.mean()), "apex_above_1m": float((apex > 1.0).mean())})  # fmt: skip
+                            "height": float(height.mean()), "apex_above_1m": above})  # fmt: skip
         rows[-1] = {key: round(v, 3) if isinstance(v, float) else v for key, v in rows[-1].items()}
         print(rows[-1], flush=True)
     return rows
