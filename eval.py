@@ -357,10 +357,8 @@ def plot_panel(ax, panel: str, runs: list, cmd: Curves, multitask: bool) -> list
             band(ax, list(curve), mean, mean - std, mean + std, 0.1, ls="--", lw=1, label=legend)
     xlabel = "environment steps on this task" if multitask else "environment steps"
     low, high = (min(extremes), max(extremes)) if extremes else (0.0, 1.0)
-    pad = (high - low) / 20 or 1.0
-    ylim = (
-        (0, 1) if myo else (low - pad, high + pad) if envs.is_gym(panel) else (0, envs.EPISODE_ENV_STEPS)
-    )  # DMC returns are <= 1000
+    pad = (high - low) / 20 or 1.0  # Gymnasium returns are unbounded, DMC's within 0-1000, MyoSuite's success 0-1
+    ylim = (0, 1) if myo else (low - pad, high + pad) if envs.is_gym(panel) else (0, envs.EPISODE_ENV_STEPS)
     ax.set(xlabel=xlabel, ylabel="success rate" if myo else "episode return", title=panel, xlim=(0, max_step * 1.02), ylim=ylim)
     return table
 

@@ -30,6 +30,7 @@ import copy
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import torch
@@ -149,38 +150,32 @@ def retrain(checkpoint: Path, updates: int, seed: int) -> list[dict]:
 
 @torch.no_grad()
 def lead(checkpoint: Path, steps: int, seed: int) -> list[dict]:
-    """The approach to each terminal state of a checkpoint.pt's buffer: one row per step k before it (module docstring)."""
+    """The approach to each terminal state of a checkpoint.pt's buffer: one row per step k before it (module docstring),
+    each with the checkpoint's head_report."""
     agent, config, _ = ev.load_agent(checkpoint)
     buf, m = torch.load(checkpoint, map_location="cpu", weights_only=True)["buffer"], agent.model
     n = buf["counts"][0]
-    obs, action, flags = buf["obs"][:n], buf["action"][:n], buf["terminal"][:n].numpy()
-    ends = np.nonzero((flags == 1) & (np.roll(flags, 1) == 0))[0]  # the terminal actions' rows
-    live = torch.as_tensor(np.random.default_rng(seed).choice(np.nonzero(flags == 0)[0], 5000))
+    saved = SimpleNamespace(num_rows=n, **{key: buf[key][:n] for key in ("obs", "action", "reward", "terminal")})
+    base = {"checkpoint": str(checkpoint)} | head_report(agent, saved, np.random.default_rng(seed))
+    flags = saved.terminal.numpy()
+    ends = np.nonzero((flags == 1) & (np.roll(flags, 1) == 0))[0]  # the terminal actions' rows, as head_report's
     q = lambda z, a: m.q(z, a, kind="avg").squeeze(-1)  # noqa: E731
-    base = {
-        "checkpoint": str(checkpoint),
-        "terminal_states": len(ends),
-        "q_live": round(float(q(m.encode(obs[live]), action[live]).mean()), 2),
-    }
-    for k in range(1, agent.cfg.horizon + 1):  # the head at the terminal states rolled out k steps
-        z = m.encode(obs[ends - k + 1])
-        for j in range(k):
-            z = m.next(z, action[ends - k + 1 + j])
-        base[f"recall_rolled{k}"] = round(float((torch.sigmoid(m.terminal_logit(z)) > 0.5).float().mean()), 3)
     rows, generator, vz_index = [], torch.Generator().manual_seed(seed), VERTICAL_VELOCITY.get(config["task"])
     for k in range(1, steps + 1):
         r = torch.as_tensor(ends - k + 1)
-        z = m.encode(obs[r])
-        random_actions = torch.rand(256, *action[r].shape, generator=generator) * 2 - 1
-        height = obs[r, 0].numpy()  # Gymnasium MuJoCo's first observation: the torso's height
-        if vz_index:  # the share of states whose ballistic apex is past the limit, nan for other tasks
-            above = float((height + np.maximum(obs[r, vz_index].numpy(), 0) ** 2 / (2 * 9.81) > 1.0).mean())
-        else:
-            above = float("nan")
-        rows.append(base | {"k": k, "q_taken": float(q(z, action[r]).mean()), "q_policy": float(q(z, m.policy(z)[1]).mean()),
-                            "q_best_random": float(torch.stack([q(z, a) for a in random_actions]).max(0).values.mean()),
-                            "height": float(height.mean()), "apex_above_1m": above})  # fmt: skip
-        rows[-1] = {key: round(v, 3) if isinstance(v, float) else v for key, v in rows[-1].items()}
+        z, obs, action = m.encode(saved.obs[r]), saved.obs[r].numpy(), saved.action[r]
+        random_actions = torch.rand(256, *action.shape, generator=generator) * 2 - 1
+        height = obs[:, 0]  # Gymnasium MuJoCo's first observation: the torso's height
+        above = float((height + np.maximum(obs[:, vz_index], 0) ** 2 / (2 * 9.81) > 1.0).mean()) if vz_index else float("nan")
+        row = {
+            "k": k,
+            "q_taken": float(q(z, action).mean()),
+            "q_policy": float(q(z, m.policy(z)[1]).mean()),
+            "q_best_random": float(torch.stack([q(z, a) for a in random_actions]).max(0).values.mean()),
+            "height": float(height.mean()),
+            "apex_above_1m": above,  # the share of states whose ballistic apex is past the limit, nan for other tasks
+        }
+        rows.append(base | {key: round(v, 3) for key, v in row.items()})
         print(rows[-1], flush=True)
     return rows
 
