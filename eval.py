@@ -199,6 +199,8 @@ def posture_strata(obs: np.ndarray, k: int = 4, seed: int = 0, iterations: int =
 def recovery_steps(x: np.ndarray, push_at: int, push_end: int, window: int, tolerance: float, settle: int) -> int | None:
     """Agent steps from the push end until x stays `settle` steps in mean +- tolerance std of the `window` before (or None)."""
     ref = x[max(0, push_at - window) : push_at]
+    if len(x) < push_end:  # the episode ended before the push did (a fall): nothing to recover to
+        return None
     inside = np.abs(x - ref.mean()) <= tolerance * ref.std() + 1e-6
     return next((t - push_end for t in range(push_end, len(x) - settle + 1) if inside[t : t + settle].all()), None)
 
@@ -570,7 +572,8 @@ def gating_result(cmd: Gating, meta: dict, agent: tdmpc.TDMPC2, config: dict, ta
     r |= {"return_unpushed": u["return"], "return_pushed": p["return"], "return_lost": u["return"] - p["return"]}
     before, after = slice(max(0, cmd.push_at - cmd.window), cmd.push_at), slice(end, end + cmd.window)
     windows = {"before": before, "during": slice(cmd.push_at, end), "after": after}
-    r |= {f"entropy_{k}": float(p["entropy"][window].mean()) for k, window in windows.items()}
+    mean = lambda x: float(x.mean()) if len(x) else None  # noqa: E731  (None: the episode ended before the window)
+    r |= {f"entropy_{k}": mean(p["entropy"][window]) for k, window in windows.items()}
     w = torch.from_numpy(u["w"])  # the unpushed episode: mean entropy, largest load, routing information over its steps
     r |= {"entropy_episode": float(u["entropy"].mean()), "load_max": float(w.mean(0).max())}
     r["routing"] = float(prism.routing_information(w))
