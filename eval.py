@@ -198,9 +198,9 @@ def posture_strata(obs: np.ndarray, k: int = 4, seed: int = 0, iterations: int =
 
 def recovery_steps(x: np.ndarray, push_at: int, push_end: int, window: int, tolerance: float, settle: int) -> int | None:
     """Agent steps from the push end until x stays `settle` steps in mean +- tolerance std of the `window` before (or None)."""
-    ref = x[max(0, push_at - window) : push_at]
-    if len(x) < push_end:  # the episode ended before the push did (a fall): nothing to recover to
+    if len(x) < push_end:  # the episode terminated before the push ended: nothing to recover to
         return None
+    ref = x[max(0, push_at - window) : push_at]
     inside = np.abs(x - ref.mean()) <= tolerance * ref.std() + 1e-6
     return next((t - push_end for t in range(push_end, len(x) - settle + 1) if inside[t : t + settle].all()), None)
 

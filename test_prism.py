@@ -1287,7 +1287,7 @@ def test_analysis_helpers():
     np.testing.assert_allclose((lo + hi) / 2, data.mean(0), atol=0.02)
     trace = np.r_[np.zeros(50), np.full(5, 10.0), np.full(7, 5.0), np.zeros(50)] + rng.normal(0, 0.1, 112)
     assert ev.recovery_steps(trace, 50, 55, window=30, tolerance=3.0, settle=5) == 7
-    with warnings.catch_warnings():  # an episode that fell before the push ended: None, and no empty-slice warning
+    with warnings.catch_warnings():  # an episode that terminated before the push ended: None, and no empty-slice warning
         warnings.simplefilter("error")
         assert ev.recovery_steps(trace[:15], 50, 55, window=30, tolerance=3.0, settle=5) is None
     rng = np.random.default_rng(0)  # k-means strata recover separated clusters
