@@ -10,7 +10,7 @@
     python eval.py speed --sizes 5 --dynamics mlp prism --num-experts 2 4 6 # Table II: plan latency, throughput, update
 
 The analyses take model.pt (or checkpoint.pt) files of prism, moe and mlp runs and write a PNG and its numbers (CSV, JSON)
-into --out (default: analysis/ next to the first). Episodes come from train.py's evaluate(): training and offline numbers
+into --out (default: analysis/ next to the first). Episodes come from tdmpc.py's evaluate(): training and offline numbers
 cannot drift apart. Order: load_agent(), shared helpers, per subcommand a dataclass (its --help) and a run_*, the CLI.
 The offline probe of the world-model blocks on fixed episodes is bench/probe.py, which uses the helpers here.
 """
@@ -31,7 +31,8 @@ from scipy import stats  # comes with dm-control
 import envs
 import prism
 import tdmpc
-from train import CheckpointError, UsageError, bf16_warning, describe_block, evaluate, load_checkpoint, parse_cli, resolve_device
+from tdmpc import evaluate
+from train import CheckpointError, UsageError, bf16_warning, describe_block, load_checkpoint, parse_cli, resolve_device
 
 PUBLISHED = Path(__file__).resolve().parent / "published"  # shipped with the repository (published/README.md)
 

@@ -1,4 +1,5 @@
-"""TD-MPC2 (Hansen et al., 2024) with a PRISM world model: networks, losses, update, MPPI planner, replay buffer.
+"""TD-MPC2 (Hansen et al., 2024) with a PRISM world model: networks, losses, update, MPPI planner, replay buffer,
+evaluation.
 
 The algorithm and its hyperparameters are TD-MPC2's official defaults; only the dynamics and reward networks change,
 to one of the families of prism.py (paper §IV: "replacing only monolithic dynamics and reward models"). Multi-task
@@ -9,6 +10,8 @@ support follows TD-MPC2: a learned task embedding fed to every component and per
 
 import copy
 import dataclasses
+import time
+from pathlib import Path
 from typing import Literal, get_args
 
 import numpy as np
@@ -654,7 +657,9 @@ class ReplayBuffer:
         return sum(t.numel() * t.element_size() for t in tensors) + self.starts.nbytes
 
     def add(self, obs: np.ndarray, action: np.ndarray, reward: np.ndarray, task: int = 0, terminated: bool = False) -> None:
-        """One episode; terminated: it ended in a terminal state (not at a time limit or an interruption)."""
+        """One episode (arrays or lists of steps); terminated: it ended in a terminal state (not at a time limit or an
+        interruption)."""
+        obs, action, reward = (np.asarray(x, np.float32) for x in (obs, action, reward))
         length, absorbing = len(action), (self.horizon - 1 if terminated and self.absorbing else 0)
         if self.num_steps + length > self.capacity:
             raise RuntimeError(f"replay buffer full ({self.num_steps} steps): raise --buffer-size")
@@ -709,3 +714,45 @@ class ReplayBuffer:
         self.starts[:s] = state["starts"].numpy()
         self.num_rows, self.num_starts, self.num_steps, self.num_episodes = state["counts"]
         self.rng.bit_generator.state = state["rng"]
+
+
+def evaluate(
+    agent, env, episodes: int, task=None, video_path=None, record=None, push=None, log=None, on_step=None, successes=None
+) -> list[float]:
+    """Returns of `episodes` episodes of agent (a TDMPC2) on env (envs.py's interface) with the planner in eval mode (no
+    exploration noise), of task (an int, multi-task) or None; optionally an MP4 of the first at video_path.
+    record: a list that receives one dict per episode: obs (L+1, O), action (L, A), reward (L,) and contacts (L, C) (the
+    contacts at obs_t). push: (first agent step, agent steps, world-frame force (3,) in N) on the root body, every episode.
+    log: called with a line as each episode ends; on_step: called after every agent step (a progress bar);
+    successes: a list that receives each episode's success at its last step (MyoSuite's solved; 0 elsewhere)."""
+    returns, start = [], time.perf_counter()
+    for i in range(episodes):
+        obs, done, t, frames = env.reset(), False, 0, []
+        trajectory = {"obs": [obs], "action": [], "reward": [], "contacts": []}
+        while not done:
+            if video_path is not None and i == 0:
+                frames.append(env.render())
+            if push is not None and t in (push[0], push[0] + push[1]):
+                env.push(push[2] if t == push[0] else np.zeros(3))
+            if record is not None:
+                trajectory["contacts"].append(env.contacts())
+            action = agent.act(obs, t0=t == 0, eval_mode=True, task=task)
+            obs, reward, done, info = env.step(action)
+            t += 1
+            for key, value in zip(("obs", "action", "reward"), (obs, action, reward)):
+                trajectory[key].append(value)
+            if on_step is not None:
+                on_step()
+        returns.append(float(sum(trajectory["reward"])))
+        if successes is not None:
+            successes.append(info.get("success", 0.0))
+        if log is not None:
+            log(f"  eval episode {i + 1}/{episodes}: return {returns[-1]:7.1f} ({time.perf_counter() - start:.0f} s)")
+        if record is not None:
+            record.append({k: np.array(v, dtype=bool if k == "contacts" else np.float32) for k, v in trajectory.items()})
+        if frames:
+            import imageio  # needed only for videos
+
+            Path(video_path).parent.mkdir(parents=True, exist_ok=True)
+            imageio.mimsave(video_path, frames, fps=30, macro_block_size=1)
+    return returns

@@ -786,15 +786,12 @@ def test_train_outputs_and_eval_returns(tiny_run, tmp_path):
     weights = torch.load(tiny_run / "model.pt", weights_only=True)
     assert set(weights["agent"]) == {"model", "scale", "num_updates", "skipped_steps"} and "buffer" not in weights
     assert (tiny_run / "model.pt").stat().st_size < ckpt.stat().st_size / 2
-    train.export_weights(ckpt, tmp_path / "exported.pt")  # the same file, from the checkpoint
-    exported = torch.load(tmp_path / "exported.pt", weights_only=True)
-    assert exported["step"] == weights["step"] and set(exported["agent"]) == set(weights["agent"])
     from_weights, (from_checkpoint, _, task_envs) = ev.load_agent(tiny_run / "model.pt")[0], ev.load_agent(ckpt)
     pairs = zip(from_weights.model.state_dict().values(), from_checkpoint.model.state_dict().values())
     assert all(torch.equal(a, b) for a, b in pairs)
-    out, video = tmp_path / "returns.json", tmp_path / "ep.mp4"  # eval.py returns against train.evaluate here, same seed
+    out, video = tmp_path / "returns.json", tmp_path / "ep.mp4"  # eval.py returns against tdmpc.evaluate here, same seed
     run("eval.py", "returns", "--checkpoint", ckpt, "--episodes", 1, "--video", video, "--out", out)
-    result, returns = json.loads(out.read_text()), seeded(train.evaluate, from_checkpoint, task_envs[0], 1, seed=0)
+    result, returns = json.loads(out.read_text()), seeded(tdmpc.evaluate, from_checkpoint, task_envs[0], 1, seed=0)
     assert result["episodes"] == 1 and result["returns"] == pytest.approx(returns, abs=0.01)
     assert result["mean"] == pytest.approx(np.mean(returns), abs=0.01) and video.stat().st_size > 1000
 
@@ -1086,7 +1083,7 @@ def checkpoints(tmp_path_factory):
 def own_episode(checkpoint):
     """The agent of a checkpoint and the evaluation episode that the analyses collect with it (seed 0)."""
     (agent, _, agent_envs), record = ev.load_agent(checkpoint), []
-    seeded(train.evaluate, agent, agent_envs[0], 1, record=record, seed=0)
+    seeded(tdmpc.evaluate, agent, agent_envs[0], 1, record=record, seed=0)
     return agent, record[0]
 
 
@@ -1155,7 +1152,7 @@ def test_fidelity(checkpoints, tmp_path, monkeypatch):
         assert float(row["mse"]) == pytest.approx(((z_hat - target) ** 2).mean(), rel=1e-4)
         assert float(row["reward_fidelity"]) == pytest.approx(np.exp(-np.abs(r_hat - reward[:96].numpy())).mean(), rel=1e-4)
     assert (tmp_path / "fidelity.png").stat().st_size > 5000
-    seen, evaluate = [], train.evaluate  # --shared-episodes: only the first (prism) agent collects episodes
+    seen, evaluate = [], tdmpc.evaluate  # --shared-episodes: only the first (prism) agent collects episodes
     monkeypatch.setattr(ev, "evaluate", lambda agent, *a, **k: seen.append(agent.cfg.dynamics) or evaluate(agent, *a, **k))
     ev.run_fidelity(ev.Fidelity(checkpoints=ckpts, episodes=1, max_horizon=3, shared_episodes=True, out=tmp_path))
     assert seen == ["prism"]  # counted (untrained agents plan alike); the mlp is scored on the prism agent's episode
@@ -1214,7 +1211,7 @@ def test_transfer(checkpoints, tmp_path):
     for shift, physics in (("source", {}), ("friction x0.5", {"friction_scale": 0.5})):
         torch.manual_seed(0)
         env = envs.make_env("walker-walk", config["seed"] + 20_000, episode_length=config["episode_length"], **physics)
-        returns[shift] = np.array(train.evaluate(agent, env, 2))
+        returns[shift] = np.array(tdmpc.evaluate(agent, env, 2))
         assert np.allclose(env.physics.model.geom_friction[:, 0], stock * (0.5 if physics else 1))
     source = returns["source"].mean()
     for shift, r in rows.items():
@@ -1640,7 +1637,7 @@ def test_multitask_outputs_and_analyses(mt_run, tmp_path):
     result = json.loads((tmp_path / "returns.json").read_text())
     agent, config, task_envs = ev.load_agent(ckpt)
     assert agent.model.action_masks.tolist() == [[1.0] * d + [0.0] * (6 - d) for d in (1, 2, 6)]  # from the checkpoint
-    returns = seeded(train.evaluate, agent, task_envs[2], 1, task=2, seed=0)
+    returns = seeded(tdmpc.evaluate, agent, task_envs[2], 1, task=2, seed=0)
     assert result["task"] == "walker-stand" and result["returns"] == returns
     ev.run_gating(ev.Gating(checkpoints=[ckpt], task="walker-stand", push_at=20, window=10, permutations=5, out=tmp_path))
     (gating,) = json.loads((tmp_path / "gating.json").read_text())

@@ -124,11 +124,11 @@ def main(args: Args, typed: set[str]) -> None:
                 step += 1
                 logs.bar.update(AR)
                 if done:  # store the episode before this step's updates (pretraining then sees every seed episode)
-                    store(buffer, seen, i, info["terminated"])
+                    buffer.add(seen["obs"], seen["action"], seen["reward"], i, info["terminated"])
                 if step >= run.seed_steps and buffer.num_starts > 0:
                     skipped = learn(run, step - agent.num_updates - skipped, skipped, stop, logs, step * AR)
             if not done and seen["action"]:  # interrupted or cut at --steps: kept as a truncated episode (like a time limit)
-                store(buffer, seen, i)
+                buffer.add(seen["obs"], seen["action"], seen["reward"], i)
             episode += 1
             logs.episode_end(step, episode, i, sum(seen["reward"]), skipped)
             if step * AR >= next_checkpoint or step >= run.total_steps:
@@ -173,12 +173,6 @@ def learn(run: Run, owed: int, skipped: int, stop: Stop, logs: Logs, env_step: i
     return skipped
 
 
-def store(buffer: tdmpc.ReplayBuffer, episode: dict, task: int, terminated: bool = False) -> None:
-    """One episode's lists of observations, actions and rewards into the replay buffer."""
-    obs, actions, rewards = np.stack(episode["obs"]), np.stack(episode["action"]), np.array(episode["reward"], np.float32)
-    buffer.add(obs, actions, rewards, task, terminated)
-
-
 def next_multiple(env_step: int, every: int) -> int:
     """The first multiple of `every` after env_step: when the next evaluation or checkpoint is due."""
     return (env_step // every + 1) * every
@@ -194,54 +188,12 @@ def evaluate_tasks(run: Run, step: int, logs: Logs, stop: Stop, final: bool = Fa
         for i, (name, env) in enumerate(zip(run.task_names, run.eval_envs)):
             video = run.run_dir / "videos" / (f"step{env_step}_{name}.mp4" if run.multitask else f"step{env_step}.mp4")
             video, task = video if args.save_video and not final else None, i if run.multitask else None
-            on_step = lambda: bar.update(args.action_repeat)  # noqa: E731
             solved = []  # MyoSuite's success of each episode
-            returns.append(evaluate(run.agent, env, args.eval_episodes, task, video, log=say, on_step=on_step, successes=solved))
+            kwargs = dict(log=say, on_step=lambda: bar.update(args.action_repeat), successes=solved)
+            returns.append(tdmpc.evaluate(run.agent, env, args.eval_episodes, task, video, **kwargs))
             successes.append(solved)
     stop.in_eval = False
     logs.evaluation(env_step, returns, successes, final)
-
-
-def evaluate(
-    agent, env, episodes: int, task=None, video_path=None, record=None, push=None, log=None, on_step=None, successes=None
-) -> list[float]:
-    """Returns of `episodes` episodes of agent (a TDMPC2) on env (an envs.py env) with the planner in eval mode (no
-    exploration noise), of task (an int, multi-task) or None; optionally an MP4 of the first at video_path.
-    record: a list that receives one dict per episode: obs (L+1, O), action (L, A), reward (L,) and contacts (L, C) (the
-    contacts at obs_t). push: (first agent step, agent steps, world-frame force (3,) in N) on the root body, every episode.
-    log: called with a line as each episode ends; on_step: called after every agent step (train.py's evaluation bar);
-    successes: a list that receives each episode's success at its last step (MyoSuite's solved; 0 elsewhere)."""
-    returns, start = [], time.perf_counter()
-    for i in range(episodes):
-        obs, done, t, frames = env.reset(), False, 0, []
-        trajectory = {"obs": [obs], "action": [], "reward": [], "contacts": []}
-        while not done:
-            if video_path is not None and i == 0:
-                frames.append(env.render())
-            if push is not None and t in (push[0], push[0] + push[1]):
-                env.push(push[2] if t == push[0] else np.zeros(3))
-            if record is not None:
-                trajectory["contacts"].append(env.contacts())
-            action = agent.act(obs, t0=t == 0, eval_mode=True, task=task)
-            obs, reward, done, info = env.step(action)
-            t += 1
-            for key, value in zip(("obs", "action", "reward"), (obs, action, reward)):
-                trajectory[key].append(value)
-            if on_step is not None:
-                on_step()
-        returns.append(float(sum(trajectory["reward"])))
-        if successes is not None:
-            successes.append(info.get("success", 0.0))
-        if log is not None:
-            log(f"  eval episode {i + 1}/{episodes}: return {returns[-1]:7.1f} ({time.perf_counter() - start:.0f} s)")
-        if record is not None:
-            record.append({k: np.array(v, dtype=bool if k == "contacts" else np.float32) for k, v in trajectory.items()})
-        if frames:
-            import imageio  # needed only for videos
-
-            Path(video_path).parent.mkdir(parents=True, exist_ok=True)
-            imageio.mimsave(video_path, frames, fps=30, macro_block_size=1)
-    return returns
 
 
 def skipped_on_device(run: Run, env_step: int) -> int:
@@ -641,13 +593,6 @@ def save_checkpoint(state: dict, path: Path) -> None:
         os.close(dir_fd)
 
 
-def export_weights(checkpoint: Path, out: Path) -> None:
-    """Write the weights-only model.pt (config, step, TDMPC2.weights()) of a checkpoint.pt, for a run that stopped early."""
-    state = load_checkpoint(checkpoint)
-    agent = {k: v for k, v in state["agent"].items() if k not in tdmpc.OPTIMISER_KEYS}
-    save_checkpoint({"config": state["config"], "agent": agent, "step": state["step"]}, out)
-
-
 def load_checkpoint(path: Path, config: dict | None = None, keys=("agent",)) -> dict:
     """Load with weights_only=True (a checkpoint cannot run code); given `config`, its AgentConfig and task must match it."""
     path = Path(path)
@@ -698,29 +643,25 @@ def bf16_warning(device: str, precision: str) -> str | None:
     return f"warning: --precision bf16 on a CPU without bf16 units (AVX512-BF16 / AMX): {slow}; use --precision fp32 here"
 
 
-def block_options(cfg: tdmpc.AgentConfig) -> list[tuple[str, str]]:
-    """The block's non-default settings as (run-name part, description): [("log-residual", "log residual"), ...]."""
-    d = tdmpc.AgentConfig.__dataclass_fields__
-    options = [
-        (cfg.residual != d["residual"].default, f"{cfg.residual}-residual", f"{cfg.residual} residual"),
-        (cfg.mixture != d["mixture"].default, f"{cfg.mixture}-mixture", f"{cfg.mixture} mixture"),
-    ]
-    return [(name, text) for differs, name, text in options if differs]
+def block_options(cfg: tdmpc.AgentConfig) -> list[str]:
+    """The block's non-default settings as the run name spells them: ["log-residual"], [] for the defaults."""
+    default = tdmpc.AgentConfig()
+    return [f"{getattr(cfg, k)}-{k}" for k in ("residual", "mixture") if getattr(cfg, k) != getattr(default, k)]
 
 
 def block_name(cfg: tdmpc.AgentConfig) -> str:
     """The run name's block part: 'mlp', 'prism-k4', 'moe-k2', plus the non-default options ('prism-k4-log-residual')."""
     if cfg.dynamics == "mlp":
         return "mlp"
-    return f"{cfg.dynamics}-k{cfg.num_experts}" + "".join(f"-{name}" for name, _ in block_options(cfg))
+    return f"{cfg.dynamics}-k{cfg.num_experts}" + "".join(f"-{option}" for option in block_options(cfg))
 
 
 def describe_block(cfg: tdmpc.AgentConfig) -> str:
-    """Human-readable block: 'mlp' or 'prism K=4, h=64' with the block's options when not the default."""
+    """Human-readable block: 'mlp' or 'prism K=4, h=64' with the block's options when not the default ('log residual')."""
     if cfg.dynamics == "mlp":
         return "mlp"
     text = f"{cfg.dynamics} K={cfg.num_experts}, h={cfg.widths()['expert']}"
-    return text + "".join(f", {text}" for _, text in block_options(cfg))
+    return text + "".join(f", {option.replace('-', ' ')}" for option in block_options(cfg))
 
 
 def parse_cli(parse):

@@ -20,6 +20,7 @@ import tyro
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import eval as ev  # noqa: E402
 import prism  # noqa: E402
+import tdmpc  # noqa: E402
 import train  # noqa: E402
 
 
@@ -52,7 +53,7 @@ def main(cmd: GateOverride) -> None:
             gate = agent.model.dynamics.head.gate
             gate.forward = overridden(gate, mode)
             torch.manual_seed(0)
-            returns = train.evaluate(agent, task_envs[0], cmd.episodes)
+            returns = tdmpc.evaluate(agent, task_envs[0], cmd.episodes)
             rows.append({"model": ev.label(config), "task": config["task"], "gate": mode, "mean": float(np.mean(returns))})
             rows[-1] |= {"std": float(np.std(returns)), "returns": " ".join(f"{r:.1f}" for r in returns)}
             print(f"{checkpoint}: {mode} gate, return {rows[-1]['mean']:.1f} +- {rows[-1]['std']:.1f}", flush=True)

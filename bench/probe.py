@@ -144,7 +144,7 @@ def agent_episodes(checkpoint: Path, episodes: int, seed: int) -> tuple[list, li
     """The planner's episodes (eval mode, evaluation seed) of a checkpoint, and each step's foot contacts as one int."""
     agent, config, task_envs = ev.load_agent(checkpoint, seed=seed)
     record = []
-    train.evaluate(agent, task_envs[0], episodes, task=ev.chosen_task(config, None)[1], record=record)
+    tdmpc.evaluate(agent, task_envs[0], episodes, task=ev.chosen_task(config, None)[1], record=record)
     modes = [(r["contacts"] * (2 ** np.arange(r["contacts"].shape[1]))).sum(1) for r in record]
     return [(r["obs"], r["action"], r["reward"]) for r in record], modes
 
