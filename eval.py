@@ -31,7 +31,6 @@ from scipy import stats  # comes with dm-control
 import envs
 import prism
 import tdmpc
-from tdmpc import evaluate
 from train import CheckpointError, UsageError, bf16_warning, describe_block, load_checkpoint, parse_cli, resolve_device
 
 PUBLISHED = Path(__file__).resolve().parent / "published"  # shipped with the repository (published/README.md)
@@ -127,7 +126,7 @@ def require_positive(cmd=None, *fields: str, **values) -> None:
 def recorded(agent: tdmpc.TDMPC2, env, episodes: int, task: int | None, seed: int, **kwargs) -> tuple[list[float], list]:
     """evaluate()'s returns and records (obs, action, reward, contacts of each episode), with the planner noise seeded."""
     torch.manual_seed(seed)
-    return evaluate(agent, env, episodes, task=task, record=(record := []), **kwargs), record
+    return tdmpc.evaluate(agent, env, episodes, task=task, record=(record := []), **kwargs), record
 
 
 def bootstrap_ci(x: np.ndarray, resamples: int = 1000, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -1153,7 +1153,7 @@ def test_fidelity(checkpoints, tmp_path, monkeypatch):
         assert float(row["reward_fidelity"]) == pytest.approx(np.exp(-np.abs(r_hat - reward[:96].numpy())).mean(), rel=1e-4)
     assert (tmp_path / "fidelity.png").stat().st_size > 5000
     seen, evaluate = [], tdmpc.evaluate  # --shared-episodes: only the first (prism) agent collects episodes
-    monkeypatch.setattr(ev, "evaluate", lambda agent, *a, **k: seen.append(agent.cfg.dynamics) or evaluate(agent, *a, **k))
+    monkeypatch.setattr(tdmpc, "evaluate", lambda agent, *a, **k: seen.append(agent.cfg.dynamics) or evaluate(agent, *a, **k))
     ev.run_fidelity(ev.Fidelity(checkpoints=ckpts, episodes=1, max_horizon=3, shared_episodes=True, out=tmp_path))
     assert seen == ["prism"]  # counted (untrained agents plan alike); the mlp is scored on the prism agent's episode
     rows = [r for r in read_csv(tmp_path / "fidelity.csv") if r["model"].startswith("mlp")]
