@@ -31,7 +31,7 @@ from scipy import stats  # comes with dm-control
 import envs
 import prism
 import tdmpc
-from train import CheckpointError, UsageError, bf16_warning, describe_block, load_checkpoint, parse_cli, resolve_device
+from train import CheckpointError, UsageError, block_options, load_checkpoint, parse_cli, resolve_device
 
 PUBLISHED = Path(__file__).resolve().parent / "published"  # shipped with the repository (published/README.md)
 
@@ -59,6 +59,15 @@ def load_agent(checkpoint: Path, device: str = "cpu", seed: int = 0) -> tuple[td
     agent = tdmpc.TDMPC2(cfg, env.obs_dim, env.action_dim, len(task_envs), episode_lengths=lengths, device=device)
     agent.load_state_dict(state["agent"])  # with the multi-task action masks (a buffer of the model)
     return agent, config, task_envs
+
+
+def describe_block(cfg: tdmpc.AgentConfig) -> str:
+    """The block for a legend: 'mlp' or 'prism K=4, h=64' with its options that are not the default ('log residual')."""
+    if cfg.dynamics == "mlp":
+        return "mlp"
+    return f"{cfg.dynamics} K={cfg.num_experts}, h={cfg.widths()['expert']}" + "".join(
+        f", {o.replace('-', ' ')}" for o in block_options(cfg)
+    )
 
 
 def label(config: dict, seed: bool = True) -> str:
@@ -810,7 +819,7 @@ def with_rel_speed(rows: list[dict]) -> list[dict]:
 
 def run_speed(cmd: Speed) -> None:
     require_positive(cmd, "repeats", "num_samples", "iterations", num_experts=min(cmd.num_experts, default=1))
-    if warning := bf16_warning(resolve_device(cmd.device), cmd.precision):
+    if warning := tdmpc.precision_warning(resolve_device(cmd.device), cmd.precision):
         print(warning, file=sys.stderr)
     torch.set_num_threads(cmd.threads or torch.get_num_threads())
     env, rows = envs.make_env(cmd.task, 0), []

@@ -288,6 +288,19 @@ FINITE_CHECKS |= {"gate_entropy": "gate weights"}
 OPTIMISER_KEYS = ("optim", "pi_optim")  # the parts of TDMPC2.state_dict() that model.pt leaves out
 
 
+def cpu_has_bf16_units() -> bool:
+    """Whether oneDNN finds bf16 arithmetic on this CPU (x86: AVX512-BF16 or AMX; Arm: the BF16 extension)."""
+    return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
+def precision_warning(device, precision: str) -> str | None:
+    """A one-line warning for bf16 precision on a CPU without bf16 units (torch falls back to a slow matmul), else None."""
+    if precision != "bf16" or torch.device(device).type != "cpu" or cpu_has_bf16_units():
+        return None
+    slow = "its matmuls fall back to a reference kernel, an agent step ~15x slower than float32"
+    return f"warning: bf16 precision on a CPU without bf16 units (AVX512-BF16 / AMX): {slow}; use fp32 precision here"
+
+
 class NonFiniteError(RuntimeError):
     """A loss, gradient or gate weight became NaN or inf; the update that produced it was not applied."""
 

@@ -8,8 +8,8 @@ Writes runs/{run_name}/: config.json, eval.csv (step,reward,seed; env steps), tr
 the replay buffer, not for git) and, at the end, model.pt (weights only). Every step flag counts environment steps.
 Multi-task (TD-MPC2's recipe): one agent and one buffer, episode e collects task e % num_tasks, observations zero-padded
 to the largest task's and actions masked to each task's own; eval.csv gains a task column, eval_summary.csv the score
-(mean return / 1000, the paper's 0-1 scale). Reading order: Args; main(), the loop; its parts; prepare(), the effective
-config; Run (what is built, its checkpoint) and Logs; checkpoint files; the command line.
+(mean return / 1000). Reading order: Args; main(), the loop, and its parts; the effective config; Run and Logs; the
+checkpoint files; the command line.
 """
 
 from __future__ import annotations
@@ -48,14 +48,11 @@ class Args:
     """multi-task training on 2 or more tasks instead of --task: names and/or named sets (mt30, walker, cheetah, cartpole)"""
     steps: int = 1_000_000  # total environment steps
     seed: int = 1  # random seed (torch, numpy, environment)
-    run_dir: str | None = None
-    """output directory (default runs/{task}__{block}__s{seed}, e.g. runs/walker-run__prism-k4__s1; multi-task: the set's name)"""
-    resume: str | None = None
-    """continue the run in this directory from its checkpoint (flags not given are taken from its config.json)"""
+    run_dir: str | None = None  # output directory (default runs/{task}__{block}__s{seed}, e.g. runs/walker-run__prism-k4__s1)
+    resume: str | None = None  # continue the run in this directory from its checkpoint (flags not given: its config.json's)
     device: str = "auto"  # torch device: auto (CUDA if present), cpu, cuda, cuda:1, ...
     threads: int = 0  # torch CPU threads (0: torch's default); use 1 for runs that share the machine
-    compile: bool = False
-    """torch.compile the planner, the world-model loss and the policy loss (TDMPC2.compile; opt-in, eager is the reference)"""
+    compile: bool = False  # torch.compile the planner and the losses (TDMPC2.compile; opt-in, eager is the reference)
     precision: tdmpc.Precision = "fp32"
     """bf16: matmuls in bfloat16 under torch.autocast, the rest float32 (fast only with bf16 units: recent GPUs, AMX CPUs)"""
     track: bool = False  # log to Weights & Biases (needs `pip install wandb`)
@@ -65,14 +62,11 @@ class Args:
     eval_episodes: int = 10  # episodes per evaluation
     checkpoint_freq: int = 10_000  # save checkpoint.pt every this many environment steps (at episode ends) and at the end
     log_freq: int = 1000  # write a train.csv row every this many environment steps
-    seed_steps: int | None = None
-    """env steps of random actions before learning (default 2 x max(1000, 5 x episode length); multi-task: whole rounds)"""
+    seed_steps: int | None = None  # env steps of random actions before learning (default 2 x max(1000, 5 x episode length))
     episode_length: int | None = None
-    """agent steps per episode (default the task's: DMC's 1000 env steps, a Gymnasium time limit, MyoSuite's 100; over the
-    action repeat: DMC's 500 at action repeat 2 is every published curve's)"""
+    """agent steps per episode (default the task's: DMC's 1000 env steps over the action repeat, a Gymnasium time limit)"""
     action_repeat: int | None = None  # env steps per agent step (default TD-MPC2's: 2 on DMC, 1 on Gymnasium and MyoSuite)
-    skip_nonfinite: bool = False
-    """skip an update whose loss, gradient or gate weights are NaN/inf (and count it) instead of stopping the run"""
+    skip_nonfinite: bool = False  # skip (and count) an update whose loss, gradient or gate is NaN/inf instead of stopping
     buffer_size: int | None = None  # replay capacity in environment steps (default: --steps, so nothing is overwritten)
     preset: Literal["auto", "small", "paper"] = "auto"
     """small: the committed runs' CPU settings (width 128, latent 64, MPPI 64 x 2, batch 64, 100k env steps, 3 episodes);
@@ -82,27 +76,26 @@ class Args:
 
 SMALL = dict(model_size=1, mlp_dim=128, enc_dim=128, latent_dim=64, num_samples=64, iterations=2, num_elites=16, num_pi_trajs=8)
 PRESETS = {"small": (dict(steps=100_000, eval_episodes=3), SMALL | dict(batch_size=64)), "paper": ({}, {})}  # (Args, AgentConfig)
-PRESET_NOTES = {  # the first line of a run whose preset was left to auto
+NOTES = {  # the first line of a run whose preset was left to auto; the paper's preset on a CPU
     "small": "no GPU here: training --preset small, the committed runs' CPU settings (walker-run: a return of about 500 at "
     "100k env steps, about an hour on one core); --preset paper trains the paper's (TD-MPC2 model size 5, 1M env steps)",
     "paper": "CUDA: training --preset paper, TD-MPC2's settings (model size 5, 1M env steps); --preset small is the quick one",
+    "paper on a CPU": "note: --preset paper on a CPU plans a few agent steps/s, its first evaluation takes long; --preset small "
+    "is quick",
 }
-PAPER_ON_CPU = "note: --preset paper on a CPU plans a few agent steps/s, its first evaluation takes long; --preset small is quick"
 
 
-def main(args: Args, typed: set[str]) -> None:
-    """Train: args as parsed, typed the flags the command line gave (typed_flags)."""
-    auto = args.preset == "auto" and not args.resume
-    args, run_dir, run_name = prepare(args, typed)
-    if auto:
-        say(PRESET_NOTES[args.preset])
+def main(args: Args, auto_preset: bool = False) -> None:
+    """Train with the config of parse_args; auto_preset: the preset was left to auto (the first line then says which)."""
+    args, run_dir, run_name = prepare(args)
+    if auto_preset:
+        say(NOTES[args.preset])
     lock = lock_run_dir(run_dir)  # held until this process ends, however it ends  # noqa: F841
     run = Run(args, run_dir)
     agent, buffer, AR = run.agent, run.buffer, args.action_repeat
     step, episode, skipped = run.restore() if args.resume else (0, 0, 0)  # agent steps, episodes, skipped updates
     (run_dir / "config.json").write_text(json.dumps(dataclasses.asdict(args), indent=2) + "\n")
-    logs = Logs(run, run_name, step)
-    stop = Stop()
+    logs, stop = Logs(run, run_name, step), Stop()
     next_checkpoint = next_multiple(step * AR, args.checkpoint_freq)  # env steps, as run.next_eval
     try:
         while step < run.total_steps and not stop.requested:
@@ -144,7 +137,8 @@ def main(args: Args, typed: set[str]) -> None:
         if stop.in_eval and not stop.requested:  # abandoned evaluation: the agent is as at the last episode end
             run.save(step, episode, skipped)
         logs.close()  # the bar first: its redraw would overwrite the message
-        interrupted(run, step)
+        kept = "checkpoint saved" if run.saved_step == step else "stopped at once, the last checkpoint is kept"
+        print(f"interrupted at env step {step * AR}, {kept}; continue with: python train.py --resume {run_dir}", file=sys.stderr)
         sys.exit(130)
     finally:
         logs.close()
@@ -155,8 +149,8 @@ def main(args: Args, typed: set[str]) -> None:
 
 def learn(run: Run, owed: int, skipped: int, stop: Stop, logs: Logs, env_step: int) -> int:
     """The updates owed at this agent step: all seed steps at once when the seed phase ends (pretraining), then one per
-    agent step. A stop request ends the burst within an update; the resumed run then owes (and does) the rest. Returns
-    the count of non-finite updates skipped (--skip-nonfinite); without that flag one stops the run (exit 3)."""
+    agent step; a stop request ends the burst (the resumed run owes the rest). Returns the count of non-finite updates
+    skipped (--skip-nonfinite); without that flag one stops the run (exit 3)."""
     cfg = run.args.agent
     for _ in range(owed):
         if stop.requested:
@@ -173,29 +167,6 @@ def learn(run: Run, owed: int, skipped: int, stop: Stop, logs: Logs, env_step: i
     return skipped
 
 
-def next_multiple(env_step: int, every: int) -> int:
-    """The first multiple of `every` after env_step: when the next evaluation or checkpoint is due."""
-    return (env_step // every + 1) * every
-
-
-def evaluate_tasks(run: Run, step: int, logs: Logs, stop: Stop, final: bool = False) -> None:
-    """--eval-episodes episodes of every task with the planner in eval mode, each printed as it ends, under a bar of env
-    steps on a terminal (an evaluation of the paper's model on a CPU takes minutes). Ctrl-C stops it at once."""
-    args, env_step, returns, successes = run.args, step * run.args.action_repeat, [], []
-    total = args.eval_episodes * sum(e.episode_length for e in run.eval_envs) * args.action_repeat
-    stop.in_eval = True
-    with tqdm(total=total, desc=f"eval at env step {env_step}", unit="env step", leave=False, disable=None, position=1) as bar:
-        for i, (name, env) in enumerate(zip(run.task_names, run.eval_envs)):
-            video = run.run_dir / "videos" / (f"step{env_step}_{name}.mp4" if run.multitask else f"step{env_step}.mp4")
-            video, task = video if args.save_video and not final else None, i if run.multitask else None
-            solved = []  # MyoSuite's success of each episode
-            kwargs = dict(log=say, on_step=lambda: bar.update(args.action_repeat), successes=solved)
-            returns.append(tdmpc.evaluate(run.agent, env, args.eval_episodes, task, video, **kwargs))
-            successes.append(solved)
-    stop.in_eval = False
-    logs.evaluation(env_step, returns, successes, final)
-
-
 def skipped_on_device(run: Run, env_step: int) -> int:
     """The updates whose optimiser steps the device skipped for a NaN/inf (TDMPC2's deferred checks, on CUDA), read at log
     time: the one host sync they need. Without --skip-nonfinite any is an error; the steps were not applied."""
@@ -208,6 +179,28 @@ def skipped_on_device(run: Run, env_step: int) -> int:
 def nonfinite_stop(run: Run, what: str) -> tdmpc.NonFiniteError:
     kept = run.run_dir / "checkpoint.pt"
     return tdmpc.NonFiniteError(f"{what}; the last good checkpoint {kept} is kept (or rerun with --skip-nonfinite)")
+
+
+def evaluate_tasks(run: Run, step: int, logs: Logs, stop: Stop, final: bool = False) -> None:
+    """--eval-episodes episodes of every task with the planner in eval mode, each printed as it ends, under a bar of env
+    steps on a terminal (an evaluation of the paper's model on a CPU takes minutes). Ctrl-C stops it at once."""
+    args, env_step, returns, successes = run.args, step * run.args.action_repeat, [], []
+    total = args.eval_episodes * sum(e.episode_length for e in run.eval_envs) * args.action_repeat
+    stop.in_eval = True
+    with tqdm(total=total, desc=f"eval at env step {env_step}", unit="env step", leave=False, disable=None, position=1) as bar:
+        for i, (name, env) in enumerate(zip(run.task_names, run.eval_envs)):
+            video = run.run_dir / "videos" / (f"step{env_step}_{name}.mp4" if run.multitask else f"step{env_step}.mp4")
+            video, task = video if args.save_video and not final else None, i if run.multitask else None
+            successes.append([])  # MyoSuite's success of each episode
+            kwargs = dict(log=say, on_step=lambda: bar.update(args.action_repeat), successes=successes[-1])
+            returns.append(tdmpc.evaluate(run.agent, env, args.eval_episodes, task, video, **kwargs))
+    stop.in_eval = False
+    logs.evaluation(env_step, returns, successes, final)
+
+
+def next_multiple(env_step: int, every: int) -> int:
+    """The first multiple of `every` after env_step: when the next evaluation or checkpoint is due."""
+    return (env_step // every + 1) * every
 
 
 class Stop:
@@ -226,13 +219,6 @@ class Stop:
         self.requested = True
 
 
-def interrupted(run: Run, step: int) -> None:
-    """The message of a stopped run, and how to continue it."""
-    kept = "checkpoint saved" if run.saved_step == step else "stopped at once, the last checkpoint is kept"
-    resume = f"continue with: python train.py --resume {run.run_dir}"
-    print(f"interrupted at env step {step * run.args.action_repeat}, {kept}; {resume}", file=sys.stderr)
-
-
 def say(line: str) -> None:
     """Print a line above the progress bar (plain print when there is none), flushed for logs and pipes."""
     tqdm.write(line)
@@ -240,24 +226,71 @@ def say(line: str) -> None:
 
 
 # ---------------------------------------------------------------- the effective config and the run directory
-def prepare(args: Args, typed: set[str]) -> tuple[Args, Path, str]:
-    """The effective config (resume, default task, preset, task embedding size), checked; the run name and directory.
-    typed: the flags of the command line (typed_flags), which win over a preset and over a resumed run's config."""
+def parse_args(argv: list[str]) -> tuple[Args, bool]:
+    """The command line, parsed over the values its untyped flags take (so typed flags win): a resumed run's config.json,
+    else the preset's settings and TD-MPC2's episodic mode for a task that can terminate. Returns the config and whether
+    the preset was left to auto. The first parse, over the code's defaults, checks the flags and serves --help."""
+    given = parse_cli(lambda: tyro.cli(Args, args=argv, prog="train.py"))
+    default = saved_config(Path(given.resume)) if given.resume else new_run_defaults(given)
+    args = parse_cli(lambda: tyro.cli(Args, args=argv, prog="train.py", default=default))
     try:
         args = dataclasses.replace(args, tasks=None if args.tasks is None else envs.expand_tasks(args.tasks))
-        args = resolve_resume(args, typed) if args.resume else apply_preset(args, typed)  # a saved config is resolved
+    except ValueError as e:  # an unknown or repeated task, too few tasks
+        raise UsageError(str(e)) from None
+    if given.resume:
+        check_resumed(args, default)
+        return dataclasses.replace(args, run_dir=given.resume), False
+    return dataclasses.replace(args, preset=default.preset), given.preset == "auto"  # the preset recorded resolved
+
+
+def new_run_defaults(given: Args) -> Args:
+    """A new run's defaults: the preset (auto: paper with CUDA, else small) and its settings; TD-MPC2's episodic mode for
+    a task that can terminate."""
+    preset = given.preset if given.preset != "auto" else "paper" if resolve_device(given.device).startswith("cuda") else "small"
+    run, agent = PRESETS[preset]
+    episodic = given.tasks is None and envs.can_terminate(given.task or "walker-run")
+    return Args(preset=preset, **run, agent=tdmpc.AgentConfig(**agent, episodic=episodic))
+
+
+def saved_config(run_dir: Path) -> Args:
+    """The config.json of the run to resume (an AgentConfig field newer than the run at its default)."""
+    if not (run_dir / "config.json").is_file() or not (run_dir / "checkpoint.pt").is_file():
+        raise UsageError(f"--resume {run_dir}: no config.json and checkpoint.pt there; give a run directory of train.py")
+    try:
+        saved = json.loads((run_dir / "config.json").read_text())
+        agent = tdmpc.agent_config(saved.get("agent", {}))  # a ValueError for a run of an option that has since been removed
+    except ValueError as e:
+        raise UsageError(f"--resume {run_dir}: {e}") from None
+    return Args(**{k: v for k, v in saved.items() if k in Args.__dataclass_fields__ and k != "agent"}, agent=agent)
+
+
+STRUCTURAL = "task tasks seed buffer_size seed_steps episode_length action_repeat preset".split()  # and all of AgentConfig
+
+
+def check_resumed(args: Args, saved: Args) -> None:
+    """A resumed run keeps what defines its experiment (STRUCTURAL): a flag typed with another value is a UsageError."""
+    if args.tasks is not None and saved.tasks is None:
+        raise UsageError(f"--resume {args.resume} holds a single-task run ({saved.task}), not a multi-task one: drop --tasks")
+    if args.task is not None and saved.tasks is not None:
+        raise UsageError(f"--resume {args.resume} holds a multi-task run on {envs.set_name(saved.tasks)}, not one --task")
+    new, old = ({**{k: getattr(a, k) for k in STRUCTURAL}, **dataclasses.asdict(a.agent)} for a in (args, saved))
+    if changed := [name for name in new if new[name] != old[name]]:
+        flag, value = f"--{changed[0].replace('_', '-')} {old[changed[0]]}", new[changed[0]]
+        raise UsageError(f"--resume {args.resume} holds a run with {flag}, not {value}: drop the flag or start a new run")
+
+
+def prepare(args: Args) -> tuple[Args, Path, str]:
+    """The effective config (the default task, the task's defaults), checked; the run name and directory."""
+    try:
         if args.tasks is None:
             args = dataclasses.replace(args, task=args.task or "walker-run")  # the default task
             envs.check_task(args.task)
         elif gym := [t for t in args.tasks if envs.is_gym(t)]:
             raise UsageError(f"multi-task runs are DMC-only: {', '.join(gym)} is a Gymnasium task; train it with --task")
-        args = with_task_defaults(args, typed)
-    except ValueError as e:  # an unknown or repeated task, too few tasks, an unreadable config.json
+        args = with_task_defaults(args)
+    except ValueError as e:  # an unknown task, a Gymnasium id that does not make
         raise UsageError(str(e)) from None
     check_args(args)
-    if args.tasks and args.agent.task_dim is None:  # TD-MPC2: 96, and 64 for mt30 at model sizes 5-48
-        mt30 = sorted(args.tasks) == sorted(envs.MT30) and args.agent.model_size >= 5
-        args = dataclasses.replace(args, agent=dataclasses.replace(args.agent, task_dim=64 if mt30 else 96))
     run_name = f"{envs.set_name(args.tasks) if args.tasks else args.task}__{block_name(args.agent)}__s{args.seed}"
     run_dir = Path(args.run_dir or f"runs/{run_name}")
     if not args.resume and (run_dir / "checkpoint.pt").exists():
@@ -269,71 +302,20 @@ def prepare(args: Args, typed: set[str]) -> tuple[Args, Path, str]:
     return args, run_dir, run_name
 
 
-def with_task_defaults(args: Args, typed: set[str]) -> Args:
-    """The task's action repeat and episode length where not given, and TD-MPC2's episodic mode for a task that can
-    terminate (a new run, unless --episodic or --no-episodic is typed)."""
-    task = (args.tasks or [args.task])[0]
+def with_task_defaults(args: Args) -> Args:
+    """The task's action repeat and episode length where not given; in multi-task training the task embedding size
+    (TD-MPC2's: 96, and 64 for mt30 at model sizes 5-48)."""
+    task, agent = (args.tasks or [args.task])[0], args.agent
     repeat = args.action_repeat or envs.default_action_repeat(task)
     length = args.episode_length or envs.default_episode_length(task, repeat)
-    agent = args.agent
-    if not args.resume and "episodic" not in typed:
-        agent = dataclasses.replace(agent, episodic=args.tasks is None and envs.can_terminate(task))
+    if args.tasks and agent.task_dim is None:
+        mt30 = sorted(args.tasks) == sorted(envs.MT30) and agent.model_size >= 5
+        agent = dataclasses.replace(agent, task_dim=64 if mt30 else 96)
     return dataclasses.replace(args, action_repeat=repeat, episode_length=length, agent=agent)
 
 
-def typed_flags(argv: list[str]) -> set[str]:
-    """The field names of Args and AgentConfig that a command line sets (--num-experts 4, --lr=1e-3, --no-mpc)."""
-    fields = set(Args.__dataclass_fields__) | set(tdmpc.AgentConfig.__dataclass_fields__)
-    names = {arg[2:].split("=")[0].replace("-", "_") for arg in argv if arg.startswith("--")}
-    return {name[3:] if name not in fields and name.startswith("no_") else name for name in names} & fields
-
-
-def apply_preset(args: Args, typed: set[str]) -> Args:
-    """The preset resolved (auto: paper with CUDA, else small) and its settings, except on the flags in `typed`."""
-    preset = args.preset
-    if preset == "auto":
-        preset = "paper" if resolve_device(args.device).startswith("cuda") else "small"
-    run, agent = PRESETS[preset]
-    run = {k: v for k, v in run.items() if k not in typed}
-    agent = {k: v for k, v in agent.items() if k not in typed}
-    return dataclasses.replace(args, preset=preset, **run, agent=dataclasses.replace(args.agent, **agent))
-
-
-# what defines an experiment: a resumed run keeps these
-STRUCTURAL = (
-    *"task tasks seed buffer_size seed_steps episode_length action_repeat preset".split(),
-    *tdmpc.AgentConfig.__dataclass_fields__,
-)
-
-
-def resolve_resume(args: Args, typed: set[str]) -> Args:
-    """Effective config of a resumed run: its config.json, with the flags typed on this command line (`typed`) that are
-    not STRUCTURAL (those define the experiment: a resumed run keeps them)."""
-    run_dir = Path(args.resume)
-    if not (run_dir / "config.json").is_file() or not (run_dir / "checkpoint.pt").is_file():
-        raise UsageError(f"--resume {run_dir}: no config.json and checkpoint.pt there; give a run directory of train.py")
-    saved = json.loads((run_dir / "config.json").read_text())
-    tdmpc.agent_config(saved.get("agent", {}))  # a ValueError for a run of an option that has since been removed
-    flat = lambda d: {**{k: v for k, v in d.items() if k != "agent"}, **d["agent"]}  # noqa: E731
-    default, given = flat(dataclasses.asdict(Args())), flat(dataclasses.asdict(args))
-    merged = {**default, **flat(saved)}
-    if given["tasks"] is not None and merged.get("tasks") is None:
-        raise UsageError(f"--resume {run_dir} holds a single-task run ({merged['task']}), not a multi-task one: drop --tasks")
-    if given["task"] is not None and merged.get("tasks") is not None:
-        raise UsageError(f"--resume {run_dir} holds a multi-task run on {envs.set_name(merged['tasks'])}, not one --task")
-    for name in sorted(typed - {"resume", "run_dir"}):
-        if (value := given[name]) == merged.get(name):
-            continue
-        if name in STRUCTURAL:
-            flag = f"--{name.replace('_', '-')} {merged.get(name)}"
-            raise UsageError(f"--resume {run_dir} holds a run with {flag}, not {value}: drop the flag or start a new run")
-        merged[name] = value
-    agent = tdmpc.AgentConfig(**{k: merged[k] for k in tdmpc.AgentConfig.__dataclass_fields__})
-    top = {k: v for k, v in merged.items() if k in Args.__dataclass_fields__ and k != "agent"}
-    return dataclasses.replace(Args(**top, agent=agent), resume=str(run_dir), run_dir=str(run_dir))
-
-
 def check_args(args: Args) -> None:
+    """The checks tyro cannot make: ranges and combinations of flags."""
     a = args.agent
     if args.task is not None and args.tasks is not None:
         raise UsageError(f"give --task (one task) or --tasks (several), not both (got --task {args.task} and --tasks)")
@@ -393,10 +375,10 @@ class Run:
         device = resolve_device(args.device)
         if device.startswith("cuda"):  # TF32 matmuls, as official TD-MPC2 (the CPU is unaffected)
             torch.set_float32_matmul_precision("high")
-        if warning := bf16_warning(device, args.precision):
+        if warning := tdmpc.precision_warning(device, args.precision):
             print(warning, file=sys.stderr)
         if device == "cpu" and args.preset == "paper":
-            print(PAPER_ON_CPU)
+            print(NOTES["paper on a CPU"])
         cfg, self.task_names, self.multitask = args.agent, args.tasks or [args.task], args.tasks is not None
         self.train_envs = envs.make_envs(self.task_names, args.seed, args.episode_length, args.action_repeat)
         self.eval_envs = envs.make_envs(self.task_names, args.seed + 10_000, args.episode_length, args.action_repeat)
@@ -419,7 +401,7 @@ class Run:
         m, count, names = self.agent.model, prism.count_parameters, self.task_names
         shown = ", ".join(names) if len(names) <= 4 else ", ".join(names[:3]) + ", ..."
         tasks = f"{envs.set_name(names)} ({shown}), obs {obs_dim}, action {action_dim}, task dim {cfg.task_dim}"
-        print(f"{tasks if args.tasks else args.task} | {describe_block(cfg)} | size {cfg.model_size} | {device} | {run_dir}")
+        print(f"{tasks if args.tasks else args.task} | {block_name(cfg)} | size {cfg.model_size} | {device} | {run_dir}")
         parts = {"encoder": m.encoder, "dynamics": m.dynamics, "reward": m.reward, "policy": m.pi, "Q ensemble": m.qs}
         sizes = ", ".join(f"{k} {count(v) / 1e6:.3f}M" for k, v in parts.items())
         replay = f"{self.buffer.nbytes / 1e6:.1f} MB for {capacity:,} transitions"
@@ -469,27 +451,25 @@ class Logs:
             self.summary = CSVLog(d / "eval_summary.csv", ["step", "score", "seed", *run.task_names], before)
         gates = [f"gate_entropy/{t}" for t in run.task_names] if run.multitask and args.agent.dynamics != "mlp" else []
         self.train = CSVLog(d / "train.csv", TRAIN_FIELDS + gates, resumed_at)
-        self.wandb, self.sums, self.count, self.last_step, self.last_time = None, {}, 0, step, time.time()
-        if args.track:
-            import wandb  # an optional dependency
-
-            self.wandb = wandb
-            wandb.init(project=args.wandb_project, name=run_name, config=dataclasses.asdict(args), resume="allow", id=run_name)
-        bar_format = "{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]"  # on a terminal only (disable=None)
-        self.bar = tqdm(
-            total=args.steps, initial=resumed_at or 0, unit="env step", disable=None, dynamic_ncols=True, bar_format=bar_format
-        )
+        self.sums, self.count, self.last_step, self.last_time = {}, 0, step, time.time()
+        self.wandb = importlib.import_module("wandb") if args.track else None  # an optional dependency
+        if self.wandb:
+            config = dataclasses.asdict(args)
+            self.wandb.init(project=args.wandb_project, name=run_name, id=run_name, config=config, resume="allow")
+        fmt = "{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}{postfix}]"  # on a terminal only (disable=None)
+        self.bar = tqdm(total=args.steps, initial=resumed_at or 0, disable=None, dynamic_ncols=True, bar_format=fmt)
 
     def add(self, metrics: dict) -> None:
         self.sums = {k: self.sums.get(k, 0.0) + v for k, v in metrics.items()}
         self.count += 1
 
     def episode_end(self, step: int, episode: int, i: int, ep_return: float, skipped: int) -> None:
-        """The console line of an episode of task i, the bar's SPS and ETA (at the SPS since the last row, past the seed
-        phase, which runs far faster) and, every --log-freq env steps, a train.csv row."""
+        """The console line of an episode of task i, the bar's SPS and ETA (at the SPS since the last row) and, every
+        --log-freq env steps, a train.csv row."""
         run, AR, now = self.run, self.run.args.action_repeat, time.time()
         sps = (step - self.last_step) * AR / max(now - self.last_time, 1e-9)
-        eta = f"{(run.args.steps - step * AR) / sps / 3600:5.2f} h" if sps and step > run.seed_steps else "after pretraining"
+        clear = sps and self.last_step >= run.seed_steps  # a window past the seed phase and the pretraining burst
+        eta = f"{(run.args.steps - step * AR) / sps / 3600:5.2f} h" if clear else "after pretraining"
         if (step - self.last_step) * AR >= run.args.log_freq or step >= run.total_steps:
             row = {"step": step * AR, "agent_step": step, "episode": episode, "episode_reward": f"{ep_return:.2f}"}
             if run.agent.latents is not None:  # the latest update's batch: an eigensolve per row, not per update
@@ -497,9 +477,9 @@ class Logs:
             self.write_train(row | {"skipped_updates": skipped + skipped_on_device(run, step * AR), "sps": f"{sps:.2f}"})
             self.last_step, self.last_time = step, now
         self.bar.set_postfix_str(f"SPS {sps:.1f}, ETA {eta}", refresh=False)
-        progress = f"train step {step * AR:>8}/{run.args.steps} (agent {step}) | episode {episode}"
         task = f" ({run.task_names[i]})" if run.multitask else ""
-        say(f"{progress}{task} | return {ep_return:7.1f} | SPS {sps:5.1f} | ETA {eta}")
+        progress = f"train step {step * AR:>8}/{run.args.steps} (agent {step}) | episode {episode}{task}"
+        say(f"{progress} | return {ep_return:7.1f} | SPS {sps:5.1f} | ETA {eta}")
 
     def write_train(self, row: dict) -> None:
         """One train.csv row: the given fields, the metric means since the last row, the per-task gate entropies."""
@@ -518,17 +498,17 @@ class Logs:
         for name, mean, solved in zip(run.task_names, means, successes):
             row = {"step": env_step, "reward": f"{mean:.2f}", "seed": run.args.seed, "task": name}
             self.eval.write(row | {"success": f"{np.mean(solved):.3f}"})  # MyoSuite runs only have the column
-        score = float(np.mean(means)) / envs.EPISODE_ENV_STEPS  # DMC returns are <= 1000
+        score, per_task = float(np.mean(means)) / envs.EPISODE_ENV_STEPS, dict(zip(run.task_names, means))  # DMC: <= 1000
         if run.multitask:
-            per_task = {t: f"{r:.2f}" for t, r in zip(run.task_names, means)}
-            self.summary.write({"step": env_step, "score": f"{score:.4f}", "seed": run.args.seed, **per_task})
-            shown = ", ".join(f"{t} {r:.0f}" for t, r in zip(run.task_names, means))
-            say(f"eval  step {env_step:>8} | score {score:.3f}" + (f" | {shown}" if len(means) <= 8 else "") + end)
+            row = {"step": env_step, "score": f"{score:.4f}", "seed": run.args.seed}
+            self.summary.write(row | {t: f"{r:.2f}" for t, r in per_task.items()})
+            shown = ", ".join(f"{t} {r:.0f}" for t, r in per_task.items()) if len(means) <= 8 else ""
+            say(f"eval  step {env_step:>8} | score {score:.3f}" + (f" | {shown}" if shown else "") + end)
         else:
             success = f" | success {np.mean(successes[0]):.2f}" if run.myosuite else ""
             say(f"eval  step {env_step:>8} | return {means[0]:7.1f} +- {np.std(returns[0]):5.1f}{success}{end}")
         if self.wandb:
-            per_task = {f"eval/episode_reward/{t}": r for t, r in zip(run.task_names, means)} if run.multitask else {}
+            per_task = {f"eval/episode_reward/{t}": r for t, r in per_task.items()} if run.multitask else {}
             self.wandb.log({"eval/episode_reward": np.mean(means), "eval/score": score, **per_task}, step=env_step)
 
     def close(self) -> None:
@@ -575,8 +555,7 @@ class CheckpointError(Exception):
 
 def save_checkpoint(state: dict, path: Path) -> None:
     """Atomic save: write a temporary file, fsync, rename over the old one. A kill at any moment leaves a valid file."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
+    path, tmp = Path(path), Path(f"{path}.tmp")
     try:
         with open(tmp, "wb") as f:
             torch.save({"version": CHECKPOINT_VERSION, **state}, f)
@@ -586,11 +565,9 @@ def save_checkpoint(state: dict, path: Path) -> None:
         tmp.unlink(missing_ok=True)
         raise
     os.replace(tmp, path)
-    dir_fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dir_fd)  # make the rename itself durable
-    finally:
-        os.close(dir_fd)
+    directory = os.open(path.parent, os.O_RDONLY)
+    os.fsync(directory)  # make the rename itself durable
+    os.close(directory)
 
 
 def load_checkpoint(path: Path, config: dict | None = None, keys=("agent",)) -> dict:
@@ -610,9 +587,9 @@ def load_checkpoint(path: Path, config: dict | None = None, keys=("agent",)) -> 
     if config is not None:  # compared as agent_config reads them: a field newer than the run is at its default
         agent = lambda c: dataclasses.asdict(tdmpc.agent_config(c.get("agent", {})))  # noqa: E731
         saved, wanted = ({"task": c.get("task"), "tasks": c.get("tasks"), **agent(c)} for c in (state.get("config", {}), config))
-        for name, b in wanted.items():
-            if (a := saved[name]) != b:
-                raise CheckpointError(f"{path} was trained with {name}={a!r}, not {b!r}: use the run's config or a new run")
+        if bad := [name for name in wanted if saved[name] != wanted[name]]:
+            trained = f"{bad[0]}={saved[bad[0]]!r}, not {wanted[bad[0]]!r}"
+            raise CheckpointError(f"{path} was trained with {trained}: use the run's config or a new run")
     return state
 
 
@@ -630,19 +607,6 @@ def resolve_device(device: str) -> str:
     return device
 
 
-def cpu_has_bf16_units() -> bool:
-    """Whether oneDNN finds bf16 arithmetic on this CPU (x86: AVX512-BF16 or AMX; Arm: the BF16 extension)."""
-    return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-
-
-def bf16_warning(device: str, precision: str) -> str | None:
-    """A one-line warning for --precision bf16 on a CPU without bf16 units (torch falls back to a slow matmul), else None."""
-    if precision != "bf16" or torch.device(device).type != "cpu" or cpu_has_bf16_units():
-        return None
-    slow = "its matmuls fall back to a reference kernel, an agent step ~15x slower than float32"
-    return f"warning: --precision bf16 on a CPU without bf16 units (AVX512-BF16 / AMX): {slow}; use --precision fp32 here"
-
-
 def block_options(cfg: tdmpc.AgentConfig) -> list[str]:
     """The block's non-default settings as the run name spells them: ["log-residual"], [] for the defaults."""
     default = tdmpc.AgentConfig()
@@ -651,17 +615,7 @@ def block_options(cfg: tdmpc.AgentConfig) -> list[str]:
 
 def block_name(cfg: tdmpc.AgentConfig) -> str:
     """The run name's block part: 'mlp', 'prism-k4', 'moe-k2', plus the non-default options ('prism-k4-log-residual')."""
-    if cfg.dynamics == "mlp":
-        return "mlp"
-    return f"{cfg.dynamics}-k{cfg.num_experts}" + "".join(f"-{option}" for option in block_options(cfg))
-
-
-def describe_block(cfg: tdmpc.AgentConfig) -> str:
-    """Human-readable block: 'mlp' or 'prism K=4, h=64' with the block's options when not the default ('log residual')."""
-    if cfg.dynamics == "mlp":
-        return "mlp"
-    text = f"{cfg.dynamics} K={cfg.num_experts}, h={cfg.widths()['expert']}"
-    return text + "".join(f", {option.replace('-', ' ')}" for option in block_options(cfg))
+    return "mlp" if cfg.dynamics == "mlp" else "-".join([f"{cfg.dynamics}-k{cfg.num_experts}", *block_options(cfg)])
 
 
 def parse_cli(parse):
@@ -691,7 +645,7 @@ def parse_cli(parse):
 def cli(argv: list[str]) -> int:
     """The command line: train, and turn the errors a user can fix into one line and an exit code."""
     try:
-        main(parse_cli(lambda: tyro.cli(Args, args=argv, prog="train.py")), typed_flags(argv))
+        main(*parse_args(argv))
         return 0
     except (UsageError, CheckpointError, tdmpc.NonFiniteError) as e:  # a NaN/inf: exit 3, the last checkpoint kept
         print(f"error: {e}", file=sys.stderr)

@@ -89,7 +89,7 @@ def machine(device: str) -> str:
         return torch.cuda.get_device_name(device)
     cpuinfo = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").is_file() else ""
     model = next((line.split(":", 1)[1].strip() for line in cpuinfo.splitlines() if line.startswith("model name")), "")
-    bf16 = "bf16 units" if train.cpu_has_bf16_units() else "no bf16 units"
+    bf16 = "bf16 units" if tdmpc.cpu_has_bf16_units() else "no bf16 units"
     return f"{model or 'unknown CPU'} ({os.cpu_count()} cores, {torch.backends.cpu.get_cpu_capability()}, {bf16})"
 
 

@@ -121,7 +121,7 @@ def sweep_cells(sweep: Sweep) -> list[Cell]:
         agent = dataclasses.replace(
             base.agent, dynamics=dynamics, horizon=horizon, num_experts=base.agent.num_experts if k is None else k
         )
-        train.check_args(train.with_task_defaults(dataclasses.replace(base, task=task, seed=seed, agent=agent), set()))
+        train.check_args(train.with_task_defaults(dataclasses.replace(base, task=task, seed=seed, agent=agent)))
         family = dynamics if k is None else f"{dynamics}-k{k}"
         run_dir = sweep.sweep_dir.resolve() / f"{task}__{family}__h{horizon}__s{seed}"
         grid_flags = ["--task", task, "--dynamics", dynamics, *(["--num-experts", str(k)] if k is not None else [])]
