@@ -7,6 +7,7 @@ CI runs both: `python -m pytest -q test_prism.py`."""
 import copy
 import csv
 import dataclasses
+import importlib.machinery
 import importlib.util
 import io
 import json
@@ -37,6 +38,7 @@ import tdmpc
 import train
 
 ROOT = Path(__file__).resolve().parent
+WANDB = importlib.util.find_spec("wandb") is not None  # --track needs it
 sys.path.insert(0, str(ROOT / "bench"))  # the bench/ scripts whose helpers are tested here
 import probe  # noqa: E402
 import sweep  # noqa: E402
@@ -720,6 +722,9 @@ MT_TASKS = ["cartpole-swingup", "reacher-easy", "walker-stand"]  # obs 5 / 6 / 2
         (["--task", "walker-walk", "--tasks", "cartpole"], "not both"),
         (["--resume", "{tmp}/single", "--tasks", "cartpole"], "holds a single-task run"),
         (["--resume", "{tmp}/multi", "--task", "walker-run"], "holds a multi-task run on mt3"),
+        pytest.param(
+            ["--track"], "not installed here: pip install wandb", marks=pytest.mark.skipif(WANDB, reason="wandb is here")
+        ),
     ],
 )
 def test_train_cli_errors(args, message, tmp_path, capsys):
@@ -729,6 +734,29 @@ def test_train_cli_errors(args, message, tmp_path, capsys):
         (tmp_path / name / "checkpoint.pt").write_bytes(b"")
     code, err = in_process(train, *(a.format(tmp=tmp_path) for a in args), capsys=capsys)
     assert code == 2 and message in err and err.startswith("error: ") and err.strip().count("\n") == 0, err
+
+
+@pytest.mark.slow
+def test_track_logs_to_wandb(tmp_path, capsys, monkeypatch):
+    """--track with a stand-in wandb module: one run id, the step-0 and final evaluations and train rows, then finish."""
+    calls = []
+    wandb = types.ModuleType("wandb")
+    wandb.__spec__ = importlib.machinery.ModuleSpec("wandb", None)
+    wandb.init = lambda **kw: calls.append(("init", kw))
+    wandb.log = lambda row, step: calls.append(("log", step, row))
+    wandb.finish = lambda: calls.append(("finish",))
+    monkeypatch.setitem(sys.modules, "wandb", wandb)
+    flags = "--steps 400 --seed-steps 200 --eval-freq 400 --log-freq 200 --track --wandb-project p".split()
+    code, err = in_process(train, "--task", "cartpole-swingup", *flags, *TINY, "--run-dir", tmp_path / "r", capsys=capsys)
+    assert code == 0, err
+    kind, init = calls[0]
+    assert kind == "init" and init["name"] == init["id"] == "cartpole-swingup__prism-k4__s1"  # resumable under one id
+    assert (init["project"], init["resume"], init["config"]["steps"], calls[-1]) == ("p", "allow", 400, ("finish",))
+    evals = [(c[1], c[2]["eval/episode_reward"]) for c in calls if c[0] == "log" and "eval/episode_reward" in c[2]]
+    rewards = [(int(r["step"]), float(r["reward"])) for r in read_csv(tmp_path / "r" / "eval.csv")]
+    assert [step for step, _ in evals] == [0, 400] and [r for _, r in evals] == pytest.approx([r for _, r in rewards], abs=0.01)
+    train_rows = [c for c in calls if c[0] == "log" and "train/sps" in c[2]]
+    assert [c[1] for c in train_rows] == [int(r["step"]) for r in read_csv(tmp_path / "r" / "train.csv")] == [200, 400]
 
 
 def test_run_directories_of_another_kind_are_refused(tmp_path, capsys):

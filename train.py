@@ -19,6 +19,7 @@ import csv
 import dataclasses
 import errno
 import fcntl
+import importlib.util
 import io
 import json
 import os
@@ -338,6 +339,8 @@ def check_args(args: Args) -> None:
     limit = envs.default_episode_length((args.tasks or [args.task])[0], args.action_repeat)
     if not a.horizon < args.episode_length <= limit:
         raise UsageError(f"--episode-length {args.episode_length} must be between --horizon + 1 ({a.horizon + 1}) and {limit}")
+    if args.track and importlib.util.find_spec("wandb") is None:
+        raise UsageError("--track logs to Weights & Biases, which is not installed here: pip install wandb")
     if args.buffer_size is not None and args.buffer_size < args.steps:
         raise UsageError(f"--buffer-size {args.buffer_size} is smaller than --steps {args.steps} (it never overwrites)")
 
