@@ -65,9 +65,8 @@ def describe_block(cfg: tdmpc.AgentConfig) -> str:
     """The block for a legend: 'mlp' or 'prism K=4, h=64' with its options that are not the default ('log residual')."""
     if cfg.dynamics == "mlp":
         return "mlp"
-    return f"{cfg.dynamics} K={cfg.num_experts}, h={cfg.widths()['expert']}" + "".join(
-        f", {o.replace('-', ' ')}" for o in block_options(cfg)
-    )
+    options = "".join(f", {option.replace('-', ' ')}" for option in block_options(cfg))
+    return f"{cfg.dynamics} K={cfg.num_experts}, h={cfg.widths()['expert']}{options}"
 
 
 def label(config: dict, seed: bool = True) -> str:

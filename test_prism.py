@@ -849,7 +849,7 @@ def test_small_preset_and_run_names(tmp_path):
     assert (args.agent.mpc, args.seed, args.preset, auto_preset) == (False, 2, "small", False)
     assert train.parse_args(["--preset", "paper"])[0].agent == tdmpc.AgentConfig()  # TD-MPC2's own
     auto = "paper" if torch.cuda.is_available() else "small"
-    assert train.parse_args([]) == (dataclasses.replace(train.parse_args(["--preset", auto])[0], preset=auto), True)
+    assert train.parse_args([]) == (train.parse_args(["--preset", auto])[0], True)  # auto, recorded resolved
     hopper = [train.parse_args(["--task", "Hopper-v5", *flag])[0].agent.episodic for flag in ([], ["--no-episodic"])]
     assert hopper == [True, False]  # TD-MPC2's episodic mode for a task that can terminate, unless a flag says otherwise
     (run_dir := tmp_path / "small-run").mkdir()  # a resumed run keeps a typed --eval-episodes, the default's value included

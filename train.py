@@ -49,7 +49,8 @@ class Args:
     """multi-task training on 2 or more tasks instead of --task: names and/or named sets (mt30, walker, cheetah, cartpole)"""
     steps: int = 1_000_000  # total environment steps
     seed: int = 1  # random seed (torch, numpy, environment)
-    run_dir: str | None = None  # output directory (default runs/{task}__{block}__s{seed}, e.g. runs/walker-run__prism-k4__s1)
+    run_dir: str | None = None
+    """output directory (default runs/{task}__{block}__s{seed}, e.g. runs/walker-run__prism-k4__s1; multi-task: the set's name)"""
     resume: str | None = None  # continue the run in this directory from its checkpoint (flags not given: its config.json's)
     device: str = "auto"  # torch device: auto (CUDA if present), cpu, cuda, cuda:1, ...
     threads: int = 0  # torch CPU threads (0: torch's default); use 1 for runs that share the machine
@@ -63,9 +64,11 @@ class Args:
     eval_episodes: int = 10  # episodes per evaluation
     checkpoint_freq: int = 10_000  # save checkpoint.pt every this many environment steps (at episode ends) and at the end
     log_freq: int = 1000  # write a train.csv row every this many environment steps
-    seed_steps: int | None = None  # env steps of random actions before learning (default 2 x max(1000, 5 x episode length))
+    seed_steps: int | None = None
+    """env steps of random actions before learning (default 2 x max(1000, 5 x episode length); multi-task: whole rounds)"""
     episode_length: int | None = None
-    """agent steps per episode (default the task's: DMC's 1000 env steps over the action repeat, a Gymnasium time limit)"""
+    """agent steps per episode (default the task's: DMC's 1000 env steps, a Gymnasium time limit, MyoSuite's 100; over the
+    action repeat: DMC's 500 at action repeat 2 is every published curve's)"""
     action_repeat: int | None = None  # env steps per agent step (default TD-MPC2's: 2 on DMC, 1 on Gymnasium and MyoSuite)
     skip_nonfinite: bool = False  # skip (and count) an update whose loss, gradient or gate is NaN/inf instead of stopping
     buffer_size: int | None = None  # replay capacity in environment steps (default: --steps, so nothing is overwritten)
@@ -501,17 +504,17 @@ class Logs:
         for name, mean, solved in zip(run.task_names, means, successes):
             row = {"step": env_step, "reward": f"{mean:.2f}", "seed": run.args.seed, "task": name}
             self.eval.write(row | {"success": f"{np.mean(solved):.3f}"})  # MyoSuite runs only have the column
-        score, per_task = float(np.mean(means)) / envs.EPISODE_ENV_STEPS, dict(zip(run.task_names, means))  # DMC: <= 1000
+        score = float(np.mean(means)) / envs.EPISODE_ENV_STEPS  # DMC returns are <= 1000
         if run.multitask:
-            row = {"step": env_step, "score": f"{score:.4f}", "seed": run.args.seed}
-            self.summary.write(row | {t: f"{r:.2f}" for t, r in per_task.items()})
-            shown = ", ".join(f"{t} {r:.0f}" for t, r in per_task.items()) if len(means) <= 8 else ""
-            say(f"eval  step {env_step:>8} | score {score:.3f}" + (f" | {shown}" if shown else "") + end)
+            per_task = {t: f"{r:.2f}" for t, r in zip(run.task_names, means)}
+            self.summary.write({"step": env_step, "score": f"{score:.4f}", "seed": run.args.seed, **per_task})
+            shown = ", ".join(f"{t} {r:.0f}" for t, r in zip(run.task_names, means))
+            say(f"eval  step {env_step:>8} | score {score:.3f}" + (f" | {shown}" if len(means) <= 8 else "") + end)
         else:
             success = f" | success {np.mean(successes[0]):.2f}" if run.myosuite else ""
             say(f"eval  step {env_step:>8} | return {means[0]:7.1f} +- {np.std(returns[0]):5.1f}{success}{end}")
         if self.wandb:
-            per_task = {f"eval/episode_reward/{t}": r for t, r in per_task.items()} if run.multitask else {}
+            per_task = {f"eval/episode_reward/{t}": r for t, r in zip(run.task_names, means)} if run.multitask else {}
             self.wandb.log({"eval/episode_reward": np.mean(means), "eval/score": score, **per_task}, step=env_step)
 
     def close(self) -> None:
@@ -569,8 +572,10 @@ def save_checkpoint(state: dict, path: Path) -> None:
         raise
     os.replace(tmp, path)
     directory = os.open(path.parent, os.O_RDONLY)
-    os.fsync(directory)  # make the rename itself durable
-    os.close(directory)
+    try:
+        os.fsync(directory)  # make the rename itself durable
+    finally:
+        os.close(directory)
 
 
 def load_checkpoint(path: Path, config: dict | None = None, keys=("agent",)) -> dict:
